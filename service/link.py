@@ -1,0 +1,504 @@
+"""One MAVLink link per autopilot: pymavlink owns the transport, MAVSDK rides on it.
+
+A companion computer usually has one serial port to the flight controller, so
+the service opens exactly one link. pymavlink reads the bytes (serial, UDP or
+TCP; see :func:`open_transport`) and decodes the telemetry; the same bytes,
+unchanged, are handed to a MAVSDK 4.x instance on a ``raw://`` connection
+(``pass_received_raw_bytes``), and whatever MAVSDK wants to send
+(``subscribe_raw_bytes_to_be_sent``) goes out through pymavlink's transport.
+MAVSDK therefore does the mission protocol, the geofence and the commands with
+its own retries and time-outs, and nothing here speaks the mission protocol.
+
+Threads: one reader thread (blocking ``select`` on the transport) and MAVSDK's
+own threads. The asyncio side sees a bounded queue of decoded telemetry that
+drops the oldest message and counts it when the service falls behind, and a
+few "latest value" attributes (heartbeat, mission current, reached items)
+that are never dropped.
+
+Every byte that crosses the link passes through this module: :meth:`MavLink._on_bytes`
+(in), :meth:`MavLink._write` (out).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import dataclasses
+import logging
+import os
+import select
+import threading
+import time
+from typing import Callable
+
+os.environ.setdefault("MAVLINK20", "1")  # STATUSTEXT and MISSION_*_INT need MAVLink 2 framing
+
+from pymavlink import mavutil  # noqa: E402
+
+from service.errors import CliError  # noqa: E402
+
+__all__ = ["MavLink", "LinkStats", "AutopilotInfo", "open_transport", "check_url",
+           "TELEMETRY_TYPES", "MAV_AUTOPILOT_ARDUPILOTMEGA", "MAV_AUTOPILOT_PX4"]
+
+log = logging.getLogger(__name__)
+
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+MAV_COMP_ID_AUTOPILOT1 = 1
+
+#: our identity on the link: a GCS-range system id, the onboard-computer component
+SOURCE_SYSTEM = 245
+SOURCE_COMPONENT = 191
+
+#: decoded messages the service consumes as telemetry (queued, may be dropped)
+TELEMETRY_TYPES = frozenset({
+    "GPS_RAW_INT", "HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU",
+    "ATTITUDE", "OBSTACLE_DISTANCE", "DISTANCE_SENSOR", "GLOBAL_POSITION_INT",
+    "HOME_POSITION", "GPS_GLOBAL_ORIGIN", "SYSTEM_TIME",
+})
+
+#: how long one ``select`` waits, s wall: bounds the reader's reaction to stop()
+SELECT_TIMEOUT_S = 0.1
+#: a read larger than any burst the kernel buffers between two selects
+READ_CHUNK = 65536
+#: default bound of the telemetry queue (messages); at 25x real time the stub
+#: sends ~4000 messages per wall second, so this holds ~5 s of falling behind
+DEFAULT_QUEUE = 20000
+#: reconnect backoff for stream transports, s wall
+BACKOFF_MIN_S = 0.1
+BACKOFF_MAX_S = 5.0
+
+
+@dataclasses.dataclass
+class LinkStats:
+    """Counters of the link (all monotonically increasing)."""
+
+    bytes_in: int = 0
+    bytes_out: int = 0
+    messages: int = 0
+    bad_frames: int = 0
+    dropped: int = 0
+    reconnects: int = 0
+    link_lost: int = 0
+    transport_errors: int = 0
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class AutopilotInfo:
+    """What the autopilot's HEARTBEAT says about it.
+
+    ``autopilot`` is MAV_AUTOPILOT (3 ArduPilot, 12 PX4), ``vehicle_type`` MAV_TYPE,
+    ``custom_mode`` the family's own mode number, ``base_mode`` MAV_MODE_FLAG bits.
+    """
+
+    system_id: int
+    component_id: int
+    autopilot: int
+    vehicle_type: int
+    base_mode: int
+    custom_mode: int
+    system_status: int
+
+    @property
+    def family(self) -> str:
+        """``"ardupilot"``, ``"px4"`` or ``"generic"``."""
+        if self.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
+            return "ardupilot"
+        if self.autopilot == MAV_AUTOPILOT_PX4:
+            return "px4"
+        return "generic"
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & 128)  # MAV_MODE_FLAG_SAFETY_ARMED
+
+
+_STREAM_PREFIXES = ("tcp:", "tcpin:", "udpin:", "udpout:", "udp:", "udpbcast:")
+
+
+def check_url(url: str) -> str:
+    """Validate a pymavlink link URL or serial device and return it.
+
+    Accepted: ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, ``udpin:HOST:PORT``,
+    ``udpout:HOST:PORT``, ``udp:HOST:PORT``, or a serial device path with an
+    optional ``,BAUD`` (``/dev/ttyAMA0,921600``). Raises :class:`CliError`.
+    """
+    if url.startswith(_STREAM_PREFIXES):
+        rest = url.split(":", 1)[1]
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise CliError(f"bad MAVLink URL {url!r}: expected e.g. tcp:127.0.0.1:5760")
+        return url
+    dev, _, baud = url.partition(",")
+    if baud and not baud.isdigit():
+        raise CliError(f"bad MAVLink URL {url!r}: baud rate must be an integer")
+    if dev.startswith("/") or dev.upper().startswith("COM"):
+        return url
+    raise CliError(f"bad MAVLink URL {url!r}: expected tcp:/tcpin:/udpin:/udpout:HOST:PORT or a serial device")
+
+
+def open_transport(url: str, source_system: int = SOURCE_SYSTEM,
+                   source_component: int = SOURCE_COMPONENT):
+    """Open the pymavlink transport for ``url`` (see :func:`check_url`).
+
+    A TCP client gets a single connection attempt (``retries=0``): reconnecting
+    with backoff is :class:`MavLink`'s job, not pymavlink's blocking sleep loop.
+    Raises ``OSError`` when the peer cannot be reached.
+    """
+    dev, _, baud = url.partition(",")
+    kwargs = dict(source_system=source_system, source_component=source_component,
+                  autoreconnect=False, robust_parsing=True)
+    if url.startswith("tcp:"):
+        kwargs["retries"] = 0
+    if baud:
+        kwargs["baud"] = int(baud)
+    if url.startswith(_STREAM_PREFIXES):
+        dev = url
+    conn = mavutil.mavlink_connection(dev, **kwargs)
+    conn.mav.robust_parsing = True
+    return conn
+
+
+class MavLink:
+    """One MAVLink link: pymavlink transport and decoder, plus a MAVSDK on ``raw://``.
+
+    Parameters
+    ----------
+    url : str
+        pymavlink URL or serial device (see :func:`check_url`).
+    heartbeat_timeout : float
+        s wall without an autopilot HEARTBEAT before the link counts as lost.
+    queue_size : int
+        bound of the telemetry queue, messages; the oldest is dropped when full.
+    with_mavsdk : bool
+        create the MAVSDK instance riding on the link (the service does; a
+        telemetry-only tool need not).
+    on_event : callable or None
+        ``on_event(kind, info_dict)`` called from the reader thread for
+        ``"link_lost"`` and ``"link_back"``; keep it short and thread-safe.
+    """
+
+    def __init__(self, url: str, *, heartbeat_timeout: float = 3.0,
+                 queue_size: int = DEFAULT_QUEUE, with_mavsdk: bool = True,
+                 on_event: Callable[[str, dict], None] | None = None,
+                 source_system: int = SOURCE_SYSTEM, source_component: int = SOURCE_COMPONENT):
+        self.url = check_url(url)
+        self.heartbeat_timeout = float(heartbeat_timeout)
+        self.stats = LinkStats()
+        self.source_system = source_system
+        self.source_component = source_component
+        self._queue: collections.deque = collections.deque(maxlen=int(queue_size))
+        self._on_event = on_event
+        self._with_mavsdk = with_mavsdk
+        self._conn = None
+        self._write_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._wakeup: asyncio.Event | None = None
+        self._wakeup_pending = False
+        self.mavsdk = None                 # mavsdk.asyncio.Mavsdk
+        self._raw_handle = None
+        #: latest autopilot HEARTBEAT (AutopilotInfo), its arrival (monotonic s)
+        self.heartbeat: AutopilotInfo | None = None
+        self.heartbeat_wall = 0.0
+        self.connected = False
+        #: latest MISSION_CURRENT.seq, and MISSION_ITEM_REACHED seqs since start
+        self.mission_current: int | None = None
+        self.mission_reached: list[int] = []
+        self.statustexts: collections.deque = collections.deque(maxlen=50)
+        self._target: tuple[int, int] | None = None
+        self._backoff = BACKOFF_MIN_S
+
+    # -- life cycle ---------------------------------------------------------
+
+    async def start(self) -> None:
+        """Open the transport, start the reader, bring up MAVSDK on ``raw://``.
+
+        Raises :class:`CliError` if the transport cannot be opened at all.
+        """
+        self._loop = asyncio.get_running_loop()
+        self._wakeup = asyncio.Event()
+        try:
+            self._conn = await self._loop.run_in_executor(None, self._open)
+        except (OSError, ValueError) as exc:
+            raise CliError(f"cannot open MAVLink link {self.url!r}: {exc}") from None
+        if self._with_mavsdk:
+            await self._start_mavsdk()
+        self._thread = threading.Thread(target=self._reader, name="mavlink-reader", daemon=True)
+        self._thread.start()
+
+    def _open(self):
+        return open_transport(self.url, self.source_system, self.source_component)
+
+    async def _start_mavsdk(self) -> None:
+        from mavsdk import logging as mlog
+        from mavsdk.asyncio import Configuration, Mavsdk
+
+        _route_mavsdk_logs(mlog)
+        cfg = Configuration.create_manual(self.source_system, self.source_component, True)
+        self.mavsdk = Mavsdk(cfg)
+        await self.mavsdk.add_any_connection("raw://")
+        self._raw_handle = self.mavsdk._mavsdk.subscribe_raw_bytes_to_be_sent(self._write)
+
+    async def close(self) -> None:
+        """Stop the reader, destroy MAVSDK, close the transport."""
+        self._stop.set()
+        if self._thread is not None:
+            await asyncio.get_running_loop().run_in_executor(None, self._thread.join, 2.0)
+        if self.mavsdk is not None:
+            self.mavsdk.destroy()
+            self.mavsdk = None
+        with self._write_lock:
+            if self._conn is not None:
+                try:
+                    self._conn.close()
+                except OSError:
+                    pass
+                self._conn = None
+
+    async def autopilot(self, timeout: float = 10.0):
+        """The MAVSDK ``System`` of the autopilot on this link (asyncio wrapper).
+
+        Raises ``TimeoutError`` if none shows up within ``timeout`` s wall.
+        """
+        sysm = await self.mavsdk.first_autopilot(timeout_s=timeout)
+        if sysm is None:
+            raise TimeoutError(f"no autopilot on {self.url} within {timeout:.0f} s")
+        return sysm
+
+    async def wait_heartbeat(self, timeout: float = 10.0) -> AutopilotInfo:
+        """Wait for the autopilot's first HEARTBEAT; ``TimeoutError`` after ``timeout`` s wall."""
+        end = time.monotonic() + timeout
+        while self.heartbeat is None:
+            if time.monotonic() > end:
+                raise TimeoutError(f"no autopilot heartbeat on {self.url} within {timeout:.0f} s")
+            await asyncio.sleep(0.02)
+        return self.heartbeat
+
+    # -- telemetry to the asyncio side ----------------------------------------
+
+    def drain(self, max_items: int | None = None) -> list:
+        """Take the queued telemetry messages (oldest first); never blocks."""
+        out = []
+        q = self._queue
+        n = len(q) if max_items is None else min(max_items, len(q))
+        for _ in range(n):
+            try:
+                out.append(q.popleft())
+            except IndexError:
+                break
+        return out
+
+    async def wait_telemetry(self, timeout: float | None = None) -> None:
+        """Wait until telemetry is queued (or ``timeout`` s wall passes)."""
+        if self._queue:
+            return
+        self._wakeup.clear()
+        self._wakeup_pending = False
+        if self._queue:
+            return
+        try:
+            await asyncio.wait_for(self._wakeup.wait(), timeout)
+        except asyncio.TimeoutError:
+            pass
+
+    # -- sending ----------------------------------------------------------------
+
+    def statustext(self, text: str, severity: int = 6) -> None:
+        """Send STATUSTEXT (severity MAV_SEVERITY, 6 = INFO) to the ground station."""
+        if self._conn is None:
+            return
+        data = text.encode("ascii", "replace")[:50]
+        with self._write_lock:
+            conn = self._conn
+            if conn is None:
+                return
+            try:
+                conn.mav.statustext_send(severity, data)
+                self.stats.bytes_out += 60
+            except OSError as exc:
+                self.stats.transport_errors += 1
+                log.debug("statustext not sent: %s", exc)
+
+    def send_heartbeat(self) -> None:
+        """Send our HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID)."""
+        with self._write_lock:
+            if self._conn is not None:
+                try:
+                    self._conn.mav.heartbeat_send(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 4)
+                except OSError:
+                    self.stats.transport_errors += 1
+
+    def _write(self, buf: bytes) -> None:
+        """Outbound bytes (MAVSDK's and ours) through pymavlink's transport."""
+        with self._write_lock:
+            conn = self._conn
+            if conn is None:
+                return
+            try:
+                conn.write(buf)
+                self.stats.bytes_out += len(buf)
+            except OSError as exc:
+                self.stats.transport_errors += 1
+                log.debug("write failed: %s", exc)
+
+    # -- the reader thread --------------------------------------------------------
+
+    def _reader(self) -> None:
+        while not self._stop.is_set():
+            conn = self._conn
+            if conn is None:
+                self._reconnect()
+                continue
+            try:
+                r, _, _ = select.select([conn.fd], [], [], SELECT_TIMEOUT_S)
+            except (OSError, ValueError):
+                r = None
+            if r is None:
+                self._transport_failed("select failed")
+                continue
+            if r:
+                try:
+                    data = conn.recv(READ_CHUNK)
+                except OSError as exc:
+                    self._transport_failed(str(exc))
+                    continue
+                if not data:
+                    self._on_empty_read(conn, data)
+                else:
+                    self._on_bytes(bytes(data) if not isinstance(data, bytes) else data)
+            self._check_heartbeat()
+
+    def _on_empty_read(self, conn, data) -> None:
+        """A readable descriptor that gave nothing: EOF on a stream, else nothing."""
+        if self.url.startswith("tcp:"):
+            self._transport_failed("peer closed the connection")
+        elif self.url.startswith("tcpin:") and isinstance(data, bytes) and conn.port is not None:
+            # the client went away: pymavlink keeps listening, we drop the dead socket
+            conn.port.close()
+            conn.port = None
+            conn.fd = conn.listen.fileno()
+            self._check_heartbeat(force_lost=True)
+
+    def _transport_failed(self, why: str) -> None:
+        self.stats.transport_errors += 1
+        log.warning("MAVLink transport %s: %s; reconnecting", self.url, why)
+        with self._write_lock:
+            try:
+                if self._conn is not None:
+                    self._conn.close()
+            except OSError:
+                pass
+            self._conn = None
+        self._check_heartbeat(force_lost=True)
+
+    def _reconnect(self) -> None:
+        """Reopen the transport with exponential backoff (stream transports only)."""
+        if self._stop.wait(self._backoff):
+            return
+        try:
+            conn = self._open()
+        except (OSError, ValueError) as exc:
+            log.debug("reconnect to %s failed: %s", self.url, exc)
+            self._backoff = min(BACKOFF_MAX_S, self._backoff * 2)
+            self._check_heartbeat(force_lost=True)
+            return
+        with self._write_lock:
+            self._conn = conn
+        self._backoff = BACKOFF_MIN_S
+        self.stats.reconnects += 1
+        log.info("MAVLink transport %s reopened", self.url)
+
+    def _on_bytes(self, data: bytes) -> None:
+        """Inbound bytes: to MAVSDK unchanged, and through pymavlink's decoder."""
+        self.stats.bytes_in += len(data)
+        if self.mavsdk is not None:
+            self.mavsdk._mavsdk.pass_received_raw_bytes(data)
+        conn = self._conn
+        if conn is None:
+            return
+        try:
+            msgs = conn.mav.parse_buffer(data) or []
+        except Exception as exc:  # noqa: BLE001 - a decoder bug must not kill the link
+            self.stats.bad_frames += 1
+            log.debug("undecodable bytes: %s", exc)
+            return
+        queued = False
+        for m in msgs:
+            mtype = m.get_type()
+            if mtype == "BAD_DATA":
+                self.stats.bad_frames += 1
+                continue
+            self.stats.messages += 1
+            if mtype in TELEMETRY_TYPES:
+                if len(self._queue) == self._queue.maxlen:
+                    self.stats.dropped += 1
+                self._queue.append(m)
+                queued = True
+            elif mtype == "HEARTBEAT":
+                self._on_heartbeat(m)
+            elif mtype == "MISSION_CURRENT":
+                self.mission_current = int(m.seq)
+            elif mtype == "MISSION_ITEM_REACHED":
+                self.mission_reached.append(int(m.seq))
+            elif mtype == "STATUSTEXT":
+                self.statustexts.append(m.text)
+        if queued and not self._wakeup_pending and self._loop is not None:
+            self._wakeup_pending = True
+            try:
+                self._loop.call_soon_threadsafe(self._wakeup.set)
+            except RuntimeError:  # loop closed during shutdown
+                pass
+
+    def _on_heartbeat(self, m) -> None:
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if m.type == MAV_TYPE_GCS or m.autopilot == MAV_AUTOPILOT_INVALID:
+            return  # another ground station or companion, not the autopilot
+        if self._target is None:
+            self._target = src
+        elif src != self._target:
+            return
+        self.heartbeat = AutopilotInfo(src[0], src[1], int(m.autopilot), int(m.type),
+                                       int(m.base_mode), int(m.custom_mode), int(m.system_status))
+        self.heartbeat_wall = time.monotonic()
+        if not self.connected:
+            self.connected = True
+            log.info("autopilot %d/%d (%s) on %s", src[0], src[1], self.heartbeat.family, self.url)
+            if self._on_event is not None and self.stats.link_lost:
+                self._on_event("link_back", {"url": self.url})
+
+    def _check_heartbeat(self, force_lost: bool = False) -> None:
+        if not self.connected:
+            return
+        if force_lost or time.monotonic() - self.heartbeat_wall > self.heartbeat_timeout:
+            self.connected = False
+            self.stats.link_lost += 1
+            log.warning("MAVLink link %s lost (no heartbeat for %.1f s)", self.url,
+                        time.monotonic() - self.heartbeat_wall)
+            if self._on_event is not None:
+                self._on_event("link_lost", {"url": self.url})
+
+
+_LOGS_ROUTED = False
+
+
+def _route_mavsdk_logs(mlog) -> None:
+    """Send MAVSDK's own log lines to the logging module instead of stdout."""
+    global _LOGS_ROUTED
+    if _LOGS_ROUTED:
+        return
+    mlogger = logging.getLogger("mavsdk")
+    levels = {0: logging.DEBUG, 1: logging.DEBUG, 2: logging.INFO, 3: logging.WARNING}
+
+    def handler(level, message, file, line):
+        mlogger.log(levels.get(int(level), logging.INFO), "%s", message)
+        return True
+
+    mlog.log_subscribe(handler)
+    _LOGS_ROUTED = True
