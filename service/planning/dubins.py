@@ -1,0 +1,475 @@
+"""Dubins shortest paths between two poses (paper section II-A, eq. 1).
+
+A pose is ``(x, y, theta)``: ENU metres and radians CCW from east. The
+vehicle flies forward at a constant altitude with curvature <= 1/radius;
+the shortest path is one of the six words LSL, RSR, RSL, LSR, RLR, LRL
+(CLC and CCC; L = left arc, R = right arc, S = straight).
+
+The closed forms are the classical ones in the normalised frame (distance
+``d`` in turning radii along the line from start to goal, ``alpha`` and
+``beta`` the start and goal headings relative to that line; Shkel and
+Lumelsky). Rounding is handled by named tolerances, as OMPL's
+DubinsStateSpace does:
+
+* a radicand (CSC) down to ``-RADICAND_TOL`` is taken as 0 and an acos
+  argument (CCC) within ``ACOS_TOL`` outside [-1, 1] is clamped: these are
+  the tangent circles that touch, computed a hair apart;
+* an arc angle within ``ANGLE_SNAP`` of 2 pi is snapped to 0: otherwise
+  "goal on the start turning circle" queries return a spurious full loop
+  (a 2 pi r detour) for a large share of inputs;
+* start and goal circles within ``CENTRE_TOL`` are the same circle;
+* poses closer than ``COINCIDENT_TOL`` radii with headings within
+  ``COINCIDENT_TOL`` are the same pose (a straight piece of length d).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .segments import Segment, propagate, sample_chain, wrap_angle
+
+__all__ = [
+    "DubinsPath",
+    "shortest_path",
+    "path_lengths",
+    "path_words",
+    "all_words",
+    "WORDS",
+    "RADICAND_TOL",
+    "ACOS_TOL",
+    "ANGLE_SNAP",
+    "COINCIDENT_TOL",
+    "CENTRE_TOL",
+]
+
+#: the six words, in OMPL's order (ties are broken by this order)
+WORDS = ("LSL", "RSR", "RSL", "LSR", "RLR", "LRL")
+#: radicand (normalised p^2) accepted as 0 when it is this little below 0
+RADICAND_TOL = 1e-7
+#: acos argument accepted (and clamped) this far outside [-1, 1]
+ACOS_TOL = 1e-9
+#: arc angles (rad) this close below 2 pi are snapped to 0
+ANGLE_SNAP = 5e-7
+#: start and goal circles closer than this (radii) are one circle (LSL, RSR)
+CENTRE_TOL = 1e-9
+#: distance (in radii) and heading difference (rad) under which poses coincide
+COINCIDENT_TOL = 1e-6
+
+TWO_PI = 2.0 * math.pi
+_INF = math.inf
+
+
+def _mod2pi(x: float) -> float:
+    """x mod 2 pi in [0, 2 pi), snapping values within ANGLE_SNAP of 2 pi to 0."""
+    m = x % TWO_PI
+    return 0.0 if m > TWO_PI - ANGLE_SNAP else m
+
+
+def _check_pose(p, name: str) -> tuple[float, float, float]:
+    try:
+        x, y, th = (float(v) for v in p)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pose (x, y, theta), got {p!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
+        raise ValueError(f"{name} must be finite (x, y, theta), got {p!r}")
+    return x, y, th
+
+
+def _check_radius(radius) -> float:
+    try:
+        r = float(radius)
+    except (TypeError, ValueError):
+        raise ValueError(f"radius must be a number of metres, got {radius!r}") from None
+    if not (r > 0 and math.isfinite(r)):
+        raise ValueError(f"radius must be > 0 and finite (m), got {radius!r}")
+    return r
+
+
+def _normalise(start, goal, r):
+    dx = goal[0] - start[0]
+    dy = goal[1] - start[1]
+    d = math.hypot(dx, dy) / r
+    phi = math.atan2(dy, dx)
+    return d, (start[2] - phi) % TWO_PI, (goal[2] - phi) % TWO_PI
+
+
+def _words_scalar(d: float, a: float, b: float):
+    """Normalised (t, p, q) of each feasible word: list of (total, index, t, p, q)."""
+    ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
+    cab = ca * cb + sa * sb
+    d2 = d * d
+    out = []
+    # LSL and RSR are always feasible: p is the distance between the two
+    # circle centres, taken with hypot rather than as the root of the
+    # classical radicand (2 + d^2 - 2 cos(a - b) +- 2 d (sa - sb)), which
+    # cancels to rounding noise when the goal lies on the start circle and
+    # whose root then turns 1e-16 into 1e-8
+    # whose root then turns 1e-16 into 1e-8. When the two circles are one
+    # (goal on the start circle) the line's direction is rounding noise and
+    # may put a spurious full loop into t + q: fly the circle directly.
+    y, x = cb - ca, d + sa - sb
+    p = math.hypot(x, y)
+    th = math.atan2(y, x) if p >= CENTRE_TOL else a
+    t, q = _mod2pi(th - a), _mod2pi(b - th)
+    out.append((t + p + q, 0, t, p, q))
+    y, x = ca - cb, d - sa + sb
+    p = math.hypot(x, y)
+    th = math.atan2(y, x) if p >= CENTRE_TOL else a
+    t, q = _mod2pi(a - th), _mod2pi(th - b)
+    out.append((t + p + q, 1, t, p, q))
+    # RSL, LSR: the centres are D apart (normalised) and p^2 = D^2 - 4
+    # (inner tangent); (D - 2)(D + 2) keeps the digits that D^2 - 4 loses
+    y, x = ca + cb, d - sa - sb
+    dc = math.hypot(x, y)
+    p2 = (dc - 2.0) * (dc + 2.0)
+    if p2 >= -RADICAND_TOL:
+        p = math.sqrt(max(p2, 0.0))
+        th = math.atan2(y, x) - math.atan2(2.0, p)
+        t, q = _mod2pi(a - th), _mod2pi(b - th)
+        out.append((t + p + q, 2, t, p, q))
+    y, x = -ca - cb, d + sa + sb
+    dc = math.hypot(x, y)
+    p2 = (dc - 2.0) * (dc + 2.0)
+    if p2 >= -RADICAND_TOL:
+        p = math.sqrt(max(p2, 0.0))
+        th = math.atan2(y, x) - math.atan2(-2.0, p)
+        t, q = _mod2pi(th - a), _mod2pi(th - b)
+        out.append((t + p + q, 3, t, p, q))
+    # RLR
+    c = (6.0 - d2 + 2.0 * cab + 2.0 * d * (sa - sb)) * 0.125
+    if abs(c) <= 1.0 + ACOS_TOL:
+        p = TWO_PI - math.acos(min(1.0, max(-1.0, c)))
+        th = math.atan2(ca - cb, d - sa + sb)
+        t = _mod2pi(a - th + 0.5 * p)
+        q = _mod2pi(a - b - t + p)
+        out.append((t + p + q, 4, t, p, q))
+    # LRL
+    c = (6.0 - d2 + 2.0 * cab - 2.0 * d * (sa - sb)) * 0.125
+    if abs(c) <= 1.0 + ACOS_TOL:
+        p = TWO_PI - math.acos(min(1.0, max(-1.0, c)))
+        th = math.atan2(cb - ca, d + sa - sb)
+        t = _mod2pi(th - a + 0.5 * p)
+        q = _mod2pi(b - a - t + p)
+        out.append((t + p + q, 5, t, p, q))
+    return out
+
+
+class DubinsPath:
+    """A Dubins path: ``start`` -> ``goal`` poses with turning ``radius`` m.
+
+    ``word`` is one of WORDS, ``segments`` the three piece lengths in
+    metres (0 where one vanishes), ``length`` their sum (m).
+    """
+
+    __slots__ = ("start", "goal", "radius", "word", "segments", "length")
+
+    def __init__(self, start, goal, radius, word, segments):
+        self.start = tuple(start)
+        self.goal = tuple(goal)
+        self.radius = radius
+        self.word = word
+        self.segments = tuple(segments)
+        self.length = self.segments[0] + self.segments[1] + self.segments[2]
+
+    def __repr__(self) -> str:
+        s = ", ".join(f"{v:.6g}" for v in self.segments)
+        return f"DubinsPath({self.word}, length={self.length:.6g} m, segments=({s}), r={self.radius:g})"
+
+    def pieces(self) -> list[Segment]:
+        """The three pieces as Segments chained from ``start`` (zero-length kept)."""
+        out = []
+        pose = self.start
+        for kind, ln in zip(self.word, self.segments):
+            sg = Segment(pose, kind, ln, self.radius if kind != "S" else math.inf)
+            out.append(sg)
+            pose = sg.end
+        return out
+
+    def end_pose(self) -> tuple[float, float, float]:
+        """Pose reached by flying the pieces (closed form): equals ``goal`` to rounding."""
+        pose = self.start
+        for kind, ln in zip(self.word, self.segments):
+            pose = propagate(*pose, kind, ln, self.radius)
+        return pose
+
+    def pose_at(self, s) -> np.ndarray:
+        """(K, 3) poses at path distances ``s`` (K,) m, clipped to [0, length]."""
+        s = np.clip(np.atleast_1d(np.asarray(s, float)), 0.0, self.length)
+        out = np.empty((len(s), 3))
+        s0 = 0.0
+        for i, sg in enumerate(self.pieces()):
+            last = i == 2
+            m = (s >= s0) & ((s <= s0 + sg.length) if last else (s < s0 + sg.length))
+            if np.any(m):
+                out[m] = sg.poses(s[m] - s0)
+            s0 += sg.length
+        out[:, 2] = wrap_angle(out[:, 2])
+        return out
+
+    def sample(self, step: float) -> np.ndarray:
+        """(M, 3) poses (x, y, theta) ENU m / rad, spacing <= ``step`` m.
+
+        The first row is exactly ``start`` and the last exactly ``goal``;
+        every junction between pieces is a sample; interior headings are
+        wrapped to [-pi, pi).
+        """
+        pts = sample_chain(self.pieces(), step)
+        pts[:, 2] = wrap_angle(pts[:, 2])
+        pts[0] = self.start
+        if len(pts) == 1:
+            pts = np.vstack([pts, [self.goal]])
+        pts[-1] = self.goal
+        return pts
+
+
+def _solve(start, goal, r):
+    d, a, b = _normalise(start, goal, r)
+    if d < COINCIDENT_TOL and abs(wrap_angle(a - b)) < COINCIDENT_TOL:
+        return 0, (0.0, d, 0.0)
+    best = min(_words_scalar(d, a, b))  # (total, index) orders ties as WORDS
+    _, i, t, p, q = best
+    return i, (t, p, q)
+
+
+def shortest_path(start, goal, radius) -> DubinsPath:
+    """Shortest Dubins path from pose ``start`` to pose ``goal``.
+
+    Parameters
+    ----------
+    start, goal : (x, y, theta)
+        ENU metres, heading radians CCW from east.
+    radius : float
+        Minimum turning radius, metres (> 0).
+
+    Returns
+    -------
+    DubinsPath
+        ``length`` (m), ``word``, ``segments`` (three lengths, m), ``sample(step)``.
+
+    Raises
+    ------
+    ValueError
+        radius <= 0 or not finite, a pose not three finite numbers.
+
+    >>> shortest_path((0, 0, 0), (10, 0, 0), 5.0).word
+    'LSL'
+    """
+    s = _check_pose(start, "start")
+    g = _check_pose(goal, "goal")
+    r = _check_radius(radius)
+    i, (t, p, q) = _solve(s, g, r)
+    return DubinsPath(s, g, r, WORDS[i], (t * r, p * r, q * r))
+
+
+def all_words(start, goal, radius) -> dict[str, DubinsPath]:
+    """Every feasible word from ``start`` to ``goal`` (ENU m / rad, radius m), by word."""
+    s = _check_pose(start, "start")
+    g = _check_pose(goal, "goal")
+    r = _check_radius(radius)
+    d, a, b = _normalise(s, g, r)
+    return {WORDS[i]: DubinsPath(s, g, r, WORDS[i], (t * r, p * r, q * r))
+            for _, i, t, p, q in _words_scalar(d, a, b)}
+
+
+# ---------------------------------------------------------------- vectorized
+
+def _mod2pi_v(x):
+    m = np.mod(x, TWO_PI)
+    return np.where(m > TWO_PI - ANGLE_SNAP, 0.0, m)
+
+
+def _batch(starts, goals, radius):
+    """Normalised (N, 6, 3) segment lengths of all words (inf where infeasible)."""
+    st = np.asarray(starts, float)
+    gl = np.asarray(goals, float)
+    if st.ndim != 2 or st.shape[1] != 3 or gl.shape != st.shape:
+        raise ValueError(f"starts and goals must both be (N, 3) arrays, got {st.shape} and {gl.shape}")
+    r = np.asarray(radius, float)
+    if r.ndim > 1 or (r.ndim == 1 and r.shape[0] != st.shape[0]):
+        raise ValueError(f"radius must be a scalar or (N,), got shape {r.shape}")
+    if not np.all(np.isfinite(r) & (r > 0)):
+        raise ValueError("radius must be > 0 and finite (m)")
+    if not (np.all(np.isfinite(st)) and np.all(np.isfinite(gl))):
+        raise ValueError("starts and goals must be finite (NaN or inf found)")
+    dx = gl[:, 0] - st[:, 0]
+    dy = gl[:, 1] - st[:, 1]
+    d = np.hypot(dx, dy) / r
+    phi = np.arctan2(dy, dx)
+    a = np.mod(st[:, 2] - phi, TWO_PI)
+    b = np.mod(gl[:, 2] - phi, TWO_PI)
+    ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
+    cab = ca * cb + sa * sb
+    d2 = d * d
+    n = len(d)
+    out = np.full((n, 6, 3), np.inf)
+    with np.errstate(invalid="ignore"):
+        # LSL, RSR: p = distance between centres (see _words_scalar)
+        dsd = 2.0 * d * (sa - sb)
+        for k, y, x, sgn in ((0, cb - ca, d + sa - sb, 1.0), (1, ca - cb, d - sa + sb, -1.0)):
+            p = np.hypot(x, y)
+            th = np.where(p >= CENTRE_TOL, np.arctan2(y, x), a)
+            out[:, k, 0] = _mod2pi_v(sgn * (th - a))
+            out[:, k, 1] = p
+            out[:, k, 2] = _mod2pi_v(sgn * (b - th))
+        # RSL, LSR: p^2 = (D - 2)(D + 2), D the distance between centres
+        for k, y, x, two, sgn in (
+            (2, ca + cb, d - sa - sb, 2.0, -1.0),
+            (3, -ca - cb, d + sa + sb, -2.0, 1.0),
+        ):
+            dc = np.hypot(x, y)
+            p2 = (dc - 2.0) * (dc + 2.0)
+            ok = p2 >= -RADICAND_TOL
+            p = np.sqrt(np.maximum(p2, 0.0))
+            th = np.arctan2(y, x) - np.arctan2(two, p)
+            out[:, k, 0] = np.where(ok, _mod2pi_v(sgn * (th - a)), np.inf)
+            out[:, k, 1] = np.where(ok, p, np.inf)
+            out[:, k, 2] = np.where(ok, _mod2pi_v(sgn * (th - b)), np.inf)
+        # RLR, LRL
+        base = 6.0 - d2 + 2.0 * cab
+        for k, c, th, sgn in (
+            (4, (base + dsd) * 0.125, np.arctan2(ca - cb, d - sa + sb), -1.0),
+            (5, (base - dsd) * 0.125, np.arctan2(cb - ca, d + sa - sb), 1.0),
+        ):
+            ok = np.abs(c) <= 1.0 + ACOS_TOL
+            p = TWO_PI - np.arccos(np.clip(c, -1.0, 1.0))
+            t = _mod2pi_v(sgn * (th - a) + 0.5 * p)
+            q = _mod2pi_v(sgn * (b - a) - t + p)
+            out[:, k, 0] = np.where(ok, t, np.inf)
+            out[:, k, 1] = np.where(ok, p, np.inf)
+            out[:, k, 2] = np.where(ok, q, np.inf)
+    same = (d < COINCIDENT_TOL) & (np.abs(wrap_angle(a - b)) < COINCIDENT_TOL)
+    if np.any(same):
+        out[same] = np.inf
+        out[same, 0, 0] = 0.0
+        out[same, 0, 1] = d[same]
+        out[same, 0, 2] = 0.0
+    return out, np.broadcast_to(r, d.shape)
+
+
+def path_words(starts, goals, radius):
+    """Shortest word of each pair, vectorized.
+
+    ``starts``, ``goals``: (N, 3) poses (ENU m, rad); ``radius`` m, scalar or (N,).
+    Returns ``(lengths (N,) m, word_index (N,) into WORDS, segments (N, 3) m)``.
+    """
+    seg, r = _batch(starts, goals, radius)
+    tot = seg.sum(axis=2)
+    k = np.argmin(tot, axis=1)
+    idx = np.arange(len(k))
+    return tot[idx, k] * r, k, seg[idx, k] * r[:, None]
+
+
+#: pairs per chunk in path_lengths: temporaries stay in cache (measured:
+#: 8192 is ~1.7x faster per pair than one pass over 100,000)
+CHUNK = 8192
+#: CCC needs same-direction centres <= 4 radii apart, so d <= 6 radii
+CCC_MAX_D = 6.0 + 1e-6
+_LIM = TWO_PI - ANGLE_SNAP
+_INV = 1.0 / TWO_PI
+
+
+def _m_inplace(x):
+    """x mod 2 pi, in place, snapping within ANGLE_SNAP of 2 pi to 0."""
+    y = x * _INV
+    np.floor(y, out=y)
+    y *= -TWO_PI
+    x += y
+    x -= TWO_PI * (x > _LIM)
+    return x
+
+
+def _lengths_chunk(st, gl, r):
+    """Normalised shortest lengths of one chunk; same formulas as _words_scalar."""
+    dx = gl[:, 0] - st[:, 0]
+    dy = gl[:, 1] - st[:, 1]
+    d = np.sqrt(dx * dx + dy * dy)
+    d /= r
+    phi = np.arctan2(dy, dx)
+    a = st[:, 2] - phi
+    a -= TWO_PI * np.floor(a * _INV)
+    b = gl[:, 2] - phi
+    b -= TWO_PI * np.floor(b * _INV)
+    ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
+    smd = sa - sb
+    best = None
+    y = cb - ca
+    for x, y, sgn in ((d + smd, y, 1.0), (d - smd, -y, -1.0)):  # LSL, RSR
+        p = np.sqrt(x * x + y * y)
+        th = np.arctan2(y, x)
+        one = p < CENTRE_TOL
+        if one.any():
+            th[one] = a[one]
+        L = _m_inplace(sgn * (th - a))
+        L += _m_inplace(sgn * (b - th))
+        L += p
+        best = L if best is None else np.minimum(best, L, out=best)
+    sps = sa + sb
+    cpc = ca + cb
+    for x, y, two, sgn in ((d - sps, cpc, 2.0, -1.0), (d + sps, -cpc, -2.0, 1.0)):  # RSL, LSR
+        dc = np.sqrt(x * x + y * y)
+        p2 = (dc - 2.0) * (dc + 2.0)
+        p = np.sqrt(np.maximum(p2, 0.0))
+        th = np.arctan2(y, x) - np.arctan2(two, p)
+        L = _m_inplace(sgn * (th - a))
+        L += _m_inplace(sgn * (th - b))
+        L += p
+        L[p2 < -RADICAND_TOL] = np.inf
+        np.minimum(best, L, out=best)
+    near = np.flatnonzero(d <= CCC_MAX_D)
+    if len(near):
+        if len(near) < len(d):
+            dn, an, bn, ca, sa, cb, sb, smd = (v[near] for v in (d, a, b, ca, sa, cb, sb, smd))
+        else:
+            dn, an, bn = d, a, b
+        sub = np.full(len(near), np.inf)
+        base = 6.0 - dn * dn + 2.0 * (ca * cb + sa * sb)
+        dsd = 2.0 * dn * smd
+        for c, y, x, sgn in (((base + dsd) * 0.125, ca - cb, dn - smd, -1.0),   # RLR
+                             ((base - dsd) * 0.125, cb - ca, dn + smd, 1.0)):   # LRL
+            ok = np.abs(c) <= 1.0 + ACOS_TOL
+            if not ok.any():
+                continue
+            p = TWO_PI - np.arccos(np.clip(c, -1.0, 1.0))
+            th = np.arctan2(y, x)
+            t = _m_inplace(sgn * (th - an) + 0.5 * p)
+            q = _m_inplace(sgn * (bn - an) - t + p)
+            L = t + p + q
+            L[~ok] = np.inf
+            np.minimum(sub, L, out=sub)
+        best[near] = np.minimum(best[near], sub)
+    same = (d < COINCIDENT_TOL) & (np.abs(wrap_angle(a - b)) < COINCIDENT_TOL)
+    if same.any():
+        best[same] = d[same]
+    return best
+
+
+def path_lengths(starts, goals, radius) -> np.ndarray:
+    """(N,) shortest Dubins path lengths (m) for N pose pairs, vectorized.
+
+    ``starts``, ``goals``: (N, 3) arrays of (x, y, theta), ENU metres and
+    radians CCW from east; ``radius``: turning radius in metres, a scalar
+    or (N,). No Python loop over pairs (only over chunks of CHUNK pairs).
+
+    >>> path_lengths([[0, 0, 0]], [[10, 0, 0]], 5.0)
+    array([10.])
+    """
+    st = np.asarray(starts, float)
+    gl = np.asarray(goals, float)
+    if st.ndim != 2 or st.shape[1] != 3 or gl.shape != st.shape:
+        raise ValueError(f"starts and goals must both be (N, 3) arrays, got {st.shape} and {gl.shape}")
+    r = np.asarray(radius, float)
+    if r.ndim > 1 or (r.ndim == 1 and r.shape[0] != st.shape[0]):
+        raise ValueError(f"radius must be a scalar or (N,), got shape {r.shape}")
+    if not np.all(np.isfinite(r) & (r > 0)):
+        raise ValueError("radius must be > 0 and finite (m)")
+    if not (np.all(np.isfinite(st)) and np.all(np.isfinite(gl))):
+        raise ValueError("starts and goals must be finite (NaN or inf found)")
+    n = len(st)
+    out = np.empty(n)
+    for i in range(0, n, CHUNK):
+        j = min(n, i + CHUNK)
+        rr = r if r.ndim == 0 else r[i:j]
+        out[i:j] = _lengths_chunk(st[i:j], gl[i:j], rr) * rr
+    return out

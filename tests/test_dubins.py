@@ -1,0 +1,329 @@
+"""Dubins shortest paths must be right on every input, including the edges.
+
+Why: the planner, the avoidance and the mission sampler all stand on
+``shortest_path`` and ``path_lengths`` (CONTRACT). They are checked here
+against two independent references on >= 10,000 random pose pairs and on
+>= 10,000 pairs of each known edge-case family:
+
+* OMPL's DubinsStateSpace (C++, test-only dependency), by length;
+* a brute-force reference written here from geometry alone: circle
+  centres, tangent lines between circles (outer and inner) and the
+  CCC middle circle, every arc angle tried both as computed and one full
+  turn less, each candidate flown in closed form (complex rotations about
+  its circle centre) and kept only if it lands on the goal pose.
+
+Every returned path is also flown piece by piece: it must start and end at
+the given poses and never turn tighter than the radius.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.planning import DubinsPath, path_lengths, shortest_path
+from service.planning.dubins import WORDS, all_words, path_words
+
+ob = pytest.importorskip("ompl.base")
+
+#: relative agreement of lengths with the references
+REL_TOL = 1e-9
+#: absolute slack (m) added to the relative tolerance for near-zero lengths
+ABS_TOL = 1e-9
+#: OMPL's own error where it roots a radicand that cancelled (relative)
+OMPL_ROOT_TOL = 1e-6
+#: a reference candidate counts as reaching the goal within this (radii, rad)
+LAND_TOL = 1e-7
+#: how many pose pairs per family
+N_RANDOM = 10_000
+N_FAMILY = 10_000
+TWO_PI = 2 * math.pi
+
+
+# ----------------------------------------------------------- brute force
+
+def _fly(z, th, s, ang, r):
+    """Fly an arc of ``ang`` rad (>= 0) turning ``s`` (+1 left, -1 right) from z, th."""
+    c = z + s * r * 1j * np.exp(1j * th)
+    return c + (z - c) * np.exp(1j * s * ang), th + s * ang
+
+
+def brute_force(starts, goals, r):
+    """(N,) shortest lengths over all tangent constructions that land on the goal."""
+    z0 = starts[:, 0] + 1j * starts[:, 1]
+    z1 = goals[:, 0] + 1j * goals[:, 1]
+    t0, t1 = starts[:, 2], goals[:, 2]
+    best = np.full(len(z0), np.inf)
+
+    def consider(arcs, line_len, psi_line, turns):
+        """arcs: list of (angle array) per arc; try each angle and angle - 2 pi."""
+        nonlocal best
+        import itertools
+
+        variants = [(a, a - TWO_PI) for a in arcs]
+        for combo in itertools.product(*variants):
+            ok = np.ones(len(z0), bool)
+            z, th = z0.copy(), t0.copy()
+            total = np.zeros(len(z0))
+            for k, ang in enumerate(combo):
+                ok &= ang >= -1e-12
+                ang = np.maximum(ang, 0.0)
+                z, th = _fly(z, th, turns[k], ang, r)
+                total += ang * r
+                if k == 0 and line_len is not None:
+                    z = z + line_len * np.exp(1j * th)
+                    total += line_len
+            dth = np.angle(np.exp(1j * (th - t1)))
+            land = (np.abs(z - z1) < LAND_TOL * r) & (np.abs(dth) < LAND_TOL)
+            best = np.where(ok & land, np.minimum(best, total), best)
+
+    for s1, s2 in ((1, 1), (-1, -1), (-1, 1), (1, -1)):  # LSL RSR RSL LSR
+        cs = z0 + s1 * r * 1j * np.exp(1j * t0)
+        cg = z1 + s2 * r * 1j * np.exp(1j * t1)
+        w = cg - cs
+        dist = np.abs(w)
+        omega = np.angle(w)
+        if s1 == s2:
+            psi = np.where(dist < 1e-12, t0, omega)
+            ok = np.ones(len(z0), bool)
+        else:
+            ok = dist >= 2 * r * (1 - 1e-12)
+            psi = omega + np.arcsin(np.clip(2 * s1 * r / np.where(ok, dist, 1.0), -1, 1))
+        # tangent points: P = c - s r n(psi), n = i e^{i psi}
+        p1 = cs - s1 * r * 1j * np.exp(1j * psi)
+        p2 = cg - s2 * r * 1j * np.exp(1j * psi)
+        line = np.real((p2 - p1) * np.exp(-1j * psi))
+        a1 = np.mod(s1 * (psi - t0), TWO_PI)
+        a2 = np.mod(s2 * (t1 - psi), TWO_PI)
+        a1 = np.where(ok, a1, np.nan)
+        consider([a1, a2], np.where(ok, np.maximum(line, 0.0), np.nan), psi, (s1, s2))
+
+    for s in (-1, 1):  # RLR, LRL
+        cs = z0 + s * r * 1j * np.exp(1j * t0)
+        cg = z1 + s * r * 1j * np.exp(1j * t1)
+        w = cg - cs
+        dist = np.abs(w)
+        ok = (dist <= 4 * r * (1 + 1e-12)) & (dist > 0)
+        h = np.sqrt(np.maximum(4 * r * r - (dist / 2) ** 2, 0.0))
+        for side in (-1, 1):
+            u = w / np.where(dist > 0, dist, 1.0)
+            cm = cs + u * dist / 2 + side * 1j * u * h
+            j1 = (cs + cm) / 2
+            j2 = (cm + cg) / 2
+            h1 = np.angle(j1 - cs) + s * math.pi / 2
+            h2 = np.angle(j2 - cm) - s * math.pi / 2
+            a1 = np.mod(s * (h1 - t0), TWO_PI)
+            a2 = np.mod(-s * (h2 - h1), TWO_PI)
+            a3 = np.mod(s * (t1 - h2), TWO_PI)
+            a1 = np.where(ok, a1, np.nan)
+            consider([a1, a2, a3], None, None, (s, -s, s))
+    return best
+
+
+# ----------------------------------------------------------- OMPL
+
+def ompl_lengths(starts, goals, r):
+    space = ob.DubinsStateSpace(r)
+    a, b = space.allocState(), space.allocState()
+    out = np.empty(len(starts))
+    for i, (s, g) in enumerate(zip(starts, goals)):
+        a.setX(s[0]); a.setY(s[1]); a.setYaw(s[2])
+        b.setX(g[0]); b.setY(g[1]); b.setYaw(g[2])
+        out[i] = space.distance(a, b)
+    return out
+
+
+# ----------------------------------------------------------- families
+
+RADIUS = 7.5
+
+
+def _rng(seed):
+    return np.random.default_rng(seed)
+
+
+def _random_starts(rng, n):
+    return np.column_stack([rng.uniform(-100, 100, n), rng.uniform(-100, 100, n), rng.uniform(-math.pi, math.pi, n)])
+
+
+def _on_circle(starts, s, ang, r):
+    z0 = starts[:, 0] + 1j * starts[:, 1]
+    z, th = _fly(z0, starts[:, 2], s, ang, r)
+    return np.column_stack([z.real, z.imag, th])
+
+
+def family(name, n=N_FAMILY, seed=0, r=RADIUS):
+    rng = _rng(seed)
+    st = _random_starts(rng, n)
+    z0 = st[:, 0] + 1j * st[:, 1]
+    if name == "random":
+        gl = _random_starts(rng, n) * np.array([0.3, 0.3, 1.0])
+    elif name == "coincident":
+        gl = st.copy()
+    elif name == "opposite_heading":
+        gl = st + np.array([0, 0, math.pi])
+    elif name == "straight_ahead":
+        dist = rng.uniform(0, 20 * r, n)
+        gl = st + np.column_stack([dist * np.cos(st[:, 2]), dist * np.sin(st[:, 2]), np.zeros(n)])
+    elif name == "on_start_circle":
+        s = rng.choice([-1, 1], n)
+        gl = _on_circle(st, s, rng.uniform(0, TWO_PI, n), r)
+    elif name == "closer_than_2r":
+        rad = rng.uniform(0, 2 * r, n)
+        ang = rng.uniform(-math.pi, math.pi, n)
+        gl = np.column_stack([st[:, 0] + rad * np.cos(ang), st[:, 1] + rad * np.sin(ang), rng.uniform(-math.pi, math.pi, n)])
+    elif name == "headings_pi_apart":
+        rad = rng.uniform(0, 8 * r, n)
+        ang = rng.uniform(-math.pi, math.pi, n)
+        gl = np.column_stack([st[:, 0] + rad * np.cos(ang), st[:, 1] + rad * np.sin(ang), st[:, 2] + math.pi])
+    elif name == "touching_circles":
+        # start circle (s) and goal circle (-s) exactly 2r apart: CSC radicand = 0
+        s = rng.choice([-1, 1], n)
+        cs = z0 + s * r * 1j * np.exp(1j * st[:, 2])
+        cg = cs + 2 * r * np.exp(1j * rng.uniform(-math.pi, math.pi, n))
+        ang = rng.uniform(-math.pi, math.pi, n)
+        z1 = cg + r * np.exp(1j * ang)
+        th1 = ang - (-s) * math.pi / 2  # heading on a circle turning -s
+        gl = np.column_stack([z1.real, z1.imag, th1])
+    elif name == "ccc_limit":
+        # same-direction circles exactly 4r apart: CCC acos argument = -1
+        s = rng.choice([-1, 1], n)
+        cs = z0 + s * r * 1j * np.exp(1j * st[:, 2])
+        cg = cs + 4 * r * np.exp(1j * rng.uniform(-math.pi, math.pi, n))
+        ang = rng.uniform(-math.pi, math.pi, n)
+        z1 = cg + r * np.exp(1j * ang)
+        gl = np.column_stack([z1.real, z1.imag, ang + s * math.pi / 2])
+    else:
+        raise KeyError(name)
+    return st, gl
+
+
+FAMILIES = ["random", "coincident", "opposite_heading", "straight_ahead", "on_start_circle",
+            "closer_than_2r", "headings_pi_apart", "touching_circles", "ccc_limit"]
+
+
+def _close(a, b):
+    return np.abs(a - b) <= REL_TOL * np.maximum(np.abs(a), np.abs(b)) + ABS_TOL
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_lengths_agree_with_ompl_and_brute_force(name):
+    st, gl = family(name, seed=FAMILIES.index(name) + 1)
+    ours = path_lengths(st, gl, RADIUS)
+    ref = brute_force(st, gl, RADIUS)
+    omp = ompl_lengths(st, gl, RADIUS)
+    scalar = np.array([shortest_path(s, g, RADIUS).length for s, g in zip(st, gl)])
+    assert np.all(np.isfinite(ref)), "the brute force found no landing candidate"
+    bad = ~_close(ours, ref)
+    assert not bad.any(), f"{name}: {bad.sum()} differ from brute force, e.g. {st[bad][0]} -> {gl[bad][0]}: {ours[bad][0]} vs {ref[bad][0]}"
+    bad = ~_close(ours, omp)
+    if name == "on_start_circle":
+        # OMPL takes the root of the radicand 2 + d^2 - 2 cos(a - b) + ...,
+        # which cancels to rounding noise here: its lengths run up to ~1e-7
+        # relative long on about 2% of these pairs. Ours must then be the
+        # exact one (the brute force above agrees to REL_TOL), never longer
+        # than OMPL's, and within OMPL's root-of-rounding error.
+        assert np.all(ours <= omp * (1 + REL_TOL) + ABS_TOL)
+        assert np.all(np.abs(ours - omp) <= OMPL_ROOT_TOL * np.abs(omp) + ABS_TOL)
+        assert bad.mean() < 0.05
+    else:
+        assert not bad.any(), f"{name}: {bad.sum()} differ from OMPL, e.g. {st[bad][0]} -> {gl[bad][0]}: {ours[bad][0]} vs {omp[bad][0]}"
+    bad = ~_close(scalar, ours)
+    assert not bad.any(), f"{name}: scalar and batch differ on {bad.sum()}"
+
+
+def test_known_answers():
+    st, gl = family("coincident", n=200)
+    assert np.all(path_lengths(st, gl, RADIUS) == 0.0)
+    st, gl = family("straight_ahead", n=2000, seed=3)
+    dist = np.hypot(*(gl[:, :2] - st[:, :2]).T)
+    assert np.allclose(path_lengths(st, gl, RADIUS), dist, rtol=REL_TOL, atol=ABS_TOL)
+    # goal on the start circle: never longer than staying on the circle
+    rng = _rng(5)
+    st = _random_starts(rng, 5000)
+    ang = rng.uniform(0, TWO_PI, 5000)
+    s = rng.choice([-1, 1], 5000)
+    gl = _on_circle(st, s, ang, RADIUS)
+    # and here staying on the circle is the shortest: exactly the arc
+    assert np.allclose(path_lengths(st, gl, RADIUS), ang * RADIUS, rtol=REL_TOL, atol=ABS_TOL)
+
+
+def _fly_path(p: DubinsPath):
+    """End pose after flying the three pieces with the test's own rotations."""
+    z = p.start[0] + 1j * p.start[1]
+    th = p.start[2]
+    for kind, ln in zip(p.word, p.segments):
+        if kind == "S":
+            z = z + ln * np.exp(1j * th)
+        else:
+            z, th = _fly(z, th, 1 if kind == "L" else -1, ln / p.radius, p.radius)
+    return z.real, z.imag, th
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_sampled_paths_start_and_end_at_the_poses_and_are_flyable(name):
+    st, gl = family(name, n=400, seed=100 + FAMILIES.index(name))
+    for s, g in zip(st, gl):
+        p = shortest_path(s, g, RADIUS)
+        x, y, th = _fly_path(p)
+        scale = max(1.0, p.length)
+        assert math.hypot(x - g[0], y - g[1]) <= 1e-9 * scale
+        assert abs(math.remainder(th - g[2], TWO_PI)) <= 1e-9 * scale
+        assert all(v >= 0 for v in p.segments) and p.word in WORDS
+        pts = p.sample(0.7)
+        assert np.array_equal(pts[0], s) and np.array_equal(pts[-1], g)
+        ds = np.hypot(*np.diff(pts[:, :2], axis=0).T)
+        assert np.all(ds <= 0.7 + 1e-9)
+        # discrete curvature: heading change over the chord never exceeds 1/r
+        dth = np.abs(np.angle(np.exp(1j * np.diff(pts[:, 2]))))
+        seg_len = np.maximum(ds, 1e-300)
+        # chord of an arc of angle a and radius r: 2 r sin(a/2) <= r a
+        ok = (dth <= 1e-9) | (2 * RADIUS * np.sin(dth / 2) <= seg_len * (1 + 1e-7) + 1e-12)
+        assert ok.all()
+        for piece in p.pieces():
+            assert piece.kind == "S" or piece.radius >= RADIUS
+
+
+def test_path_words_match_scalar_words():
+    st, gl = family("random", n=3000, seed=9)
+    L, k, seg = path_words(st, gl, RADIUS)
+    for i in range(0, 3000, 7):
+        p = shortest_path(st[i], gl[i], RADIUS)
+        assert _close(p.length, L[i])
+        # ties may pick another word of the same length; the lengths must agree
+        alt = all_words(st[i], gl[i], RADIUS)
+        assert WORDS[k[i]] in alt and _close(alt[WORDS[k[i]]].length, L[i])
+
+
+def test_vectorized_radius_array():
+    st, gl = family("random", n=500, seed=11)
+    radii = np.linspace(1.0, 30.0, 500)
+    batch = path_lengths(st, gl, radii)
+    single = np.array([shortest_path(s, g, r).length for s, g, r in zip(st, gl, radii)])
+    assert np.allclose(batch, single, rtol=REL_TOL, atol=ABS_TOL)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), "x"])
+def test_bad_radius_is_a_value_error(bad):
+    with pytest.raises(ValueError, match="radius"):
+        shortest_path((0, 0, 0), (1, 1, 1), bad)
+    if not isinstance(bad, str):
+        with pytest.raises(ValueError, match="radius"):
+            path_lengths([[0, 0, 0]], [[1, 1, 1]], bad)
+
+
+@pytest.mark.parametrize("pose", [(0, float("nan"), 0), (0, 0), (0, 0, float("inf")), None])
+def test_bad_pose_is_a_value_error(pose):
+    with pytest.raises(ValueError):
+        shortest_path(pose, (1, 1, 1), 5.0)
+    with pytest.raises(ValueError):
+        shortest_path((1, 1, 1), pose, 5.0)
+
+
+def test_bad_batch_shapes_are_value_errors():
+    with pytest.raises(ValueError, match="N, 3"):
+        path_lengths(np.zeros((3, 2)), np.zeros((3, 2)), 1.0)
+    with pytest.raises(ValueError, match="finite"):
+        path_lengths([[0, 0, float("nan")]], [[1, 1, 1]], 1.0)
