@@ -1,0 +1,275 @@
+"""MAVLink endpoints (asyncio): tcpin, udpin, udpout; one :class:`Link` per peer.
+
+URLs use pymavlink's syntax: ``tcpin:HOST:PORT`` a TCP server taking any
+number of clients, ``udpin:HOST:PORT`` listening and answering every peer it
+has heard from, ``udpout:HOST:PORT`` sending to one peer (and reading its
+replies). Port 0 binds an ephemeral port (see :attr:`Endpoint.port`).
+
+Each link has its own parser, its own mission-transfer state and its own
+faults (packet loss and corruption, each direction), so every client is
+served independently. Bytes are only moved here; what they mean is decided in
+autopilot.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+__all__ = ["parse_url", "Link", "Endpoint", "open_endpoint"]
+
+log = logging.getLogger(__name__)
+
+#: a link whose peer does not read is not fed past this (bytes queued in the OS/asyncio)
+MAX_BACKLOG = 4 * 1024 * 1024
+#: datagrams carry whole frames, at most this many bytes
+UDP_MTU = 1400
+#: mean MAVLink frame length (bytes); turns a per-message corruption rate into a per-byte one
+MEAN_FRAME_LEN = 40
+#: transfers adapt their re-request interval to this multiple of the link's turnaround
+TURNAROUND_FACTOR = 4.0
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """(kind, host, port) from ``tcpin:H:P`` / ``udpin:H:P`` / ``udpout:H:P`` (also ``udp:`` = udpin)."""
+    parts = url.split(":")
+    if len(parts) != 3:
+        raise ValueError(f"bad endpoint {url!r}: expected KIND:HOST:PORT")
+    kind, host, port = parts
+    kind = {"udp": "udpin", "tcpout": "tcp"}.get(kind, kind)
+    if kind not in ("tcpin", "udpin", "udpout", "tcp"):
+        raise ValueError(f"bad endpoint {url!r}: kind must be tcpin, udpin or udpout")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"bad endpoint {url!r}: port {port!r} is not a number") from None
+    if not 0 <= p <= 65535:
+        raise ValueError(f"bad endpoint {url!r}: port out of range")
+    return kind, host, p
+
+
+class Link:
+    """One peer: parser, faults, outgoing queue, per-link protocol state."""
+
+    def __init__(self, hub, name: str, url: str, write, is_udp: bool):
+        self.hub = hub            # the Simulator (or proxy): rng, faults, handle(), signing
+        self.name = name
+        self.url = url
+        self._write = write
+        self.is_udp = is_udp
+        self.parser = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.parser.robust_parsing = True
+        hub.setup_parser_signing(self.parser)
+        self.loss, self.corruption = hub.link_faults(url)
+        self.out: list[bytes] = []
+        self.uploads = {}
+        self.prefers_int = True
+        self.request_reboot = False
+        self._turnaround = None
+        self.closed = False
+        self.backlog = lambda: 0
+        self.stats = {"rx_bytes": 0, "tx_bytes": 0, "rx_msgs": 0, "tx_msgs": 0, "bad_frames": 0,
+                      "dropped_rx": 0, "dropped_tx": 0, "corrupted_tx": 0, "corrupted_rx_bytes": 0,
+                      "rejected_unsigned": 0, "backlog_drops": 0}
+
+    # -- outgoing --
+    def send(self, msg) -> None:
+        """Queue one message (packed with the hub's encoder: shared sequence numbers)."""
+        self.queue(self.hub.pack(msg))
+
+    def queue(self, buf: bytes) -> None:
+        """Queue one packed frame, through this link's faults."""
+        if self.closed or not self.hub.link_up():
+            return
+        rng = self.hub.rng
+        if self.loss > 0 and rng.random() * 100 < self.loss:
+            self.stats["dropped_tx"] += 1
+            return
+        if self.corruption > 0 and rng.random() * 100 < self.corruption:
+            b = bytearray(buf)
+            i = int(rng.integers(0, len(b)))
+            b[i] ^= 1 << int(rng.integers(0, 8))
+            buf = bytes(b)
+            self.stats["corrupted_tx"] += 1
+        self.out.append(buf)
+
+    def flush(self) -> None:
+        """Write everything queued (UDP: datagrams of whole frames)."""
+        if not self.out or self.closed:
+            self.out.clear()
+            return
+        if self.backlog() > MAX_BACKLOG:
+            self.stats["backlog_drops"] += len(self.out)
+            self.out.clear()
+            return
+        frames, self.out = self.out, []
+        self.stats["tx_msgs"] += len(frames)
+        try:
+            if self.is_udp:
+                chunk, size = [], 0
+                for f in frames:
+                    if size + len(f) > UDP_MTU and chunk:
+                        self._write(b"".join(chunk))
+                        chunk, size = [], 0
+                    chunk.append(f)
+                    size += len(f)
+                if chunk:
+                    self._write(b"".join(chunk))
+            else:
+                self._write(b"".join(frames))
+        except (OSError, RuntimeError) as exc:     # peer went away mid-write
+            log.debug("%s: write failed: %s", self.name, exc)
+            self.closed = True
+        self.stats["tx_bytes"] += sum(len(f) for f in frames)
+
+    # -- incoming --
+    def feed(self, data: bytes) -> None:
+        """Bytes from the peer: faults, parse, hand each good message to the hub."""
+        self.stats["rx_bytes"] += len(data)
+        if not self.hub.link_up() or not self.hub.accepting():
+            return
+        rng = self.hub.rng
+        if self.corruption > 0:
+            p = self.corruption / 100.0 / MEAN_FRAME_LEN
+            flips = rng.random(len(data)) < p
+            if flips.any():
+                b = bytearray(data)
+                for i in flips.nonzero()[0]:
+                    b[i] ^= 1 << int(rng.integers(0, 8))
+                data = bytes(b)
+                self.stats["corrupted_rx_bytes"] += int(flips.sum())
+        msgs = self.parser.parse_buffer(data) or []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                if "signature" in str(getattr(m, "reason", "")):
+                    self.stats["rejected_unsigned"] += 1
+                    self.hub.count("rejected_unsigned")
+                else:
+                    self.stats["bad_frames"] += 1
+                    self.hub.count("bad_frames")
+                continue
+            if self.loss > 0 and rng.random() * 100 < self.loss:
+                self.stats["dropped_rx"] += 1
+                continue
+            self.stats["rx_msgs"] += 1
+            self.hub.handle(self, m)
+        # answer at once rather than at the next sim step: transfers run at wire speed
+        self.hub.flush_all()
+
+    # -- transfer pacing --
+    def note_turnaround(self, dt: float) -> None:
+        """Record how long the peer took to answer one request (wall s)."""
+        if dt <= 0:
+            return
+        self._turnaround = dt if self._turnaround is None else 0.8 * self._turnaround + 0.2 * dt
+
+    def retry_interval(self) -> float:
+        """Wall seconds to wait for an item before requesting it again."""
+        from sitl_stub.autopilot import ITEM_RETRY_MAX_S, ITEM_RETRY_MIN_S
+        if self._turnaround is None:
+            return ITEM_RETRY_MAX_S
+        return min(ITEM_RETRY_MAX_S, max(ITEM_RETRY_MIN_S, TURNAROUND_FACTOR * self._turnaround))
+
+
+class Endpoint:
+    """One listening or sending endpoint and its links."""
+
+    def __init__(self, hub, url: str):
+        self.hub = hub
+        self.url = url
+        self.kind, self.host, self.port = parse_url(url)
+        self.links: dict = {}
+        self._server = None
+        self._transport = None
+        self._n = 0
+
+    @property
+    def bound_url(self) -> str:
+        return f"{self.kind}:{self.host}:{self.port}"
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        if self.kind == "tcpin":
+            self._server = await asyncio.start_server(self._on_client, self.host, self.port)
+            self.port = self._server.sockets[0].getsockname()[1]
+        elif self.kind == "tcp":
+            reader, writer = await asyncio.open_connection(self.host, self.port)
+            asyncio.ensure_future(self._on_client(reader, writer))
+        elif self.kind == "udpin":
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Udp(self), local_addr=(self.host, self.port))
+            self.port = self._transport.get_extra_info("sockname")[1]
+        else:
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Udp(self), remote_addr=(self.host, self.port))
+            peer = (self.host, self.port)
+            self._udp_link(peer, lambda data: self._transport.sendto(data))
+
+    def _udp_link(self, addr, write) -> Link:
+        link = self.links.get(addr)
+        if link is None:
+            link = Link(self.hub, f"{self.url}<{addr[0]}:{addr[1]}>", self.url, write, True)
+            self.links[addr] = link
+        return link
+
+    async def _on_client(self, reader, writer):
+        self._n += 1
+        key = ("tcp", self._n)
+        link = Link(self.hub, f"{self.url}#{self._n}", self.url, writer.write, False)
+        link.backlog = writer.transport.get_write_buffer_size
+        self.links[key] = link
+        try:
+            while True:
+                data = await reader.read(65536)
+                if not data:
+                    break
+                link.feed(data)
+        except (ConnectionError, OSError):
+            pass
+        except asyncio.CancelledError:
+            pass        # the stub is shutting down
+        finally:
+            link.closed = True
+            self.links.pop(key, None)
+            try:
+                writer.close()
+            except RuntimeError:
+                pass
+
+    def all_links(self):
+        return list(self.links.values())
+
+    def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+            if hasattr(self._server, "close_clients"):
+                self._server.close_clients()
+        if self._transport is not None:
+            self._transport.close()
+        for link in self.links.values():
+            link.closed = True
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, ep: Endpoint):
+        self.ep = ep
+
+    def datagram_received(self, data, addr):
+        ep = self.ep
+        if ep.kind == "udpout":
+            link = next(iter(ep.links.values()))
+        else:
+            link = ep._udp_link(addr, lambda d, a=addr: ep._transport.sendto(d, a))
+        link.feed(data)
+
+    def error_received(self, exc):   # ICMP port unreachable from a peer that left
+        log.debug("%s: %s", self.ep.url, exc)
+
+
+async def open_endpoint(hub, url: str) -> Endpoint:
+    """Open one endpoint for ``hub``; raises ValueError/OSError on a bad or busy URL."""
+    ep = Endpoint(hub, url)
+    await ep.open()
+    return ep

@@ -1,0 +1,365 @@
+"""The simulator shell: sim clock, telemetry schedule, endpoints, truth; one asyncio loop.
+
+Usage (in-process, e.g. from tests or the demo)::
+
+    from sitl_stub.sim import Simulator
+    from sitl_stub.world import load_world
+    sim = Simulator(load_world(path), speedup=20, endpoints=["tcpin:127.0.0.1:0"],
+                    truth_path="truth.csv").start()   # returns once the sockets are bound
+    port = sim.ports[0]
+    ...
+    sim.stop()
+
+Everything (physics, protocol, sockets) runs in one thread with one asyncio
+loop, so there is no locking; :meth:`Simulator.call` runs a function in that
+thread for a consistent read. All MAVLink timestamps are sim time since the
+autopilot's boot; ``speedup`` is sim seconds per wall second (``0`` or
+``inf``: as fast as the machine allows).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import logging
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sitl_stub.autopilot import Autopilot
+from sitl_stub.endpoints import open_endpoint, parse_url
+from sitl_stub.faults import FaultState
+from sitl_stub.world import World
+
+__all__ = ["Simulator", "DEFAULT_ENDPOINTS", "read_signing_key", "WRITE_MESSAGES"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINTS = ("tcpin:127.0.0.1:5760", "tcpin:127.0.0.1:5762")
+#: one sim loop batch runs at most this long (wall s) before the loop serves the sockets
+MAX_BATCH_WALL_S = 0.02
+#: truth rows per sim second
+TRUTH_RATE_HZ = 10.0
+#: message rates (Hz, sim time) not set by the world file
+RATES = {"heartbeat": 1.0, "sys_status": 1.0, "system_time": 1.0, "mission_current": 1.0,
+         "global_position": 10.0, "vfr_hud": 4.0, "home": 0.2, "ext_sys_state": 1.0}
+#: with signing on, these are refused unless signed (commands and every write)
+WRITE_MESSAGES = {"COMMAND_LONG", "COMMAND_INT", "SET_MODE", "MISSION_COUNT", "MISSION_ITEM",
+                  "MISSION_ITEM_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
+                  "MISSION_WRITE_PARTIAL_LIST", "PARAM_SET", "SET_POSITION_TARGET_GLOBAL_INT",
+                  "SET_POSITION_TARGET_LOCAL_NED", "SETUP_SIGNING"}
+#: MAVLink 2 signing timestamps count 10 us units from 2015-01-01
+SIGNING_EPOCH = 1420070400
+
+
+def read_signing_key(path) -> bytes:
+    """32-byte MAVLink 2 secret key from a file: 64 hex digits, or a passphrase (SHA-256 of it,
+    as MAVProxy's ``signing setup`` does)."""
+    text = Path(path).read_bytes().strip()
+    try:
+        s = text.decode()
+        if len(s) == 64:
+            return bytes.fromhex(s)
+    except (UnicodeDecodeError, ValueError):
+        pass
+    if len(text) == 32:
+        return text
+    return hashlib.sha256(text).digest()
+
+
+class Simulator:
+    """One simulated vehicle + autopilot served on MAVLink endpoints.
+
+    ``world``: a loaded World; ``speedup``: sim/wall time ratio (0 or inf = free
+    running); ``endpoints``: URLs (default ``DEFAULT_ENDPOINTS``; port 0 =
+    ephemeral, see :attr:`ports`); ``truth_path``: CSV ``t,x,y,heading,lat,lon``
+    (ENU m, heading rad ENU, sim s); ``duration``: stop after this many sim s;
+    ``signing_key``: 32 bytes to sign with and require on writes;
+    ``keep_truth``: keep ``(t, x, y, heading, bank)`` rows in :attr:`truth`;
+    ``armed``: the vehicle starts airborne and armed (default) or disarmed.
+    """
+
+    def __init__(self, world: World, speedup: float = 1.0, endpoints=None, truth_path=None,
+                 duration: float | None = None, signing_key: bytes | None = None,
+                 keep_truth: bool = False, armed: bool = True, seed: int | None = None):
+        self.world = world
+        self.speedup = float(speedup) if speedup and math.isfinite(speedup) and speedup > 0 else math.inf
+        self.endpoint_urls = list(endpoints) if endpoints else list(DEFAULT_ENDPOINTS)
+        for u in self.endpoint_urls:
+            parse_url(u)
+        self.truth_path = truth_path
+        self.duration = duration
+        self.signing_key = signing_key
+        self.keep_truth = keep_truth
+        self.rng = np.random.default_rng(world.seed if seed is None else seed)
+        self.t = 0.0
+        self.truth: list[tuple] = []
+        self.faults = FaultState(world.faults)
+        self.ap = Autopilot(world, self.rng, send=None, broadcast=self._broadcast, armed=armed)
+        if signing_key is not None:
+            sg = self.ap.mav.signing
+            sg.secret_key = signing_key
+            sg.sign_outgoing = True
+            sg.link_id = 0
+            sg.timestamp = int((time.time() - SIGNING_EPOCH) * 1e5)
+        self.endpoints = []
+        self.counters = {"bad_frames": 0, "rejected_unsigned": 0, "reboots": 0}
+        self.wall_elapsed = 0.0
+        self._loop = None
+        self._thread = None
+        self._stop = None
+        self._ready = threading.Event()
+        self._error = None
+        self._truth_file = None
+        self._unix0 = time.time()
+
+    # -- the hub interface the links use ------------------------------------
+    def setup_parser_signing(self, parser) -> None:
+        if self.signing_key is None:
+            return
+        sg = parser.signing
+        sg.secret_key = self.signing_key
+        sg.sign_outgoing = False
+        sg.allow_unsigned_callback = _allow_unsigned
+
+    def link_faults(self, url: str) -> tuple[float, float]:
+        return self.world.faults.for_endpoint(url)
+
+    def pack(self, msg) -> bytes:
+        return msg.pack(self.ap.mav)
+
+    def link_up(self) -> bool:
+        return not self.faults.link_cut(self.t)
+
+    def accepting(self) -> bool:
+        return self.faults.silent_until is None
+
+    def count(self, name: str) -> None:
+        self.counters[name] = self.counters.get(name, 0) + 1
+        if name in self.ap.stats:
+            self.ap.stats[name] += 1
+
+    def handle(self, link, m) -> None:
+        self.ap.handle(link, m)
+
+    def flush_all(self) -> None:
+        for lk in self.links:
+            lk.flush()
+
+    # -- public --------------------------------------------------------------
+    @property
+    def links(self):
+        return [lk for ep in self.endpoints for lk in ep.all_links()]
+
+    @property
+    def ports(self) -> list[int]:
+        """Bound port of each endpoint, in the order given."""
+        return [ep.port for ep in self.endpoints]
+
+    @property
+    def stats(self) -> dict:
+        """Counters: bad frames, rejected unsigned, uploads, reboots, achieved speedup, ..."""
+        d = dict(self.ap.stats)
+        d.update(self.counters)
+        d["sim_time"] = self.t
+        d["wall_time"] = self.wall_elapsed
+        d["achieved_speedup"] = self.t / self.wall_elapsed if self.wall_elapsed > 0 else 0.0
+        return d
+
+    def start(self, timeout: float = 10.0) -> "Simulator":
+        """Run in a background thread; returns once every endpoint is open (raises if one fails)."""
+        self._thread = threading.Thread(target=self._thread_main, name="sitl-stub", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout):
+            raise RuntimeError("SITL stub did not start")
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stop the loop and wait for the thread; closes sockets and the truth file."""
+        if self._loop is not None and self._stop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def is_running(self) -> bool:
+        """True while the sim thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def run(self) -> None:
+        """Run in this thread until :meth:`stop`, ``duration`` or an error."""
+        asyncio.run(self._main())
+        if self._error is not None:
+            raise self._error
+
+    def call(self, fn, timeout: float = 10.0):
+        """Run ``fn(autopilot)`` in the sim thread and return its result."""
+        async def _c():
+            return fn(self.ap)
+        fut = asyncio.run_coroutine_threadsafe(_c(), self._loop)
+        return fut.result(timeout)
+
+    def wait_sim_time(self, t: float, timeout: float = 60.0) -> bool:
+        """Block until sim time reaches ``t`` s (False on wall timeout)."""
+        end = time.monotonic() + timeout
+        while self.t < t:
+            if time.monotonic() > end or (self._thread is not None and not self._thread.is_alive()):
+                return False
+            time.sleep(0.005)
+        return True
+
+    # -- internals -------------------------------------------------------------
+    def _thread_main(self):
+        try:
+            asyncio.run(self._main())
+        except BaseException as exc:       # surfaced to start()
+            self._error = exc
+            self._ready.set()
+
+    def _broadcast(self, msg) -> None:
+        if self.faults.silent_until is not None:
+            return
+        buf = self.pack(msg)
+        for lk in self.links:
+            lk.queue(buf)
+
+    async def _main(self):
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        try:
+            for url in self.endpoint_urls:
+                self.endpoints.append(await open_endpoint(self, url))
+        except BaseException as exc:
+            self._error = exc
+            for ep in self.endpoints:
+                ep.close()
+            self._ready.set()
+            return
+        if self.truth_path:
+            self._truth_file = open(self.truth_path, "w", buffering=1 << 16)
+            self._truth_file.write("t,x,y,heading,lat,lon\n")
+        self._ready.set()
+        try:
+            await self._sim_loop()
+        finally:
+            for ep in self.endpoints:
+                ep.close()
+            if self._truth_file is not None:
+                self._truth_file.close()
+
+    def _periods(self):
+        s = self.world.sensors
+        hz = s.imu.rate_hz
+        per = {k: max(1, round(hz / r)) for k, r in RATES.items()}
+        per.update(imu=1, attitude=max(1, round(hz / s.attitude.rate_hz)),
+                   gps=max(1, round(hz / s.gps.rate_hz)), laser=max(1, round(hz / s.laser.rate_hz)),
+                   truth=max(1, round(hz / TRUTH_RATE_HZ)))
+        return hz, per
+
+    async def _sim_loop(self):
+        hz, per = self._periods()
+        dt = 1.0 / hz
+        gps_dt = per["gps"] * dt
+        att_noise = math.radians(self.world.sensors.attitude.noise_deg)
+        ap = self.ap
+        k = 0
+        wall0 = time.monotonic()
+        poll_next = 0.0
+        self._write_truth()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            target = math.inf if self.speedup == math.inf else (now - wall0) * self.speedup
+            batch_end = now + MAX_BATCH_WALL_S
+            stepped = 0
+            while self.t + dt <= target + 1e-12:
+                k += 1
+                self.t = k * dt
+                t = self.t
+                ap.step(t, dt)
+                self._faults_tick(t)
+                if self.faults.silent_until is None:
+                    out = self._broadcast
+                    out(ap.imu_msg())
+                    if k % per["attitude"] == 0:
+                        out(ap.attitude_msg(att_noise))
+                    if k % per["gps"] == 0:
+                        out(ap.gps_msg(gps_dt, self.faults.gps_glitch(t), self.faults.gps_outage(t)))
+                    if k % per["laser"] == 0:
+                        out(ap.laser_msg())
+                    if k % per["global_position"] == 0:
+                        out(ap.global_position_msg())
+                    if k % per["vfr_hud"] == 0:
+                        out(ap.vfr_hud_msg())
+                    if k % per["heartbeat"] == 0:
+                        out(ap.heartbeat_msg())
+                        out(ap.sys_status_msg(not self.faults.gps_outage(t)))
+                        out(ap.system_time_msg(self._unix0))
+                        out(ap._mission_current_msg())
+                        out(ap.extended_sys_state_msg())
+                    if k % per["home"] == 0:
+                        out(ap.home_msg())
+                if k % per["truth"] == 0:
+                    self._write_truth()
+                stepped += 1
+                if self.duration is not None and t >= self.duration:
+                    self._stop.set()
+                    break
+                if stepped % 16 == 0 and time.monotonic() > batch_end:
+                    break
+            for lk in self.links:
+                if lk.request_reboot:
+                    lk.request_reboot = False
+                    self._begin_reboot(self.t, 3.0)
+                lk.flush()
+            self.wall_elapsed = time.monotonic() - wall0
+            now = time.monotonic()
+            if now >= poll_next:
+                poll_next = now + 0.01
+                for lk in self.links:
+                    if lk.uploads:
+                        ap.poll_transfers(lk)
+                        lk.flush()
+            if self.speedup == math.inf:
+                await asyncio.sleep(0)
+            else:
+                next_wall = wall0 + (self.t + dt) / self.speedup
+                await asyncio.sleep(max(0.0, next_wall - time.monotonic()))
+        self.wall_elapsed = time.monotonic() - wall0
+
+    def _faults_tick(self, t):
+        fs = self.faults
+        if fs.silent_until is not None:
+            if t >= fs.silent_until:
+                fs.silent_until = None
+                self.ap.reboot(t)
+                self.ap.statustext("ArduPlane V4.5.7 (stub) rebooted")
+        elif fs.reboot_due(t):
+            self._begin_reboot(t, self.world.faults.reboot_duration)
+
+    def _begin_reboot(self, t, duration):
+        self.counters["reboots"] += 1
+        self.faults.silent_until = t + duration
+        for lk in self.links:
+            lk.uploads.clear()
+            lk.out.clear()
+
+    def _write_truth(self):
+        s = self.ap.vehicle.s
+        if self.keep_truth:
+            self.truth.append((self.t, s.x, s.y, s.psi, s.phi))
+        if self._truth_file is not None:
+            lat, lon, _ = self.ap.to_geo(s.x, s.y, self.ap.alt)
+            self._truth_file.write(f"{self.t:.3f},{s.x:.3f},{s.y:.3f},{s.psi:.5f},{lat:.8f},{lon:.8f}\n")
+
+
+def _allow_unsigned(mav, msg_id) -> bool:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+    cls = mavlink.mavlink_map.get(msg_id)
+    return cls is None or cls.msgname not in WRITE_MESSAGES

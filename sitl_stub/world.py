@@ -1,0 +1,460 @@
+"""World files (TOML, CONTRACT.md's schema plus extensions): load and validate.
+
+Every error names the field and the problem, e.g.
+``worlds/x.toml: obstacle[2].radius: must be > 0, got -5.0``.
+
+Extensions to CONTRACT.md's schema (all optional):
+
+- top level ``seed`` (int): seeds every random draw of the stub (noise, biases).
+- ``[vehicle] roll_rate_deg`` (deg/s, default 60), ``wp_radius`` (m, default 30),
+  ``loiter_radius`` (m, default 60).
+- obstacle shapes ``bean`` (center, radius, dent, width, rotation_deg) and
+  ``peanut`` (center, radius, separation, rotation_deg, fillet).
+- ``[sensors.imu]`` accel_noise, gyro_noise (1-sigma per sample), accel_bias,
+  gyro_bias (1-sigma of the constant bias drawn at start);
+  ``[sensors.gps]`` vel_noise, satellites, correlation_s;
+  ``[sensors.laser]`` min_range, angle_offset_deg, dropout;
+  ``[sensors.attitude]`` rate_hz, noise_deg.
+- ``[mission] preload`` (default true): the route is on the autopilot at start.
+- ``[faults]`` (see :class:`Faults`).
+
+All positions ENU metres about ``origin``; ``*_deg`` angles as CONTRACT.md says.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sitl_stub import shapes as _shapes
+
+__all__ = [
+    "WorldError", "World", "VehicleParams", "ImuParams", "GpsParams", "LaserParams",
+    "AttitudeParams", "Sensors", "Window", "Faults", "load_world", "parse_world",
+    "default_world_path", "GRAVITY",
+]
+
+GRAVITY = 9.80665
+#: the start must be at least this far from every obstacle (m)
+START_CLEARANCE = 5.0
+
+
+class WorldError(ValueError):
+    """A world file that cannot be used; the message names the field."""
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Fixed-wing parameters. ``start`` ENU m, ``heading`` rad ENU (CCW from east)."""
+
+    start: tuple[float, float]
+    heading: float
+    airspeed: float = 18.0
+    altitude: float = 100.0
+    max_bank: float = math.radians(35.0)
+    roll_rate: float = math.radians(60.0)
+    wp_radius: float = 30.0
+    loiter_radius: float = 60.0
+
+    @property
+    def min_turn_radius(self) -> float:
+        """Air-relative minimum turn radius (m): V^2 / (g tan(max_bank))."""
+        return self.airspeed**2 / (GRAVITY * math.tan(self.max_bank))
+
+
+@dataclass(frozen=True)
+class ImuParams:
+    rate_hz: float = 100.0
+    accel_noise: float = 0.05      # m/s^2, 1-sigma per sample
+    gyro_noise: float = 0.002      # rad/s, 1-sigma per sample
+    accel_bias: float = 0.1        # m/s^2, 1-sigma of the constant bias
+    gyro_bias: float = 0.005       # rad/s, 1-sigma of the constant bias
+
+
+@dataclass(frozen=True)
+class GpsParams:
+    rate_hz: float = 5.0
+    noise: float = 1.5             # m, 1-sigma horizontal
+    vel_noise: float = 0.1         # m/s, 1-sigma per axis
+    satellites: int = 12
+    correlation_s: float = 0.0     # 0: white; > 0: first-order Gauss-Markov time constant
+
+
+@dataclass(frozen=True)
+class LaserParams:
+    rate_hz: float = 10.0
+    sectors: int = 72
+    increment_deg: float = 5.0
+    max_range: float = 120.0       # m
+    min_range: float = 0.2         # m
+    noise: float = 0.1             # m, 1-sigma
+    angle_offset_deg: float = 0.0  # FRD, clockwise from the nose, of sector 0
+    dropout: float = 0.0           # probability that one sector reads "unknown"
+
+
+@dataclass(frozen=True)
+class AttitudeParams:
+    rate_hz: float = 25.0
+    noise_deg: float = 0.1
+
+
+@dataclass(frozen=True)
+class Sensors:
+    imu: ImuParams = field(default_factory=ImuParams)
+    gps: GpsParams = field(default_factory=GpsParams)
+    laser: LaserParams = field(default_factory=LaserParams)
+    attitude: AttitudeParams = field(default_factory=AttitudeParams)
+
+
+@dataclass(frozen=True)
+class Window:
+    """A fault active over sim time [start, start + duration) s."""
+
+    start: float
+    duration: float
+    offset: tuple[float, float] = (0.0, 0.0)   # ENU m (GPS glitch only)
+
+    def active(self, t: float) -> bool:
+        return self.start <= t < self.start + self.duration
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Faults; times are sim seconds, percentages 0..100.
+
+    ``packet_loss``/``corruption`` apply to every endpoint (each message in
+    each direction); ``endpoint`` overrides them per endpoint URL with
+    ``{"packet_loss": p, "corruption": c}``.
+    """
+
+    gps_glitch: Window | None = None
+    gps_outage: Window | None = None
+    link_cut: Window | None = None
+    reboot_at: float | None = None
+    reboot_duration: float = 3.0
+    packet_loss: float = 0.0
+    corruption: float = 0.0
+    endpoint: dict = field(default_factory=dict)
+
+    def for_endpoint(self, url: str) -> tuple[float, float]:
+        """(packet_loss %, corruption %) for one endpoint URL."""
+        e = self.endpoint.get(url, {})
+        return float(e.get("packet_loss", self.packet_loss)), float(e.get("corruption", self.corruption))
+
+
+@dataclass(frozen=True)
+class World:
+    """A loaded world. ``origin`` (lat deg, lon deg, alt m AMSL); ENU metres elsewhere."""
+
+    name: str
+    origin: tuple[float, float, float]
+    vehicle: VehicleParams
+    wind: tuple[float, float]             # ENU m/s: the velocity of the air
+    sensors: Sensors
+    route: np.ndarray                     # (N, 2) ENU m
+    preload_mission: bool
+    shapes: list
+    shape_specs: list                     # the obstacle tables as given
+    faults: Faults
+    seed: int = 1
+    source: str = "<world>"
+
+
+def default_world_path() -> Path:
+    """The bundled default world (``sitl_stub/worlds/default.toml``)."""
+    return Path(__file__).with_name("worlds") / "default.toml"
+
+
+def load_world(path) -> World:
+    """Read and validate a world TOML file; raises :class:`WorldError`."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise WorldError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise WorldError(f"{p}: not valid TOML: {exc}") from None
+    return parse_world(doc, source=str(p))
+
+
+# -- validation helpers -------------------------------------------------------
+class _Ctx:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, where: str, problem: str):
+        raise WorldError(f"{self.source}: {where}: {problem}")
+
+
+def _table(ctx, doc, key, where, required=False):
+    v = doc.get(key)
+    if v is None:
+        if required:
+            ctx.fail(where, "missing section")
+        return {}
+    if not isinstance(v, dict):
+        ctx.fail(where, f"must be a table, got {type(v).__name__}")
+    return v
+
+
+def _check_keys(ctx, tbl, allowed, where):
+    for k in tbl:
+        if k not in allowed:
+            ctx.fail(f"{where}.{k}" if where else k,
+                     f"unknown key (expected one of: {', '.join(sorted(allowed))})")
+
+
+def _num(ctx, tbl, key, where, default=None, *, positive=False, nonneg=False, lo=None, hi=None):
+    if key not in tbl:
+        if default is None:
+            ctx.fail(f"{where}.{key}", "missing")
+        return float(default)
+    v = tbl[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        ctx.fail(f"{where}.{key}", f"must be a number, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        ctx.fail(f"{where}.{key}", f"must be finite, got {v!r}")
+    if positive and not v > 0:
+        ctx.fail(f"{where}.{key}", f"must be > 0, got {v!r}")
+    if nonneg and v < 0:
+        ctx.fail(f"{where}.{key}", f"must be >= 0, got {v!r}")
+    if lo is not None and v < lo:
+        ctx.fail(f"{where}.{key}", f"must be >= {lo}, got {v!r}")
+    if hi is not None and v > hi:
+        ctx.fail(f"{where}.{key}", f"must be <= {hi}, got {v!r}")
+    return v
+
+
+def _vec2(ctx, tbl, key, where, default=None):
+    if key not in tbl:
+        if default is None:
+            ctx.fail(f"{where}.{key}", "missing")
+        return tuple(default)
+    v = tbl[key]
+    if (not isinstance(v, list) or len(v) != 2
+            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in v)
+            or not all(math.isfinite(a) for a in v)):
+        ctx.fail(f"{where}.{key}", f"must be [x, y] (two finite numbers), got {v!r}")
+    return (float(v[0]), float(v[1]))
+
+
+def _points(ctx, v, where, min_len):
+    if not isinstance(v, list) or len(v) < min_len:
+        ctx.fail(where, f"must be a list of at least {min_len} [x, y] points")
+    out = []
+    for i, p in enumerate(v):
+        if (not isinstance(p, list) or len(p) != 2
+                or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in p)
+                or not all(math.isfinite(a) for a in p)):
+            ctx.fail(f"{where}[{i}]", f"must be [x, y] (two finite numbers), got {p!r}")
+        out.append((float(p[0]), float(p[1])))
+    return np.asarray(out, float).reshape(-1, 2)
+
+
+def _window(ctx, tbl, where, with_offset=False):
+    allowed = {"start", "duration"} | ({"offset"} if with_offset else set())
+    _check_keys(ctx, tbl, allowed, where)
+    return Window(_num(ctx, tbl, "start", where, nonneg=True),
+                  _num(ctx, tbl, "duration", where, positive=True),
+                  _vec2(ctx, tbl, "offset", where, (0.0, 0.0)) if with_offset else (0.0, 0.0))
+
+
+_SHAPE_KEYS = {
+    "circle": {"center", "radius"},
+    "ellipse": {"center", "semi_axes", "rotation_deg"},
+    "superellipse": {"center", "semi_axes", "exponent", "rotation_deg"},
+    "polygon": {"points"},
+    "bean": {"center", "radius", "dent", "width", "rotation_deg"},
+    "peanut": {"center", "radius", "separation", "rotation_deg", "fillet"},
+}
+
+
+def _shape(ctx, ob, where):
+    if not isinstance(ob, dict):
+        ctx.fail(where, "must be a table")
+    kind = ob.get("shape")
+    if kind not in _SHAPE_KEYS:
+        ctx.fail(f"{where}.shape", f"unknown shape {kind!r} (expected one of: {', '.join(_SHAPE_KEYS)})")
+    _check_keys(ctx, ob, _SHAPE_KEYS[kind] | {"shape", "name"}, where)
+    rot = math.radians(_num(ctx, ob, "rotation_deg", where, 0.0)) if "rotation_deg" in _SHAPE_KEYS[kind] else 0.0
+    try:
+        if kind == "circle":
+            return _shapes.make_circle(_vec2(ctx, ob, "center", where),
+                                       _num(ctx, ob, "radius", where, positive=True))
+        if kind == "ellipse":
+            a, b = _vec2(ctx, ob, "semi_axes", where)
+            if not (a > 0 and b > 0):
+                ctx.fail(f"{where}.semi_axes", f"must both be > 0, got {[a, b]!r}")
+            return _shapes.make_ellipse(_vec2(ctx, ob, "center", where), (a, b), rot)
+        if kind == "superellipse":
+            a, b = _vec2(ctx, ob, "semi_axes", where)
+            if not (a > 0 and b > 0):
+                ctx.fail(f"{where}.semi_axes", f"must both be > 0, got {[a, b]!r}")
+            n = _num(ctx, ob, "exponent", where, positive=True)
+            return _shapes.make_superellipse(_vec2(ctx, ob, "center", where), (a, b), n, rot)
+        if kind == "bean":
+            return _shapes.make_bean(_vec2(ctx, ob, "center", where),
+                                     _num(ctx, ob, "radius", where, positive=True),
+                                     _num(ctx, ob, "dent", where, 0.35, nonneg=True, hi=0.9),
+                                     _num(ctx, ob, "width", where, 0.6, positive=True), rot)
+        if kind == "peanut":
+            r = _num(ctx, ob, "radius", where, positive=True)
+            sep = _num(ctx, ob, "separation", where, positive=True)
+            if not sep < 2 * r:
+                ctx.fail(f"{where}.separation", f"must be < 2 radius = {2 * r!r} so the circles merge, got {sep!r}")
+            fil = _num(ctx, ob, "fillet", where, r / 2, positive=True)
+            return _shapes.make_peanut(_vec2(ctx, ob, "center", where), r, sep, rot, fil)
+        pts = _points(ctx, ob.get("points"), f"{where}.points", 3)
+        return _shapes.make_polygon(pts)
+    except WorldError:
+        raise
+    except ValueError as exc:
+        ctx.fail(where, str(exc))
+
+
+def parse_world(doc: dict, source: str = "<world>") -> World:
+    """Validate a parsed TOML document into a :class:`World`; raises :class:`WorldError`."""
+    ctx = _Ctx(source)
+    _check_keys(ctx, doc, {"name", "seed", "origin", "vehicle", "wind", "sensors", "mission",
+                           "obstacle", "faults"}, "")
+    name = doc.get("name", Path(source).stem)
+    if not isinstance(name, str):
+        ctx.fail("name", f"must be a string, got {name!r}")
+    seed = doc.get("seed", 1)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        ctx.fail("seed", f"must be an integer, got {seed!r}")
+
+    o = _table(ctx, doc, "origin", "origin", required=True)
+    _check_keys(ctx, o, {"lat", "lon", "alt"}, "origin")
+    origin = (_num(ctx, o, "lat", "origin", lo=-89.0, hi=89.0), _num(ctx, o, "lon", "origin", lo=-180.0, hi=180.0),
+              _num(ctx, o, "alt", "origin", 0.0))
+
+    v = _table(ctx, doc, "vehicle", "vehicle", required=True)
+    _check_keys(ctx, v, {"start", "heading_deg", "airspeed", "altitude", "max_bank_deg", "roll_rate_deg",
+                         "wp_radius", "loiter_radius"}, "vehicle")
+    bank = _num(ctx, v, "max_bank_deg", "vehicle", 35.0, positive=True)
+    if bank >= 80:
+        ctx.fail("vehicle.max_bank_deg", f"must be < 80, got {bank!r}")
+    vehicle = VehicleParams(
+        start=_vec2(ctx, v, "start", "vehicle"),
+        heading=math.radians(90.0 - _num(ctx, v, "heading_deg", "vehicle", 0.0)),
+        airspeed=_num(ctx, v, "airspeed", "vehicle", 18.0, positive=True),
+        altitude=_num(ctx, v, "altitude", "vehicle", 100.0),
+        max_bank=math.radians(bank),
+        roll_rate=math.radians(_num(ctx, v, "roll_rate_deg", "vehicle", 60.0, positive=True)),
+        wp_radius=_num(ctx, v, "wp_radius", "vehicle", 30.0, positive=True),
+        loiter_radius=_num(ctx, v, "loiter_radius", "vehicle", 60.0, positive=True),
+    )
+    if vehicle.loiter_radius < vehicle.min_turn_radius:
+        ctx.fail("vehicle.loiter_radius", f"must be >= the minimum turn radius "
+                 f"{vehicle.min_turn_radius:.1f} m, got {vehicle.loiter_radius!r}")
+
+    w = _table(ctx, doc, "wind", "wind")
+    _check_keys(ctx, w, {"speed", "from_deg"}, "wind")
+    ws = _num(ctx, w, "speed", "wind", 0.0, nonneg=True)
+    if ws >= 0.8 * vehicle.airspeed:
+        ctx.fail("wind.speed", f"must be < 0.8 airspeed = {0.8 * vehicle.airspeed:.1f} m/s, got {ws!r}")
+    wfrom = math.radians(_num(ctx, w, "from_deg", "wind", 0.0))
+    # wind blowing FROM compass bearing b moves air towards b + 180
+    wind = (-ws * math.sin(wfrom), -ws * math.cos(wfrom))
+
+    s = _table(ctx, doc, "sensors", "sensors")
+    _check_keys(ctx, s, {"imu", "gps", "laser", "attitude"}, "sensors")
+    si = _table(ctx, s, "imu", "sensors.imu")
+    _check_keys(ctx, si, {"rate_hz", "accel_noise", "gyro_noise", "accel_bias", "gyro_bias"}, "sensors.imu")
+    imu = ImuParams(_num(ctx, si, "rate_hz", "sensors.imu", 100.0, positive=True, hi=1000.0),
+                    _num(ctx, si, "accel_noise", "sensors.imu", 0.05, nonneg=True),
+                    _num(ctx, si, "gyro_noise", "sensors.imu", 0.002, nonneg=True),
+                    _num(ctx, si, "accel_bias", "sensors.imu", 0.1, nonneg=True),
+                    _num(ctx, si, "gyro_bias", "sensors.imu", 0.005, nonneg=True))
+    sg = _table(ctx, s, "gps", "sensors.gps")
+    _check_keys(ctx, sg, {"rate_hz", "noise", "vel_noise", "satellites", "correlation_s"}, "sensors.gps")
+    gps = GpsParams(_num(ctx, sg, "rate_hz", "sensors.gps", 5.0, positive=True, hi=imu.rate_hz),
+                    _num(ctx, sg, "noise", "sensors.gps", 1.5, nonneg=True),
+                    _num(ctx, sg, "vel_noise", "sensors.gps", 0.1, nonneg=True),
+                    int(_num(ctx, sg, "satellites", "sensors.gps", 12, lo=0, hi=60)),
+                    _num(ctx, sg, "correlation_s", "sensors.gps", 0.0, nonneg=True))
+    sl = _table(ctx, s, "laser", "sensors.laser")
+    _check_keys(ctx, sl, {"rate_hz", "sectors", "increment_deg", "max_range", "min_range", "noise",
+                          "angle_offset_deg", "dropout"}, "sensors.laser")
+    sectors = _num(ctx, sl, "sectors", "sensors.laser", 72, lo=1, hi=72)
+    if sectors != int(sectors):
+        ctx.fail("sensors.laser.sectors", f"must be an integer, got {sectors!r}")
+    inc = _num(ctx, sl, "increment_deg", "sensors.laser", 5.0, positive=True)
+    if inc * int(sectors) > 360.0 + 1e-9:
+        ctx.fail("sensors.laser.increment_deg", f"sectors * increment_deg must be <= 360, got {inc * sectors!r}")
+    max_range = _num(ctx, sl, "max_range", "sensors.laser", 120.0, positive=True)
+    if max_range * 100 + 1 > 65534:
+        ctx.fail("sensors.laser.max_range", f"must be < 655 m (uint16 cm), got {max_range!r}")
+    full = abs(inc * sectors - 360.0) < 1e-9
+    laser = LaserParams(
+        _num(ctx, sl, "rate_hz", "sensors.laser", 10.0, positive=True, hi=imu.rate_hz), int(sectors), inc,
+        max_range, _num(ctx, sl, "min_range", "sensors.laser", 0.2, nonneg=True),
+        _num(ctx, sl, "noise", "sensors.laser", 0.1, nonneg=True),
+        _num(ctx, sl, "angle_offset_deg", "sensors.laser", 0.0 if full else -inc * (sectors - 1) / 2),
+        _num(ctx, sl, "dropout", "sensors.laser", 0.0, nonneg=True, hi=1.0))
+    sa = _table(ctx, s, "attitude", "sensors.attitude")
+    _check_keys(ctx, sa, {"rate_hz", "noise_deg"}, "sensors.attitude")
+    att = AttitudeParams(_num(ctx, sa, "rate_hz", "sensors.attitude", 25.0, positive=True, hi=imu.rate_hz),
+                         _num(ctx, sa, "noise_deg", "sensors.attitude", 0.1, nonneg=True))
+
+    m = _table(ctx, doc, "mission", "mission")
+    _check_keys(ctx, m, {"waypoints", "preload"}, "mission")
+    route = _points(ctx, m["waypoints"], "mission.waypoints", 1) if "waypoints" in m else np.zeros((0, 2))
+    preload = m.get("preload", True)
+    if not isinstance(preload, bool):
+        ctx.fail("mission.preload", f"must be true or false, got {preload!r}")
+
+    obs = doc.get("obstacle", [])
+    if not isinstance(obs, list):
+        ctx.fail("obstacle", "must be an array of tables ([[obstacle]])")
+    shapes = [_shape(ctx, ob, f"obstacle[{i}]") for i, ob in enumerate(obs)]
+    polys = [sh.polygon() for sh in shapes]
+    from shapely.geometry import Point
+    start = Point(*vehicle.start)
+    for i, pg in enumerate(polys):
+        if pg.distance(start) < START_CLEARANCE:
+            ctx.fail(f"obstacle[{i}]", f"lies under the start position {list(vehicle.start)} "
+                     f"(closer than {START_CLEARANCE} m)")
+        for j in range(i):
+            if pg.intersects(polys[j]):
+                ctx.fail(f"obstacle[{i}]", f"overlaps obstacle[{j}]")
+
+    faults = _faults(ctx, _table(ctx, doc, "faults", "faults"))
+    return World(name=name, origin=origin, vehicle=vehicle, wind=wind,
+                 sensors=Sensors(imu, gps, laser, att), route=route, preload_mission=preload,
+                 shapes=shapes, shape_specs=list(obs), faults=faults, seed=seed, source=source)
+
+
+def _faults(ctx, f) -> Faults:
+    _check_keys(ctx, f, {"gps_glitch", "gps_outage", "link_cut", "reboot", "packet_loss", "corruption",
+                         "endpoint"}, "faults")
+    kw = {}
+    for key, off in (("gps_glitch", True), ("gps_outage", False), ("link_cut", False)):
+        if key in f:
+            kw[key] = _window(ctx, _table(ctx, f, key, f"faults.{key}"), f"faults.{key}", off)
+    if "reboot" in f:
+        r = _table(ctx, f, "reboot", "faults.reboot")
+        _check_keys(ctx, r, {"at", "duration"}, "faults.reboot")
+        kw["reboot_at"] = _num(ctx, r, "at", "faults.reboot", nonneg=True)
+        kw["reboot_duration"] = _num(ctx, r, "duration", "faults.reboot", 3.0, positive=True)
+    kw["packet_loss"] = _num(ctx, f, "packet_loss", "faults", 0.0, nonneg=True, hi=100.0)
+    kw["corruption"] = _num(ctx, f, "corruption", "faults", 0.0, nonneg=True, hi=100.0)
+    eps = _table(ctx, f, "endpoint", "faults.endpoint")
+    out = {}
+    for url, e in eps.items():
+        where = f"faults.endpoint.{url!r}"
+        if not isinstance(e, dict):
+            ctx.fail(where, "must be a table")
+        _check_keys(ctx, e, {"packet_loss", "corruption"}, where)
+        out[url] = {"packet_loss": _num(ctx, e, "packet_loss", where, 0.0, nonneg=True, hi=100.0),
+                    "corruption": _num(ctx, e, "corruption", where, 0.0, nonneg=True, hi=100.0)}
+    kw["endpoint"] = out
+    return Faults(**kw)
