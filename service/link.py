@@ -59,6 +59,8 @@ TELEMETRY_TYPES = frozenset({
     "HOME_POSITION", "GPS_GLOBAL_ORIGIN", "SYSTEM_TIME",
 })
 
+#: messages stamped with their wall arrival time (``_rx_wall``, monotonic s)
+_STAMPED = frozenset({"OBSTACLE_DISTANCE", "DISTANCE_SENSOR"})
 #: how long one ``select`` waits, s wall: bounds the reader's reaction to stop()
 SELECT_TIMEOUT_S = 0.1
 #: a read larger than any burst the kernel buffers between two selects
@@ -430,6 +432,7 @@ class MavLink:
             log.debug("undecodable bytes: %s", exc)
             return
         queued = False
+        now = time.monotonic()
         for m in msgs:
             mtype = m.get_type()
             if mtype == "BAD_DATA":
@@ -437,12 +440,16 @@ class MavLink:
                 continue
             self.stats.messages += 1
             if mtype in TELEMETRY_TYPES:
+                if mtype in _STAMPED:
+                    m._rx_wall = now  # for the scan -> map latency figure
                 if len(self._queue) == self._queue.maxlen:
                     self.stats.dropped += 1
                 self._queue.append(m)
                 queued = True
             elif mtype == "HEARTBEAT":
                 self._on_heartbeat(m)
+                self._queue.append(m)  # the decoder keeps its clock and system lock on it
+                queued = True
             elif mtype == "MISSION_CURRENT":
                 self.mission_current = int(m.seq)
             elif mtype == "MISSION_ITEM_REACHED":

@@ -145,7 +145,7 @@ def test_decode_bad_frames_loss_and_reconnect():
             assert link.stats.bad_frames >= 1
             await link.wait_telemetry(1.0)
             msgs = link.drain()
-            assert msgs and all(m.get_type() == "GPS_RAW_INT" for m in msgs)
+            assert msgs and {m.get_type() for m in msgs} <= {"GPS_RAW_INT", "HEARTBEAT"}
             # the autopilot goes away and comes back on the same port
             peer.close()
             end = time.monotonic() + WAIT_S
@@ -186,7 +186,7 @@ def test_queue_drops_oldest_and_counts():
             assert link.stats.dropped > 0
             msgs = link.drain()
             assert len(msgs) == 5
-            times = [m.time_usec for m in msgs]
+            times = [m.time_usec for m in msgs if m.get_type() == "GPS_RAW_INT"]
             assert times == sorted(times)  # the newest survive, in order
         finally:
             await link.close()

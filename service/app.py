@@ -1,0 +1,801 @@
+"""``splinegon serve``: the service against a live autopilot, one asyncio loop.
+
+telemetry (link) -> TelemetryDecoder -> Pipeline (EKF + ObstacleMap) ->
+planner (orbit an unclosed obstacle, else a safe Dubins path through the rest
+of the route) -> MissionRaw upload in flight + set current -> exclusion fences
+for the mapped obstacles; map/state/mission/events on zenoh; the map and the
+route progress persisted atomically in ``--state-dir``.
+
+Times: the service's clock is the messages' own (sim seconds when the
+autopilot is the stub); only link-loss detection, throttles and latency
+figures use the wall clock (``time.monotonic``).
+
+What never stalls the loop: telemetry comes from the link's bounded queue
+(drop-oldest, counted), zenoh puts drop under congestion, MAVSDK calls run in
+its executor, planning runs in a worker thread on copies of the obstacle
+rings, and state files are written at most every ``PERSIST_INTERVAL_S``
+wall seconds except on structural map events.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.errors import CliError
+
+__all__ = ["main", "extend_parser", "Service", "ServiceConfig", "config_from_args"]
+
+log = logging.getLogger(__name__)
+
+#: wall s between two map publications when the map changes on every scan
+MAP_INTERVAL_S = 0.1
+#: wall s between two state files when nothing structural changed
+PERSIST_INTERVAL_S = 0.5
+#: sim s between two state publications (CONTRACT: >= 5 Hz)
+STATE_PERIOD_S = 0.1
+#: sim s between two checks of the flown mission against the updated map
+PATH_CHECK_PERIOD_S = 1.0
+#: sim s the vehicle flies between planning and the autopilot taking the new
+#: mission; the plan starts that far ahead on the current heading
+PLAN_LEAD_S = 1.5
+#: messages handled per loop turn before zenoh and the planner get their turn
+DRAIN_BATCH = 4000
+#: items from the end of an orbit mission at which the next lap is planned
+ORBIT_REPLAN_ITEMS = 3
+#: laps around one obstacle before the service gives up closing it
+MAX_LAPS = 3
+#: STATUSTEXT severities (MAV_SEVERITY)
+SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
+STATE_SCHEMA = "splinegon.state/1"
+
+
+@dataclasses.dataclass
+class ServiceConfig:
+    """Everything ``serve`` needs. Distances m, times s (sim unless named wall)."""
+
+    mavlink: str
+    plan: str | None = None
+    zenoh_config: str | None = None
+    zenoh_connect: list = dataclasses.field(default_factory=list)
+    zenoh_listen: list = dataclasses.field(default_factory=list)
+    vehicle: str = "uav1"
+    state_dir: str | None = None
+    link_timeout: float = 3.0          # wall s without HEARTBEAT -> link lost
+    connect_timeout: float = 15.0      # wall s to find the autopilot at start
+    turn_radius: float = 60.0          # m, planning radius (>= the vehicle's minimum)
+    margin: float = 20.0               # m, safety margin around every mapped obstacle
+    standoff: float = 50.0             # m, orbit distance from the boundary
+    laser_range: float = 120.0         # m
+    altitude: float | None = None      # m above home; None: from the route
+    acceptance: float = 15.0           # m, mission item acceptance radius
+    reach_radius: float = 40.0         # m, a route waypoint counts as reached
+    sagitta: float = 2.0               # m, mission sampling tolerance
+    start: bool = False                # arm and switch to the mission mode
+    exit_when_done: bool = False
+    max_sim_time: float = 0.0          # s, 0 = no limit
+    queue_size: int = 20000
+
+
+def extend_parser(p) -> None:
+    p.add_argument("--link-timeout", type=float, default=3.0,
+                   help="wall seconds without an autopilot HEARTBEAT before the link counts as lost")
+    p.add_argument("--turn-radius", type=float, default=60.0, help="planning turn radius, m")
+    p.add_argument("--margin", type=float, default=20.0, help="safety margin around obstacles, m")
+    p.add_argument("--standoff", type=float, default=50.0, help="orbit distance from a boundary, m")
+    p.add_argument("--laser-range", type=float, default=120.0, help="laser maximum range, m")
+    p.add_argument("--altitude", type=float, default=None, help="mission altitude above home, m")
+    p.add_argument("--start", action="store_true",
+                   help="arm the vehicle and start the mission (off: the operator does)")
+    p.add_argument("--exit-when-done", action="store_true", help="exit once the route is flown")
+
+
+def config_from_args(args) -> ServiceConfig:
+    """A :class:`ServiceConfig` from parsed ``serve`` arguments."""
+    return ServiceConfig(
+        mavlink=args.mavlink, plan=args.plan, zenoh_config=args.zenoh_config,
+        zenoh_connect=list(args.zenoh_connect or []), zenoh_listen=list(args.zenoh_listen or []),
+        vehicle=args.vehicle, state_dir=args.state_dir,
+        link_timeout=getattr(args, "link_timeout", 3.0),
+        turn_radius=getattr(args, "turn_radius", 60.0), margin=getattr(args, "margin", 20.0),
+        standoff=getattr(args, "standoff", 50.0), laser_range=getattr(args, "laser_range", 120.0),
+        altitude=getattr(args, "altitude", None), start=getattr(args, "start", False),
+        exit_when_done=getattr(args, "exit_when_done", False))
+
+
+def main(args) -> int:
+    cfg = config_from_args(args)
+    svc = Service(cfg)
+    svc.prepare()
+    return asyncio.run(svc.run())
+
+
+# ----------------------------------------------------------------------------
+# geodesy (pymap3d) at the origin
+# ----------------------------------------------------------------------------
+
+def enu_to_latlon(xy, origin):
+    """(N, 2) ENU m about ``origin`` (lat, lon, alt) -> (N, 2) lat, lon degrees."""
+    import pymap3d
+
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    lat, lon, _ = pymap3d.enu2geodetic(xy[:, 0], xy[:, 1], np.zeros(len(xy)), *origin)
+    return np.column_stack([lat, lon])
+
+
+def latlon_to_enu(ll, origin):
+    """(N, 2) lat, lon degrees -> (N, 2) ENU m about ``origin``."""
+    import pymap3d
+
+    ll = np.asarray(ll, float).reshape(-1, 2)
+    e, n, _ = pymap3d.geodetic2enu(ll[:, 0], ll[:, 1], np.full(len(ll), origin[2]), *origin)
+    return np.column_stack([e, n])
+
+
+# ----------------------------------------------------------------------------
+# the service
+# ----------------------------------------------------------------------------
+
+class Service:
+    """The live service. ``prepare()`` validates inputs (CliError), ``run()`` flies.
+
+    Attributes the demo reads while it runs: ``t`` (sim s), ``counts``,
+    ``latencies`` (wall s, scan arrival -> map on zenoh), ``done``,
+    ``last_items``/``last_fences`` (the last upload), ``est`` (the Pipeline).
+    """
+
+    def __init__(self, cfg: ServiceConfig):
+        self.cfg = cfg
+        self.t = 0.0
+        self.done = False
+        self.stop_requested = False
+        self.counts = {"obstacles_found": 0, "boundaries_closed": 0, "replans": 0, "uploads": 0,
+                       "upload_errors": 0, "no_safe_path": 0, "link_lost": 0, "link_back": 0,
+                       "mission_reuploads": 0, "telemetry_errors": 0, "maps_published": 0,
+                       "fence_uploads": 0, "fence_errors": 0}
+        self.latencies: list[float] = []
+        self.errors: list[str] = []
+        self.events_log: list[dict] = []
+        self.route_ll: np.ndarray | None = None     # (N, 2) lat, lon of the route
+        self.route: np.ndarray | None = None        # (N, 2) ENU m
+        self.route_alt: float | None = None
+        self.next_wp = 0
+        self.reached: list[dict] = []
+        self.mode = "route"
+        self.orbit_id: int | None = None
+        self.orbit_done_ids: set = set()
+        self.last_items: list = []
+        self.last_points: np.ndarray | None = None
+        self.last_fences: list = []
+        self.last_fence_key = None
+        self.mission_first = 0
+        self.plan_reason = "start"
+        self.bus = None
+        self.link = None
+        self.client = None
+        self.est = None
+        self.decoder = None
+        self.restored = False
+        self._state_path: Path | None = None
+        self._replan = None  # asyncio.Event, made inside the running loop
+        self._laps: dict = {}
+        self._orbit_again_for = -1
+        self._pending_events: list = []
+        self._map_dirty = False
+        self._map_pending_rx: float | None = None
+        self._last_map_pub = 0.0
+        self._persist_dirty = False
+        self._persist_now = False
+        self._last_persist = 0.0
+        self._last_state_t = -math.inf
+        self._last_path_check = -math.inf
+        self._home = None
+
+    # -- inputs ---------------------------------------------------------------
+
+    def prepare(self) -> None:
+        """Check the link URL, the plan, the zenoh config, the state dir; CliError on a bad one."""
+        from service.bus import make_config
+        from service.link import check_url
+
+        check_url(self.cfg.mavlink)
+        if self.cfg.plan:
+            self.route_ll, alt = _read_route_from_plan(self.cfg.plan)
+            self.route_alt = alt
+        self._zenoh_cfg = make_config(self.cfg.zenoh_config, self.cfg.zenoh_connect, self.cfg.zenoh_listen)
+        if self.cfg.state_dir:
+            d = Path(self.cfg.state_dir)
+            try:
+                d.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise CliError(f"--state-dir {d}: {exc.strerror}") from None
+            self._state_path = d / "state.json"
+        self._make_estimator()
+        if self._state_path is not None and self._state_path.exists():
+            self._restore()
+
+    def _make_estimator(self, origin=None) -> None:
+        from service.pipeline import Pipeline
+        from service.telemetry import TelemetryDecoder
+
+        self.est = Pipeline(origin=origin)
+        self.decoder = TelemetryDecoder()
+
+    def _restore(self) -> None:
+        from mapping import ObstacleMap
+
+        try:
+            doc = json.loads(self._state_path.read_text())
+            if doc.get("schema") != STATE_SCHEMA:
+                raise ValueError(f"schema {doc.get('schema')!r}")
+            origin = tuple(doc["origin"]) if doc.get("origin") else None
+            self._make_estimator(origin)
+            if doc.get("map") is not None:
+                _set_map(self.est, ObstacleMap.from_dict(doc["map"]))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CliError(f"state file {self._state_path}: cannot restore: {exc}") from None
+        saved_route = doc.get("route_ll")
+        if saved_route and (self.route_ll is None or _same_route(self.route_ll, saved_route)):
+            self.route_ll = np.asarray(saved_route, float).reshape(-1, 2)
+            self.next_wp = int(doc.get("next_wp", 0))
+            self.reached = list(doc.get("reached", []))
+        if self.route_alt is None and doc.get("route_alt") is not None:
+            self.route_alt = float(doc["route_alt"])
+        self.orbit_done_ids = set(doc.get("orbit_done_ids", []))
+        self.counts.update({k: v for k, v in doc.get("counts", {}).items() if k in self.counts})
+        self.restored = True
+        log.info("restored %d obstacles, route progress %d from %s",
+                 len(self.est.map.obstacles), self.next_wp, self._state_path)
+
+    # -- run ------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        """Connect, then loop until stopped (or the route is done with exit_when_done)."""
+        from service.bus import Bus
+        from service.link import MavLink
+
+        loop = asyncio.get_running_loop()
+        self._replan = asyncio.Event()
+        self._link_events: asyncio.Queue = asyncio.Queue(maxsize=100)
+
+        def on_link_event(kind, info):
+            def put():
+                try:
+                    self._link_events.put_nowait((kind, info))
+                except asyncio.QueueFull:
+                    pass
+            try:
+                loop.call_soon_threadsafe(put)
+            except RuntimeError:
+                pass
+
+        self.bus = Bus(self.cfg.vehicle, self._zenoh_cfg)
+        self.link = MavLink(self.cfg.mavlink, heartbeat_timeout=self.cfg.link_timeout,
+                            queue_size=self.cfg.queue_size, on_event=on_link_event)
+        try:
+            await self.link.start()
+            try:
+                info = await self.link.wait_heartbeat(self.cfg.connect_timeout)
+                system = await self.link.autopilot(self.cfg.connect_timeout)
+            except TimeoutError as exc:
+                raise CliError(str(exc)) from None
+            from service.missions import MissionClient
+
+            self.client = MissionClient(system, info)
+            log.info("autopilot family %s, vehicle type %d", info.family, info.vehicle_type)
+            if self.restored:
+                self._publish_map(force=True)
+            await self._initial_route()
+            planner = asyncio.create_task(self._planner())
+            try:
+                await self._loop()
+            finally:
+                planner.cancel()
+                try:
+                    await planner
+                except (asyncio.CancelledError, Exception):  # noqa: BLE001
+                    pass
+            self._persist(force=True)
+        finally:
+            if self.link is not None:
+                await self.link.close()
+            if self.bus is not None:
+                self.bus.close()
+        return 0
+
+    async def _initial_route(self) -> None:
+        """The route: the --plan file, the saved state, or the mission on the autopilot."""
+        from service.missions import route_from_items
+
+        if self.route_ll is None:
+            try:
+                items = await self.client.download()
+            except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors
+                raise CliError(f"cannot download the mission from {self.cfg.mavlink}: {exc}") from None
+            route = route_from_items(items, self.client.info.autopilot)
+            if not route:
+                raise CliError("no --plan given and the autopilot has no mission to fly")
+            self.route_ll = np.array([[r[0], r[1]] for r in route])
+            self.route_alt = route[0][2]
+            log.info("route: %d waypoints from the autopilot's mission", len(route))
+        if self.route_alt is None:
+            self.route_alt = 100.0
+
+    # -- the main loop -------------------------------------------------------------
+
+    async def _loop(self) -> None:
+        link = self.link
+        started = False
+        while not self.stop_requested:
+            await link.wait_telemetry(0.05)
+            self._intake(link.drain(DRAIN_BATCH))
+            while not self._link_events.empty():
+                kind, info = self._link_events.get_nowait()
+                await self._on_link_event(kind, info)
+            if self.est.origin is not None and self.route is None:
+                self.route = latlon_to_enu(self.route_ll, self.est.origin)
+                self._replan.set()
+            if self.route is not None:
+                self._progress()
+                if not started and self.last_items and self.cfg.start:
+                    started = await self._start_vehicle()
+            self._publish_periodic()
+            if self.done and self.cfg.exit_when_done:
+                break
+            if self.cfg.max_sim_time and self.t >= self.cfg.max_sim_time:
+                break
+            await asyncio.sleep(0)
+
+    def _intake(self, msgs) -> None:
+        est, dec = self.est, self.decoder
+        v0 = est.map.version
+        scan_rx = None
+        for m in msgs:
+            try:
+                sample = dec.convert(m)
+            except Exception as exc:  # noqa: BLE001 - absurd input is counted, never fatal
+                self.counts["telemetry_errors"] += 1
+                log.debug("telemetry %s rejected: %s", m.get_type(), exc)
+                continue
+            if sample is None:
+                continue
+            v_before = est.map.version
+            try:
+                events = est.feed(sample)
+            except Exception as exc:  # noqa: BLE001
+                self.counts["telemetry_errors"] += 1
+                self._error(f"pipeline rejected {type(sample).__name__}: {exc}")
+                continue
+            self.t = max(self.t, float(getattr(sample, "t", self.t)))
+            if est.map.version != v_before and scan_rx is None:
+                scan_rx = getattr(m, "_rx_wall", None)
+            for ev in events or []:
+                self._on_pipeline_event(ev)
+        if est.map.version != v0:
+            self._map_dirty = True
+            self._persist_dirty = True
+            if self._map_pending_rx is None and scan_rx is not None:
+                self._map_pending_rx = scan_rx
+
+    def _on_pipeline_event(self, ev: dict) -> None:
+        kind = ev.get("kind")
+        oid = ev.get("obstacle_id", ev.get("id"))
+        if kind == "obstacle_found":
+            self.counts["obstacles_found"] += 1
+            self._event(ev, f"splinegon: obstacle {oid} found", SEV_NOTICE)
+            self._persist_now = True
+            self._replan.set()
+        elif kind == "boundary_closed":
+            self.counts["boundaries_closed"] += 1
+            self._event(ev, f"splinegon: obstacle {oid} boundary closed", SEV_NOTICE)
+            self._persist_now = True
+            self._replan.set()
+        elif kind == "obstacle_updated":
+            pass  # the map publication carries it
+        else:
+            self._event(ev)
+
+    def _event(self, ev: dict, text: str | None = None, severity: int = SEV_INFO) -> None:
+        ev = dict(ev)
+        ev.setdefault("t", self.t)
+        self.events_log.append(ev)
+        self.bus.publish_event(ev)
+        if text and self.link is not None:
+            self.link.statustext(text, severity)
+        log.info("event %s", ev)
+
+    def _error(self, text: str) -> None:
+        self.errors.append(text)
+        log.warning("%s", text)
+
+    # -- route progress --------------------------------------------------------------
+
+    def _progress(self) -> None:
+        pose = self._pose()
+        if pose is None:
+            return
+        x, y = pose[0], pose[1]
+        while self.next_wp < len(self.route):
+            wx, wy = self.route[self.next_wp]
+            if math.hypot(wx - x, wy - y) > self.cfg.reach_radius:
+                break
+            self.reached.append({"index": self.next_wp, "t": self.t})
+            self._event({"kind": "waypoint_reached", "index": self.next_wp})
+            self.next_wp += 1
+            self._persist_now = True
+        if self.next_wp >= len(self.route) and not self.done and self.mode == "route":
+            self.done = True
+            self._event({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)
+            self._persist_now = True
+        # an orbit mission nearly flown without closing the boundary: plan one more lap
+        if self.mode == "orbit" and self.link.mission_current is not None and self.last_items:
+            if self.link.mission_current >= len(self.last_items) - ORBIT_REPLAN_ITEMS:
+                if self._orbit_again_for != self.counts["uploads"]:
+                    self._orbit_again_for = self.counts["uploads"]  # once per uploaded lap
+                    self.plan_reason = "orbit_again"
+                    laps = self._laps[self.orbit_id] = self._laps.get(self.orbit_id, 0) + 1
+                    if laps >= MAX_LAPS:
+                        # give up on closing it; it stays mapped and avoided
+                        self.orbit_done_ids.add(self.orbit_id)
+                        self._event({"kind": "orbit_abandoned", "obstacle_id": self.orbit_id},
+                                    f"splinegon: obstacle {self.orbit_id} not closed", SEV_WARNING)
+                    self._replan.set()
+        if self.mode == "route" and self.t - self._last_path_check >= PATH_CHECK_PERIOD_S:
+            self._last_path_check = self.t
+            if self.last_points is not None and self._path_conflicts(pose):
+                self.plan_reason = "map_changed"
+                self._replan.set()
+
+    def _pose(self):
+        try:
+            p = self.est.pose()
+        except Exception:  # noqa: BLE001 - no fix yet
+            return None
+        if p is None or not np.all(np.isfinite(np.asarray(p[:3], float))):
+            return None
+        return p
+
+    def _rings(self, closed_only: bool = False) -> list:
+        """(N, 2) ENU rings of the mapped obstacles (the mapper's best estimate)."""
+        out = []
+        for o in self.est.map.obstacles:
+            sg = getattr(o, "splinegon", None)
+            if sg is None or (closed_only and not o.closed):
+                continue
+            out.append((o, np.asarray(sg.polyline(0.5), float)))
+        return out
+
+    def _path_conflicts(self, pose) -> bool:
+        """Whether the rest of the flown mission now passes closer than the margin to a mapped obstacle."""
+        from shapely.geometry import LineString, Polygon
+
+        pts = self.last_points
+        if pts is None or len(pts) < 2:
+            return False
+        cur = self.link.mission_current
+        k = max(0, (cur - self.mission_first) if cur is not None else 0)
+        rest = pts[max(0, k - 1):]
+        if len(rest) < 2:
+            return False
+        line = LineString(rest)
+        for _o, ring in self._rings():
+            if len(ring) >= 3 and line.distance(Polygon(ring)) < 0.9 * self.cfg.margin:
+                return True
+        return False
+
+    # -- planning and upload ----------------------------------------------------------
+
+    async def _planner(self) -> None:
+        while True:
+            await self._replan.wait()
+            self._replan.clear()
+            if self.route is None or self.est.origin is None or self._pose() is None:
+                await asyncio.sleep(0.05)
+                self._replan.set()
+                continue
+            if not self.link.connected:
+                await asyncio.sleep(0.05)
+                self._replan.set()
+                continue
+            try:
+                await self._plan_and_upload()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a failed plan keeps the old mission
+                self._error(f"planning/upload failed: {type(exc).__name__}: {exc}")
+                await asyncio.sleep(0.2)
+
+    def _choose_mode(self):
+        """Orbit the nearest obstacle that is found but not closed, else follow the route."""
+        pose = self._pose()
+        best = None
+        for o in self.est.map.obstacles:
+            if o.closed or getattr(o, "splinegon", None) is None or o.id in self.orbit_done_ids:
+                continue
+            ring = np.asarray(o.splinegon.polyline(0.5), float)
+            d = float(np.min(np.hypot(ring[:, 0] - pose[0], ring[:, 1] - pose[1])))
+            if best is None or d < best[0]:
+                best = (d, o, ring)
+        if best is not None:
+            return "orbit", best[1], best[2]
+        return "route", None, None
+
+    async def _plan_and_upload(self) -> None:
+        from service import planning
+
+        pose = self._pose()
+        x, y, heading = float(pose[0]), float(pose[1]), float(pose[2])
+        st = self.est.state()
+        vx, vy = float(st.get("vx") or 0.0), float(st.get("vy") or 0.0)
+        start = (x + vx * PLAN_LEAD_S, y + vy * PLAN_LEAD_S, heading)
+        mode, target, ring = self._choose_mode()
+        if self.mode == "orbit" and mode == "route" and self.orbit_id is not None:
+            self._event({"kind": "rejoin_route", "obstacle_id": self.orbit_id})
+        obstacles = [r for _o, r in self._rings()]
+        cfg = self.cfg
+        waypoints = self.route[self.next_wp:]
+        if mode == "route" and len(waypoints) == 0:
+            self.mode = "route"
+            return
+        reason = self.plan_reason
+        self.plan_reason = "map_changed"
+
+        def plan():
+            if mode == "orbit":
+                route = planning.orbit(start, ring, cfg.turn_radius, cfg.standoff, cfg.laser_range)
+            else:
+                route = planning.plan_safe_path(start, waypoints, obstacles, cfg.turn_radius, cfg.margin)
+            sampled = planning.sample_route(route, sagitta_tol=cfg.sagitta)
+            return route, np.asarray(sampled.points, float)
+
+        try:
+            route, points = await asyncio.to_thread(plan)
+        except planning.NoSafePath as exc:
+            self.counts["no_safe_path"] += 1
+            self._event({"kind": "no_safe_path", "reason": str(exc)}, "splinegon: no safe path", SEV_WARNING)
+            return
+        self.mode = mode
+        self.orbit_id = target.id if target is not None else None
+        self.counts["replans"] += 1
+        await self._upload(points, route, reason)
+        await self._upload_fences()
+
+    def _home_latlon(self):
+        origin = self.est.origin
+        return (origin[0], origin[1], origin[2])
+
+    async def _upload(self, points: np.ndarray, route, reason: str) -> None:
+        from service import planning
+
+        origin = self.est.origin
+        home = self._home_latlon() if self.client.home_item else None
+        items = planning.mission_items(points, origin, self.route_alt, acceptance_radius=self.cfg.acceptance,
+                                       home=home)
+        first = 1 if self.client.home_item else 0
+        # the first sampled point is where the plan starts (just ahead of the
+        # vehicle): fly on to the one after it, so the vehicle does not turn back
+        current = min(first + 1, len(items) - 1)
+        try:
+            await self.client.upload(items)
+            await self.client.set_current(current)
+        except Exception as exc:  # noqa: BLE001
+            self.counts["upload_errors"] += 1
+            self._error(f"mission upload failed: {exc}")
+            self._replan.set()
+            return
+        self.counts["uploads"] += 1
+        self.link.mission_current = None  # the old mission's index means nothing now
+        self.last_items = items
+        self.last_points = points
+        self.mission_first = first
+        self._persist_now = True
+        kind = "orbit" if self.mode == "orbit" else "replan"
+        text = (f"splinegon: orbit obstacle {self.orbit_id}" if self.mode == "orbit"
+                else f"splinegon: replan ({reason})")
+        self._event({"kind": kind, "reason": reason, "items": len(items), "obstacle_id": self.orbit_id},
+                    text, SEV_INFO)
+        self.bus.publish_mission(self._mission_doc(items, points, route))
+
+    def _mission_doc(self, items, points, route) -> dict:
+        ll = enu_to_latlon(points, self.est.origin) if len(points) else np.zeros((0, 2))
+        paths = []
+        for p in getattr(route, "paths", []) or []:
+            word = getattr(p, "word", None)
+            segs = getattr(p, "segments", None)
+            paths.append({"word": word, "segments": list(np.asarray(segs, float).tolist()) if segs is not None else None,
+                          "length": float(getattr(p, "length", float("nan")))})
+        return {"t": self.t, "vehicle": self.cfg.vehicle, "mode": self.mode, "orbit_id": self.orbit_id,
+                "items": [{"seq": i, "command": int(getattr(it, "command", 16)),
+                           "lat": int(getattr(it, "x", 0)) * 1e-7, "lon": int(getattr(it, "y", 0)) * 1e-7,
+                           "alt": float(getattr(it, "z", 0.0))} for i, it in enumerate(items)],
+                "plan": {"points": np.asarray(points).tolist(), "latlon": ll.tolist(),
+                         "length": float(getattr(route, "length", float("nan"))), "paths": paths}}
+
+    def fence_rings_enu(self) -> list:
+        """Exclusion polygons: each closed obstacle's splinegon inflated by the margin, ENU m."""
+        from shapely.geometry import Polygon
+
+        out = []
+        for _o, ring in self._rings(closed_only=True):
+            poly = Polygon(ring).buffer(self.cfg.margin, quad_segs=4).simplify(1.0)
+            out.append(np.asarray(poly.exterior.coords)[:-1])
+        return out
+
+    async def _upload_fences(self) -> None:
+        rings = self.fence_rings_enu()
+        key = tuple((len(r), round(float(r[:, 0].sum()), 0), round(float(r[:, 1].sum()), 0)) for r in rings)
+        if key == self.last_fence_key:
+            return
+        polys = [enu_to_latlon(r, self.est.origin).tolist() for r in rings]
+        try:
+            await self.client.upload_fences(polys)
+        except Exception as exc:  # noqa: BLE001
+            self.counts["fence_errors"] += 1
+            self._error(f"geofence upload failed: {exc}")
+            return
+        self.counts["fence_uploads"] += 1
+        self.last_fence_key = key
+        self.last_fences = rings
+
+    async def _start_vehicle(self) -> bool:
+        """Arm and start the mission (``--start``); True once done or not needed."""
+        hb = self.link.heartbeat
+        try:
+            if hb is None or not hb.armed:
+                await self.client.arm()
+            await self.client.start_mission()
+            await self.client.set_current(min(self.mission_first + 1, len(self.last_items) - 1))
+        except Exception as exc:  # noqa: BLE001
+            self._error(f"cannot start the mission: {exc}")
+            await asyncio.sleep(0.5)
+            return False
+        self._event({"kind": "mission_started"}, "splinegon: mission started", SEV_NOTICE)
+        return True
+
+    # -- link loss --------------------------------------------------------------------
+
+    async def _on_link_event(self, kind: str, info: dict) -> None:
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        self._event({"kind": kind, **info}, None)
+        if kind == "link_back":
+            self.link.statustext("splinegon: link back", SEV_NOTICE)
+            await self._recheck_mission()
+
+    async def _recheck_mission(self) -> None:
+        """After a link loss: re-upload the mission if the autopilot's differs from ours."""
+        from service.missions import items_equal, to_mavsdk, from_mavsdk
+
+        if not self.last_items:
+            return
+        try:
+            theirs = await self.client.download()
+        except Exception as exc:  # noqa: BLE001
+            self._error(f"mission re-check failed: {exc}")
+            self._replan.set()
+            return
+        ours = from_mavsdk(to_mavsdk(self.last_items))
+        if not items_equal(ours, theirs, self.client.info.autopilot):
+            self.counts["mission_reuploads"] += 1
+            self._event({"kind": "mission_differs"}, "splinegon: mission differs, re-uploading", SEV_WARNING)
+            self.plan_reason = "link_back"
+            self._replan.set()
+        else:
+            # the vehicle flew on while we were away: a fresh plan from where it is
+            self.plan_reason = "link_back"
+            self._replan.set()
+
+    # -- zenoh and persistence -----------------------------------------------------------
+
+    def map_document(self) -> dict:
+        from mapping import map_document
+
+        origin = self.est.origin or (0.0, 0.0, 0.0)
+        return map_document(self.est.map.obstacles, origin=tuple(origin), vehicle=self.cfg.vehicle, t=self.t)
+
+    def _publish_map(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and (not self._map_dirty or now - self._last_map_pub < MAP_INTERVAL_S):
+            return
+        self.bus.publish_map(self.map_document())
+        self.counts["maps_published"] += 1
+        done = time.monotonic()
+        if self._map_pending_rx is not None:
+            self.latencies.append(done - self._map_pending_rx)
+            self._map_pending_rx = None
+        self._map_dirty = False
+        self._last_map_pub = done
+
+    def _publish_periodic(self) -> None:
+        self._publish_map()
+        if self.t - self._last_state_t >= STATE_PERIOD_S and self.est.origin is not None:
+            self._last_state_t = self.t
+            try:
+                st = dict(self.est.state())
+            except Exception:  # noqa: BLE001 - no estimate yet
+                st = None
+            if st is not None:
+                st.update(mode=self.mode, next_wp=self.next_wp, link=self.link.connected,
+                          dropped=self.link.stats.dropped, bad_frames=self.link.stats.bad_frames)
+                self.bus.publish_state(st)
+        now = time.monotonic()
+        if self._persist_now or (self._persist_dirty and now - self._last_persist >= PERSIST_INTERVAL_S):
+            self._persist()
+
+    def state_document(self) -> dict:
+        return {"schema": STATE_SCHEMA, "t": self.t,
+                "origin": list(self.est.origin) if self.est.origin is not None else None,
+                "map": self.est.map.to_dict(),
+                "route_ll": self.route_ll.tolist() if self.route_ll is not None else None,
+                "route_alt": self.route_alt, "next_wp": self.next_wp, "reached": self.reached,
+                "mode": self.mode, "orbit_id": self.orbit_id,
+                "orbit_done_ids": sorted(self.orbit_done_ids), "counts": self.counts}
+
+    def _persist(self, force: bool = False) -> None:
+        if self._state_path is None:
+            return
+        from mapping import atomic_write_text
+        from service.bus import dumps
+
+        try:
+            atomic_write_text(self._state_path, dumps(self.state_document()).decode())
+        except OSError as exc:
+            self._error(f"cannot write {self._state_path}: {exc}")
+        self._persist_now = False
+        self._persist_dirty = False
+        self._last_persist = time.monotonic()
+
+
+# ----------------------------------------------------------------------------
+# helpers that adapt to the other parts
+# ----------------------------------------------------------------------------
+
+def _set_map(est, om) -> None:
+    """Put a restored ObstacleMap into the Pipeline."""
+    if hasattr(est, "set_map"):
+        est.set_map(om)
+    else:
+        est.map = om
+
+
+def _same_route(a, b, tol_deg: float = 1e-6) -> bool:
+    a = np.asarray(a, float).reshape(-1, 2)
+    b = np.asarray(b, float).reshape(-1, 2)
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= tol_deg))
+
+
+def _read_route_from_plan(path: str):
+    """The route (lat, lon) and altitude of a QGroundControl .plan; CliError when unusable."""
+    from service import planning
+    from service.missions import NAV_COMMANDS
+
+    p = Path(path)
+    if not p.is_file():
+        raise CliError(f"--plan {path}: no such file")
+    try:
+        plan = planning.read_plan(p)
+    except CliError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - read_plan raises ValueError and friends
+        raise CliError(f"--plan {path}: {exc}") from None
+    items = getattr(plan, "items", plan)
+    ll, alts = [], []
+    for it in items:
+        cmd = int(getattr(it, "command", 16))
+        if cmd not in NAV_COMMANDS:
+            continue
+        lat, lon = int(getattr(it, "x")) * 1e-7, int(getattr(it, "y")) * 1e-7
+        if lat == 0 and lon == 0:
+            continue
+        ll.append((lat, lon))
+        alts.append(float(getattr(it, "z", 100.0)))
+    if not ll:
+        raise CliError(f"--plan {path}: no waypoints in the mission")
+    return np.asarray(ll, float), (alts[0] if alts else None)
