@@ -1,0 +1,445 @@
+"""The incremental obstacle map: scans in, splinegons with honest bounds out.
+
+Pure (numpy and dataclasses, no clock): every call gets its time from the caller.
+Frame: ENU metres about the map origin.
+
+Each obstacle is a *track* with bounded memory (the paper's point, IV-B: a
+constant number of vertices however long the mission): ``n_bins`` angular bins
+about a reference centre, each holding only running sums of the returns that
+fell in it (count, position, sigma^2). A bin's mean point is the denoised
+boundary in that direction; the bins in angular order are the ordered ring that
+:func:`mapping.vertices.select_from_ring` turns into 16-20 vertices. When the
+centre moves (more of the obstacle seen), the bins are re-binned about the new
+centre, still in O(n_bins).
+
+Data association (per scan): returns are split into clusters where
+consecutive returns (by bearing from the sensor) jump further than a gap that
+grows with range; a cluster within the gate of a known obstacle joins it (one
+touching two obstacles merges them); any other cluster of enough returns starts
+a new obstacle.
+
+Refit is lazy: an obstacle's splinegon is rebuilt when it has gathered new
+data for ``refit_every`` scans, when its coverage grew markedly, or when it
+closes, so that one ``add_scan`` of 72 returns costs well under a millisecond
+most of the time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from mapping.splinegon import Splinegon
+from mapping.vertices import select_from_ring
+
+__all__ = ["MapConfig", "Obstacle", "MapEvent", "ObstacleMap"]
+
+#: two-sided 99 % quantile of a normal distribution (bound_m covers 99 % of length)
+Z99 = 2.576
+#: pieces each bin's content is split into when the bins are re-centred
+REBIN_SPLIT = 8
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Tuning of the obstacle map (distances in m, angles in degrees)."""
+
+    n_bins: int = 144                 # angular bins per obstacle (2.5 deg)
+    max_vertices: int = 20
+    method: str = "curvature"         # vertex selection, see mapping.vertices
+    assoc_gate_m: float = 6.0         # a cluster this close to a known ring joins it (+ 3 sigma)
+    cluster_gap_m: float = 5.0        # consecutive returns further apart split a cluster ...
+    cluster_gap_per_m: float = 0.15   # ... plus this much per metre of range (5 deg rays at grazing incidence)
+    min_new_points: int = 3           # smallest cluster that starts an obstacle
+    min_fit_bins: int = 8             # bins needed before a splinegon is fitted
+    refit_every: int = 10             # scans with new data between refits
+    refit_coverage_step: float = 0.05 # ... or when coverage grew by this much
+    rebin_shift: float = 0.1          # re-bin when the centre moved this fraction of the mean radius
+    closed_coverage: float = 0.9      # fraction of bins observed to call the boundary closed
+    closed_max_gap_deg: float = 15.0  # ... and no unobserved gap wider than this
+    laser_sigma_m: float = 0.1        # range noise, 1-sigma (enters bound_m)
+
+
+@dataclass(frozen=True)
+class MapEvent:
+    """Something the map reports: ``kind`` is "obstacle_found", "boundary_closed",
+    "obstacle_updated" or "obstacle_merged" (then ``merged_id`` is the id that
+    disappeared into ``obstacle_id``); ``t`` s as given to ``add_scan``."""
+
+    kind: str
+    obstacle_id: int
+    t: float
+    merged_id: int | None = None
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One mapped obstacle (ENU m). ``splinegon`` is None until enough of it is seen.
+
+    ``bound_m``: the true boundary lies within this distance of ``ring()`` along
+    at least 99 % of its length (for an open boundary, a generous bound: the
+    unseen side is a guess). ``coverage``: fraction (0..1) of the angular bins
+    about ``center`` that have returns.
+    """
+
+    id: int
+    closed: bool
+    splinegon: Splinegon | None
+    bound_m: float
+    n_measurements: int
+    coverage: float
+    center: tuple[float, float]
+    samples: np.ndarray = field(repr=False)     # (M, 2) bin mean points, ordered CCW
+
+    def ring(self, max_spacing: float = 0.5) -> np.ndarray:
+        """Closed ring (M, 2) for the planner: the splinegon densified at
+        ``max_spacing`` m, or the bin mean points before a splinegon exists."""
+        if self.splinegon is not None:
+            return self.splinegon.polyline(max_spacing)
+        return self.samples
+
+
+class _Track:
+    """Bounded-memory state of one obstacle (arrays of n_bins)."""
+
+    def __init__(self, tid: int, center, nb: int):
+        self.id = tid
+        self.center = np.asarray(center, float).copy()
+        self.n = np.zeros(nb)
+        self.sx = np.zeros(nb)       # sums of positions relative to the centre
+        self.sy = np.zeros(nb)
+        self.ss = np.zeros(nb)       # sums of sigma^2
+        self.n_meas = 0
+        self.closed = False
+        self.splinegon: Splinegon | None = None
+        self.bound = float("inf")
+        self.scans_since_fit = 0
+        self.coverage_at_fit = 0.0
+        self.dirty = False
+
+    # -- bins --------------------------------------------------------------
+    def bin_of(self, pts):
+        nb = len(self.n)
+        rel = pts - self.center
+        th = np.arctan2(rel[:, 1], rel[:, 0])
+        return np.minimum(((th + np.pi) * (nb / (2 * np.pi))).astype(int), nb - 1), rel
+
+    def add(self, pts, sig2):
+        b, rel = self.bin_of(pts)
+        nb = len(self.n)
+        self.n += np.bincount(b, minlength=nb)
+        self.sx += np.bincount(b, weights=rel[:, 0], minlength=nb)
+        self.sy += np.bincount(b, weights=rel[:, 1], minlength=nb)
+        self.ss += np.bincount(b, weights=sig2, minlength=nb)
+        self.n_meas += len(pts)
+        self.dirty = True
+
+    def samples(self):
+        ok = self.n > 0
+        return self.center + np.stack([self.sx[ok], self.sy[ok]], 1) / self.n[ok, None]
+
+    def coverage(self):
+        return float(np.count_nonzero(self.n) / len(self.n))
+
+    def max_gap_bins(self):
+        occ = self.n > 0
+        if not occ.any():
+            return len(occ)
+        # longest circular run of empty bins
+        k = int(np.argmax(occ))
+        o = np.roll(occ, -k)
+        idx = np.flatnonzero(o)
+        gaps = np.diff(np.concatenate([idx, [idx[0] + len(o)]])) - 1
+        return int(gaps.max())
+
+    def rebin(self, new_center):
+        """Move the bins' reference centre in O(n_bins).
+
+        A bin's returns are not kept, only their mean; to keep the angular
+        resolution, each occupied bin's content is spread over the ring between
+        the midpoints to its occupied neighbours (REBIN_SPLIT pieces) before it
+        is binned about the new centre. Unobserved gaps stay unobserved.
+        """
+        nb = len(self.n)
+        occ = self.n > 0
+        if not occ.any():
+            self.center = np.asarray(new_center, float).copy()
+            return
+        pos = np.full((nb, 2), np.nan)
+        pos[occ] = self.samples()
+        prev = np.roll(pos, 1, axis=0)
+        nxt = np.roll(pos, -1, axis=0)
+        a = np.where(np.isfinite(prev), 0.5 * (prev + pos), pos)[occ]
+        b = np.where(np.isfinite(nxt), 0.5 * (nxt + pos), pos)[occ]
+        p = pos[occ]
+        h = REBIN_SPLIT // 2
+        f = (np.arange(h) + 0.5) / h
+        sub = np.concatenate([a[:, None, :] + (p - a)[:, None, :] * f[None, :, None],
+                              p[:, None, :] + (b - p)[:, None, :] * f[None, :, None]], 1)
+        # shift the pieces so each bin keeps its exact mean
+        sub += (p - sub.mean(axis=1))[:, None, :]
+        w = np.repeat(self.n[occ] / (2 * h), 2 * h)
+        ws = np.repeat(self.ss[occ] / (2 * h), 2 * h)
+        sub = sub.reshape(-1, 2)
+        self.center = np.asarray(new_center, float).copy()
+        bi, rel = self.bin_of(sub)
+        self.n = np.bincount(bi, weights=w, minlength=nb)
+        self.sx = np.bincount(bi, weights=rel[:, 0] * w, minlength=nb)
+        self.sy = np.bincount(bi, weights=rel[:, 1] * w, minlength=nb)
+        self.ss = np.bincount(bi, weights=ws, minlength=nb)
+
+    def absorb(self, other: "_Track"):
+        ok = other.n > 0
+        pts = other.samples()
+        n, ss = other.n[ok], other.ss[ok]
+        b, rel = self.bin_of(pts)
+        nb = len(self.n)
+        self.n += np.bincount(b, weights=n, minlength=nb)
+        self.sx += np.bincount(b, weights=rel[:, 0] * n, minlength=nb)
+        self.sy += np.bincount(b, weights=rel[:, 1] * n, minlength=nb)
+        self.ss += np.bincount(b, weights=ss, minlength=nb)
+        self.n_meas += other.n_meas
+        self.dirty = True
+
+    def recentre(self, cfg: MapConfig):
+        s = self.samples()
+        if len(s) < 3:
+            return
+        c = s.mean(axis=0)
+        if self.coverage() > 0.5:
+            # area centroid of the ring: the mean of the bin points leans
+            # towards the side the bins crowd on
+            x, y = s[:, 0] - c[0], s[:, 1] - c[1]
+            cr = x * np.roll(y, -1) - np.roll(x, -1) * y
+            a = cr.sum() / 2
+            if abs(a) > 0:
+                c = c + np.array([((x + np.roll(x, -1)) * cr).sum(),
+                                  ((y + np.roll(y, -1)) * cr).sum()]) / (6 * a)
+        r = float(np.mean(np.hypot(*(s - c).T)))
+        if np.hypot(*(c - self.center)) > cfg.rebin_shift * max(r, 1e-9):
+            self.rebin(c)
+
+    # -- fit ---------------------------------------------------------------
+    def fit(self, cfg: MapConfig):
+        ok = self.n > 0
+        ring = self.samples()
+        self.scans_since_fit = 0
+        self.coverage_at_fit = self.coverage()
+        self.dirty = False
+        if len(ring) < cfg.min_fit_bins:
+            return
+        try:
+            sg = Splinegon.from_vertices(select_from_ring(ring, cfg.max_vertices, cfg.method))
+        except ValueError:
+            return           # e.g. all returns on one straight line so far
+        self.splinegon = sg
+        w = self.n[ok]
+        resid2 = float(np.sum(w * sg.distance(ring) ** 2) / w.sum())
+        sig2 = float(self.ss.sum() / max(self.n.sum(), 1))
+        # bound_m: position uncertainty of the returns (EKF + laser) and the
+        # fit residual, independent, at the 99 % two-sided quantile
+        b = Z99 * np.sqrt(sig2 + cfg.laser_sigma_m ** 2 + resid2)
+        if not self.closed:
+            # the unseen side is only the chord across the gap: claim no more
+            # than the obstacle's own size
+            b = max(b, 0.5 * float(np.ptp(ring, axis=0).max()))
+        self.bound = float(b)
+
+
+class ObstacleMap:
+    """Obstacles grown scan by scan from world-frame laser returns (ENU m)."""
+
+    def __init__(self, config: MapConfig | None = None):
+        self.config = config or MapConfig()
+        self._tracks: dict[int, _Track] = {}
+        self._next_id = 1
+        self.version = 0
+        self.n_scans = 0
+        self._cache: tuple[int, list[Obstacle]] | None = None
+
+    # -- input -------------------------------------------------------------
+    def add_scan(self, t: float, sensor_xy, points, sigma) -> list[MapEvent]:
+        """Add one scan's returns.
+
+        ``t`` s (the messages' clock); ``sensor_xy`` (2,) ENU m where the laser
+        was; ``points`` (K, 2) ENU m of the returns (only real hits; K may be 0);
+        ``sigma`` (K,) or scalar, 1-sigma horizontal position uncertainty of each
+        return (m). Returns the events this scan caused.
+        """
+        cfg = self.config
+        pts = np.asarray(points, float).reshape(-1, 2)
+        sig = np.broadcast_to(np.asarray(sigma, float), (len(pts),))
+        good = np.all(np.isfinite(pts), axis=1) & np.isfinite(sig)
+        pts, sig = pts[good], sig[good]
+        self.n_scans += 1
+        events: list[MapEvent] = []
+        touched: set[int] = set()
+        if len(pts):
+            s = np.asarray(sensor_xy, float)
+            for idx in _clusters(pts, s, cfg):
+                cp, cs = pts[idx], sig[idx]
+                hits = self._associate(cp, cs)
+                if not hits:
+                    if len(cp) < cfg.min_new_points:
+                        continue
+                    tr = _Track(self._next_id, cp.mean(axis=0), cfg.n_bins)
+                    self._next_id += 1
+                    self._tracks[tr.id] = tr
+                    events.append(MapEvent("obstacle_found", tr.id, t))
+                    hits = [tr.id]
+                keep = hits[0]
+                for other in hits[1:]:
+                    self._merge(keep, other)
+                    events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
+                    touched.discard(other)
+                self._tracks[keep].add(cp, cs * cs)
+                touched.add(keep)
+        for tid in touched:
+            events.extend(self._update(tid, t))
+        for tr in self._tracks.values():
+            if tr.id not in touched and tr.dirty:
+                tr.scans_since_fit += 1
+        if touched:
+            self.version += 1
+        return events
+
+    def _associate(self, cp, cs) -> list[int]:
+        cfg = self.config
+        gate = cfg.assoc_gate_m + 3.0 * float(np.max(cs))
+        hits = []
+        for tr in self._tracks.values():
+            s = tr.samples()
+            if len(s) == 0:
+                continue
+            # cheap reject by the bounding circle of the ring
+            r = float(np.max(np.hypot(*(s - tr.center).T)))
+            dc = np.hypot(*(cp - tr.center).T)
+            if dc.min() > r + gate:
+                continue
+            d2 = ((cp[:, None, :] - s[None, :, :]) ** 2).sum(-1).min()
+            if d2 <= gate * gate or (tr.splinegon is not None and tr.splinegon.contains(cp).any()):
+                hits.append((float(d2), tr.id))
+        return [tid for _, tid in sorted(hits)]
+
+    def _merge(self, keep: int, other: int):
+        a, b = self._tracks[keep], self._tracks.pop(other)
+        sa, sb = a.samples(), b.samples()
+        c = np.vstack([sa, sb]).mean(axis=0)
+        a.rebin(c)
+        a.absorb(b)
+        a.closed = False
+
+    def _update(self, tid: int, t: float) -> list[MapEvent]:
+        cfg = self.config
+        tr = self._tracks[tid]
+        tr.recentre(cfg)
+        tr.scans_since_fit += 1
+        ev = []
+        was_closed = tr.closed
+        cov = tr.coverage()
+        tr.closed = (cov >= cfg.closed_coverage and
+                     tr.max_gap_bins() * 360.0 / cfg.n_bins <= cfg.closed_max_gap_deg)
+        if (tr.splinegon is None or tr.scans_since_fit >= cfg.refit_every
+                or cov - tr.coverage_at_fit >= cfg.refit_coverage_step
+                or tr.closed != was_closed):
+            had = tr.splinegon is not None
+            tr.fit(cfg)
+            if tr.splinegon is not None:
+                ev.append(MapEvent("obstacle_updated", tid, t))
+        if tr.closed and not was_closed:
+            ev.append(MapEvent("boundary_closed", tid, t))
+        return ev
+
+    def refit(self) -> None:
+        """Refit every obstacle with unfitted data now (e.g. at the end of a flight)."""
+        changed = False
+        for tr in self._tracks.values():
+            if tr.dirty:
+                tr.fit(self.config)
+                changed = True
+        if changed:
+            self.version += 1
+
+    # -- output ------------------------------------------------------------
+    @property
+    def obstacles(self) -> list[Obstacle]:
+        """Snapshot of the obstacles (cached until the next change)."""
+        if self._cache is not None and self._cache[0] == self.version:
+            return self._cache[1]
+        out = [Obstacle(tr.id, tr.closed, tr.splinegon, tr.bound, tr.n_meas, tr.coverage(),
+                        (float(tr.center[0]), float(tr.center[1])), tr.samples())
+               for tr in sorted(self._tracks.values(), key=lambda x: x.id)]
+        self._cache = (self.version, out)
+        return out
+
+    def memory_floats(self) -> int:
+        """Number of floats held by all tracks (bounded: 4 n_bins + a few per obstacle)."""
+        return sum(4 * len(tr.n) + 2 for tr in self._tracks.values())
+
+    def to_dict(self) -> dict:
+        """JSON-able state (restores with :meth:`from_dict`)."""
+        return {
+            "schema": "splinegon.obstacle_map/1",
+            "next_id": self._next_id,
+            "version": self.version,
+            "n_scans": self.n_scans,
+            "config": {k: getattr(self.config, k) for k in self.config.__dataclass_fields__},
+            "tracks": [{
+                "id": tr.id, "center": tr.center.tolist(), "n": tr.n.tolist(),
+                "sx": tr.sx.tolist(), "sy": tr.sy.tolist(), "ss": tr.ss.tolist(),
+                "n_meas": tr.n_meas, "closed": tr.closed,
+            } for tr in self._tracks.values()],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ObstacleMap":
+        """Restore a map saved with :meth:`to_dict`; ValueError if it is not one."""
+        if not isinstance(d, dict) or d.get("schema") != "splinegon.obstacle_map/1":
+            raise ValueError("not an obstacle map state (schema 'splinegon.obstacle_map/1' expected)")
+        try:
+            cfg = MapConfig(**d.get("config", {}))
+            om = cls(cfg)
+            om._next_id = int(d["next_id"])
+            om.version = int(d["version"])
+            om.n_scans = int(d.get("n_scans", 0))
+            for td in d["tracks"]:
+                tr = _Track(int(td["id"]), td["center"], cfg.n_bins)
+                for k in ("n", "sx", "sy", "ss"):
+                    arr = np.asarray(td[k], float)
+                    if arr.shape != (cfg.n_bins,):
+                        raise ValueError(f"track {tr.id}: '{k}' must have {cfg.n_bins} bins")
+                    setattr(tr, k, arr)
+                tr.n_meas = int(td["n_meas"])
+                tr.closed = bool(td["closed"])
+                tr.fit(cfg)
+                om._tracks[tr.id] = tr
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"obstacle map state is malformed: {exc!r}") from exc
+        return om
+
+
+def _clusters(pts, sensor, cfg: MapConfig) -> list[np.ndarray]:
+    """Index arrays of returns that belong together (split at range-dependent gaps)."""
+    rel = pts - sensor
+    ang = np.arctan2(rel[:, 1], rel[:, 0])
+    order = np.argsort(ang)
+    p = pts[order]
+    rng = np.hypot(*rel[order].T)
+    if len(p) == 1:
+        return [order]
+    step = np.hypot(*(np.roll(p, -1, axis=0) - p).T)          # i -> i+1, last -> first
+    gap = cfg.cluster_gap_m + cfg.cluster_gap_per_m * np.maximum(rng, np.roll(rng, -1))
+    # the wrap-around step only joins if the scan really closes the circle there
+    wrap_ok = (ang[order][0] + 2 * np.pi - ang[order][-1]) < np.pi / 2
+    brk = step > gap
+    if not wrap_ok:
+        brk[-1] = True
+    if not brk.any():
+        return [order]
+    # rotate so that a break ends the sequence, then split after every break
+    k = int(np.flatnonzero(brk)[-1]) + 1
+    o = np.roll(order, -k)
+    b = np.roll(brk, -k)
+    cuts = np.flatnonzero(b[:-1]) + 1
+    return np.split(o, cuts)

@@ -1,0 +1,193 @@
+"""Vertex selection and fitting (paper section IV-B), ENU metres.
+
+From noisy, unordered boundary returns of one obstacle:
+
+1. order them round the boundary and denoise: returns are binned by angle about
+   their centroid and each bin keeps its mean point (:func:`boundary_ring`).
+   This assumes the boundary is star-shaped about the centroid, true of the
+   convex and mildly concave obstacles the paper maps (a bean, a peanut);
+2. choose at most ``max_vertices`` vertices on that ring:
+
+   * ``method="paper"``: the paper's rule: eliminate any vertex whose segment
+     length or curvature is at or below a threshold, raising the threshold until
+     no more than ``max_vertices`` remain (:func:`select_paper`);
+   * ``method="curvature"`` (default): vertices placed uniformly in a
+     curvature-weighted arc length (after Susca and Bullo), the weight chosen
+     for biarcs, which reproduce constant curvature exactly, so it follows the
+     change of curvature (:func:`select_weighted`). Measured better than the paper's rule
+     (bench/bench_mapping.py, tests/test_vertices.py).
+3. :func:`fit_splinegon`: the splinegon through those vertices.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mapping.splinegon import Splinegon, _as_points
+
+__all__ = ["boundary_ring", "select_vertices", "select_paper", "select_weighted",
+           "fit_splinegon", "ring_curvature", "DEFAULT_METHOD"]
+
+DEFAULT_METHOD = "curvature"
+#: returns per angular bin aimed for when building the ring
+POINTS_PER_BIN = 8
+#: ring size limits (bins); at least 2 x max_vertices are used
+MIN_BINS, MAX_BINS = 24, 360
+#: curvature stencil half-width on the ring, as a fraction of the ring size
+STENCIL_FRACTION = 1.0 / 48.0
+#: placement weight: ds (1 + KP_GAIN |dk/ds| (L / 2pi)^2)^(1/3). A biarc
+#: reproduces constant curvature exactly, so its error grows with the change of
+#: curvature along an edge (~ |dk/ds| h^3): vertex density ~ |dk/ds|^(1/3).
+#: The 1 keeps vertices on stretches of steady curvature. Gain measured on the
+#: test shapes (0.03-0.3 within 5 %; 0.03 best on the superellipse).
+KP_GAIN = 0.03
+#: box-filter width (ring points) applied to curvature and its derivative
+SMOOTH = 7
+#: phases of the vertex comb tried by select_weighted
+PHASES = 4
+
+
+def boundary_ring(points, nbins: int | None = None, center=None):
+    """Order and denoise boundary returns: (M, 2) mean point of each non-empty
+    angular bin about ``center`` (default: the points' centroid), counter-clockwise,
+    and (M,) the number of returns in each."""
+    p = _as_points("points", points, min_rows=3)
+    c = p.mean(axis=0) if center is None else np.asarray(center, float)
+    if nbins is None:
+        nbins = int(np.clip(len(p) // POINTS_PER_BIN, MIN_BINS, MAX_BINS))
+    rel = p - c
+    th = np.arctan2(rel[:, 1], rel[:, 0])
+    b = np.minimum((th + np.pi) * (nbins / (2 * np.pi)), nbins - 1).astype(int)
+    n = np.bincount(b, minlength=nbins)
+    sx = np.bincount(b, weights=rel[:, 0], minlength=nbins)
+    sy = np.bincount(b, weights=rel[:, 1], minlength=nbins)
+    ok = n > 0
+    ring = c + np.stack([sx[ok], sy[ok]], 1) / n[ok, None]
+    return ring, n[ok]
+
+
+def _cumlen(ring):
+    seg = np.hypot(*(np.roll(ring, -1, axis=0) - ring).T)
+    return np.concatenate([[0.0], np.cumsum(seg)]), seg
+
+
+def ring_curvature(ring, h: int | None = None):
+    """(M,) signed curvature (1/m) at each ring point: the circle through the
+    points h places before and after it (a wide stencil averages the noise)."""
+    m = len(ring)
+    if h is None:
+        h = max(1, int(round(m * STENCIL_FRACTION)))
+    a = np.roll(ring, h, axis=0)
+    b = np.roll(ring, -h, axis=0)
+    u, w = ring - a, b - ring
+    cross = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
+    la, lb = np.hypot(*u.T), np.hypot(*w.T)
+    lc = np.hypot(*(b - a).T)
+    den = la * lb * lc
+    return np.where(den > 0, 2.0 * cross / np.where(den > 0, den, 1.0), 0.0)
+
+
+def _interp_ring(ring, s, targets):
+    closed = np.vstack([ring, ring[:1]])
+    return np.stack([np.interp(targets, s, closed[:, 0]), np.interp(targets, s, closed[:, 1])], 1)
+
+
+def _smooth(x, w=SMOOTH):
+    pad = w // 2
+    return np.convolve(np.r_[x[-pad:], x, x[:pad]], np.ones(w) / w, "same")[pad:-pad]
+
+
+def select_weighted(ring, max_vertices: int = 20, gain: float = KP_GAIN):
+    """At most ``max_vertices`` points on an ordered ring (M, 2), uniform in the
+    weighted length w = integral (1 + gain |dk/ds| (L/2pi)^2)^(1/3) ds."""
+    s, seg = _cumlen(ring)
+    total = s[-1]
+    k = _smooth(ring_curvature(ring))
+    kp = _smooth(np.abs(np.roll(k, -1) - k) / np.maximum(seg, 1e-12 * total))
+    dens = (1.0 + gain * kp * (total / (2 * np.pi)) ** 2) ** (1.0 / 3.0)
+    w = np.concatenate([[0.0], np.cumsum(dens * seg)])
+    n = min(max_vertices, len(ring))
+    best, best_cost = None, np.inf
+    # the phase of the vertex comb matters (a vertex on or beside a bend):
+    # try a few and keep the one whose splinegon fits the ring best
+    for j in range(PHASES):
+        targets_w = np.mod(w[-1] * (np.arange(n) + j / PHASES) / n, w[-1])
+        v = _interp_ring(ring, s, np.interp(targets_w, w, s))
+        try:
+            sg = Splinegon.from_vertices(v)
+        except ValueError:
+            continue
+        d = sg.distance(ring)
+        cost = float(np.mean(d * d))
+        if cost < best_cost:
+            best, best_cost = v, cost
+    return best if best is not None else _interp_ring(ring, s, np.interp(
+        w[-1] * np.arange(n) / n, w, s))
+
+
+def select_paper(ring, max_vertices: int = 20):
+    """The paper's rule (IV-B) on an ordered ring (M, 2): repeatedly eliminate
+    vertices whose segment length or curvature is at or below a threshold, the
+    threshold raised step by step until at most ``max_vertices`` remain."""
+    idx = np.arange(len(ring))
+    _, seg0 = _cumlen(ring)
+    perim = seg0.sum()
+    l_ref = perim / max_vertices
+    k_ref = 2 * np.pi / perim             # mean |curvature| of a convex closed curve
+    f = 0.05
+    while len(idx) > max_vertices:
+        v = ring[idx]
+        seg = np.hypot(*(np.roll(v, -1, axis=0) - v).T)
+        # a vertex's segment: the shorter of its two edges
+        lmin = np.minimum(seg, np.roll(seg, 1))
+        k = np.abs(ring_curvature(v, h=1))
+        score = np.minimum(lmin / (f * l_ref), k / (f * k_ref))
+        cand = np.flatnonzero(score <= 1.0)
+        if len(cand) == 0:
+            f *= 1.25
+            continue
+        removed = np.zeros(len(idx), bool)
+        blocked = np.zeros(len(idx), bool)
+        for i in cand[np.argsort(score[cand])]:
+            if blocked[i]:
+                continue
+            removed[i] = True
+            blocked[i] = blocked[(i - 1) % len(idx)] = blocked[(i + 1) % len(idx)] = True
+            if len(idx) - removed.sum() <= max_vertices:
+                break
+        idx = idx[~removed]
+    return ring[idx]
+
+
+def select_vertices(points, max_vertices: int = 20, method: str = DEFAULT_METHOD):
+    """(N, 2) vertices, N <= ``max_vertices``, ordered counter-clockwise round
+    the boundary, from noisy unordered boundary points (K, 2) ENU m of one obstacle.
+
+    ``method``: "curvature" (default, curvature-weighted placement) or "paper"
+    (the paper's elimination rule). Raises ValueError for NaN/inf, a wrong
+    shape, fewer than 3 points or ``max_vertices`` < 3.
+    """
+    p = _as_points("points", points, min_rows=3)
+    if int(max_vertices) != max_vertices or max_vertices < 3:
+        raise ValueError(f"max_vertices must be an integer >= 3, got {max_vertices!r}")
+    nb = int(np.clip(len(p) // POINTS_PER_BIN, max(MIN_BINS, 2 * max_vertices),
+                     max(MAX_BINS, 2 * max_vertices)))
+    ring, _ = boundary_ring(p, nb)
+    if len(ring) < 3:
+        raise ValueError(f"points span fewer than 3 distinct directions about their centroid "
+                         f"({len(ring)} bins): not the boundary of an obstacle")
+    return select_from_ring(ring, int(max_vertices), method)
+
+
+def select_from_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD):
+    """Vertices (N, 2) from an already ordered, denoised ring (M, 2)."""
+    if method == "curvature":
+        return select_weighted(ring, max_vertices)
+    if method == "paper":
+        return select_paper(ring, max_vertices)
+    raise ValueError(f"method must be 'curvature' or 'paper', got {method!r}")
+
+
+def fit_splinegon(points, max_vertices: int = 20, method: str = DEFAULT_METHOD) -> Splinegon:
+    """Splinegon (ENU m) fitted to noisy unordered boundary points (K, 2) of one obstacle."""
+    return Splinegon.from_vertices(select_vertices(points, max_vertices, method))
