@@ -1,0 +1,685 @@
+"""The GPS/INS extended Kalman filter (paper section III), 2D at constant altitude.
+
+State (ENU, SI units), index in brackets::
+
+    [0] x, [1] y        position, m (east, north of the map origin)
+    [2] vx, [3] vy      ground velocity, m/s
+    [4] psi             heading, rad counter-clockwise from east
+    [5] bgy, [6] bgz    gyro biases, body FRD y and z, rad/s
+    [7] bax, [8] bay, [9] baz   accelerometer biases, body FRD, m/s^2
+
+The biases live in the body frame, where the sensor has them: levelled in a
+bank, the z accelerometer bias leaks into the horizontal and the y gyro bias
+into the yaw rate. A model with horizontal-only biases (tried first) was
+over-confident by a factor of ~2 in position after a 30 s GPS outage in
+turns, for exactly that reason.
+
+Prediction (the paper's INS mechanisation in the plane): each IMU sample's
+body FRD specific force is levelled with the autopilot's roll and pitch
+(ATTITUDE, extrapolated between messages with the body rates), so that in a
+banked, coordinated turn gravity and the centripetal acceleration separate
+as they do in a real IMU:
+
+    (u_x, u_y, .) = Ry(theta) Rx(phi) (f_frd - b_a)                    (E1)
+    a_E = cos(psi) u_x + sin(psi) u_y
+    a_N = sin(psi) u_x - cos(psi) u_y                                  (E2)
+    psi' = -((q - bgy) sin(phi) + (r - bgz) cos(phi)) / cos(theta)     (E3)
+    p' = v,  v' = a,  biases: random walks                             (E4)
+
+The mean is integrated at the IMU rate in scalar Python; the covariance is
+propagated by filterpy's ``ExtendedKalmanFilter.predict`` every
+``COV_STEPS`` IMU samples with the Jacobian of (E2)-(E4) over the batch
+(PX4's EKF2 likewise predicts the covariance below the IMU rate). Why:
+``bench/bench_replay.py`` measures filterpy's predict (F P F' + Q and two
+copies) at ~10-15 us; at 100 Hz and 20-50x real time once per sample it
+would cost more than the whole rest of the replay.
+
+Updates, through filterpy's ``ExtendedKalmanFilter.update`` (Joseph form):
+GPS position (with the fix's own time: h(x) = p - v dt), GPS velocity
+(ground speed and course), and the autopilot's yaw (ATTITUDE) at most every
+``YAW_FUSE_INTERVAL_S`` (its errors are correlated in time). Each innovation
+y with covariance S = H P H' + R is gated before fusion on its normalised
+innovation squared NIS = y' S^-1 y < ``GATE_SIGMA``^2 (5 sigma, as EKF2 and
+EKF3 gate GPS); a run of position rejections longer than
+``GPS_RESET_AFTER_S`` resets the position to GPS (EKF3's behaviour) and says
+so as an event. Without GPS it dead-reckons and the covariance grows.
+
+The 99 % position region is the circle of radius
+``bound_m = sqrt(chi2_2(0.99) * lambda_max(P_xy))``, which contains the
+99 % confidence ellipse.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from service.navigation.samples import AttitudeSample, ImuSample
+
+__all__ = ["EkfConfig", "GpsEkf", "Pose", "CHI2_2DOF_99", "GATE_SIGMA"]
+
+NX = 10
+IX, IY, IVX, IVY, IPSI, IBGY, IBGZ, IBAX, IBAY, IBAZ = range(NX)
+#: chi-square quantile, 2 degrees of freedom, p = 0.99
+CHI2_2DOF_99 = 9.21034037197618
+#: innovation gate in standard deviations (NIS < GATE_SIGMA^2)
+GATE_SIGMA = 5.0
+#: IMU samples per covariance propagation (10 Hz at a 100 Hz IMU; the heading
+#: turns by at most ~0.05 rad in a batch, so a first-order F over it is enough)
+COV_STEPS = 10
+#: an IMU step longer than this is a gap (counted), s
+IMU_GAP_S = 0.1
+#: without IMU for this long, GPS times propagate the state at constant velocity, s
+IMU_STALE_S = 0.25
+#: ATTITUDE older than this is not used to level the IMU, s
+ATTITUDE_STALE_S = 1.0
+#: GPS older than the state by more than this is dropped as late, s
+GPS_MAX_AGE_S = 0.5
+#: a run of position rejections this long resets the position to GPS, s (EKF3)
+GPS_RESET_AFTER_S = 5.0
+#: no GPS fused for this long: dead reckoning (event), s
+GPS_LOST_S = 1.0
+#: fuse the autopilot's yaw at most this often, s
+YAW_FUSE_INTERVAL_S = 0.5
+#: GPS course is meaningless below this ground speed, m/s
+MIN_COURSE_SPEED = 1.0
+#: pose history kept for pose_at, s
+HISTORY_S = 20.0
+#: pose_at may extrapolate this far beyond the newest state, s
+MAX_EXTRAPOLATE_S = 0.25
+#: GPS quality thresholds for the flags (m, count)
+GOOD_H_ACC_M = 5.0
+GOOD_SATELLITES = 6
+
+
+def _wrap(a: float) -> float:
+    return math.remainder(a, 2.0 * math.pi)
+
+
+def _wrap_residual(a, b):
+    return np.array([_wrap(float(a[0]) - float(b[0]))])
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    """Sensor noise model (1-sigma). Densities are per sqrt(Hz).
+
+    Defaults: a MEMS IMU on a small fixed-wing (vibration included) and an
+    autopilot attitude estimate good to a few tenths of a degree in roll and
+    pitch and a degree or two in yaw.
+    """
+
+    #: accelerometer white noise density, m/s^2/sqrt(Hz)
+    accel_noise: float = 0.006
+    #: gyro white noise density, rad/s/sqrt(Hz)
+    gyro_noise: float = 3e-4
+    #: roll/pitch error of ATTITUDE, rad, and its correlation time, s: it tilts
+    #: the levelled specific force by |f| * error (E1)
+    level_error: float = 0.004
+    level_error_tau: float = 0.04
+    #: bias random walks: gyro rad/s/sqrt(s), accel m/s^2/sqrt(s)
+    gyro_bias_walk: float = 2e-5
+    accel_bias_walk: float = 2e-4
+    #: initial bias uncertainty: gyro rad/s, accel m/s^2
+    gyro_bias_init: float = 0.01
+    accel_bias_init: float = 0.2
+    #: yaw of ATTITUDE as a measurement, rad (None: never fuse it)
+    yaw_sigma: float | None = 0.03
+    #: heading uncertainty when initialised from GPS course, rad
+    course_init_sigma: float = 0.3
+    #: accel noise density when no ATTITUDE levels the IMU, m/s^2/sqrt(Hz)
+    unlevelled_accel_noise: float = 1.0
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Estimated pose at time ``t`` (s): ENU position m, velocity m/s, heading rad.
+
+    ``cov`` (2, 2) m^2 position covariance; ``heading_var`` rad^2;
+    ``cov_pos_heading`` (2,) m rad cross-covariance of position and heading.
+    """
+
+    t: float
+    x: float
+    y: float
+    heading: float
+    vx: float
+    vy: float
+    cov: np.ndarray
+    heading_var: float
+    cov_pos_heading: np.ndarray
+
+    @property
+    def bound_m(self) -> float:
+        """Radius (m) of the circle holding the 99 % position region."""
+        return region_radius(self.cov)
+
+
+def region_radius(cov: np.ndarray) -> float:
+    """99 % position region radius (m) of a (2, 2) ENU covariance (m^2)."""
+    a, b, c = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    lmax = 0.5 * (a + c) + math.sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
+    return math.sqrt(CHI2_2DOF_99 * max(lmax, 0.0))
+
+
+class _Filter(ExtendedKalmanFilter):
+    """filterpy's EKF with the mean integrated outside (at the IMU rate)."""
+
+    def predict_x(self, u=0):
+        pass
+
+
+class GpsEkf:
+    """The GPS/INS EKF. Pure: samples in (their own times), estimates out.
+
+    Feed ``imu(ImuSample)``, ``attitude(AttitudeSample)`` and
+    ``gps(t, pos_enu, vel_enu, h_acc, v_acc, fix_ok, satellites)`` in any
+    order; it is initialised by the first good GPS fix. ``events`` collects
+    dicts ``{t, kind, ...}``; ``counters`` the fused / rejected / dropped
+    counts per sensor; ``status()`` the estimator_status-like view.
+    """
+
+    def __init__(self, config: EkfConfig | None = None) -> None:
+        self.cfg = config or EkfConfig()
+        c = self.cfg
+        self._q_acc = c.accel_noise ** 2
+        self._q_gyro = c.gyro_noise ** 2
+        self._q_bg = c.gyro_bias_walk ** 2
+        self._q_ba = c.accel_bias_walk ** 2
+        self._q_level_per_g2 = c.level_error ** 2 * c.level_error_tau
+        self.f = _Filter(dim_x=NX, dim_z=2)
+        self.f.x = np.zeros(NX)
+        self.initialized = False
+        self.counters: Counter = Counter()
+        self.events: list[dict] = []
+        #: (t, sensor, nis, test_ratio, fused) for every gated innovation
+        self.innovations: list[tuple] = []
+        self._nis_sum: Counter = Counter()
+        self.last_innovation: dict[str, list[float]] = {}
+        self.last_test_ratio: dict[str, float] = {}
+        self._t = -math.inf          # time of the mean
+        self._imu_t = -math.inf      # time of the last IMU sample
+        self._s = [0.0] * NX         # the mean, as floats
+        self._att: AttitudeSample | None = None
+        #: batch sums for the covariance step: dt, u_x dt, u_y dt, levelling terms dt
+        self._acc = [0.0] * 10
+        self._acc_n = 0
+        self._acc_unlevelled = 0.0
+        self._hist_t: list[float] = []
+        self._hist: list[tuple] = []
+        self._last_gps_t = -math.inf
+        self._last_pos_fused_t = -math.inf
+        self._reject_since: float | None = None
+        self._vel_reject_since: float | None = None
+        self._last_yaw_fused_t = -math.inf
+        self._dead_reckoning = False
+        self._gps_quality = {"fix_ok": False, "h_acc_ok": False, "sats_ok": False}
+        self._last_h_acc = math.nan
+
+    # ------------------------------------------------------------------
+    # prediction
+    # ------------------------------------------------------------------
+    def attitude(self, s: AttitudeSample) -> None:
+        """Take the autopilot's roll/pitch (to level the IMU) and yaw (a measurement)."""
+        a = self._att
+        if a is not None and s.t <= a.t:
+            self.counters["attitude:late"] += 1
+            return
+        self._att = s
+        yaw_sigma = self.cfg.yaw_sigma
+        if (self.initialized and yaw_sigma is not None
+                and s.t - self._last_yaw_fused_t >= YAW_FUSE_INTERVAL_S
+                and abs(s.t - self._t) <= GPS_MAX_AGE_S):
+            self._fuse_yaw(s.t, s.yaw, yaw_sigma)
+
+    def imu(self, s: ImuSample) -> None:
+        """Propagate the mean with one IMU sample (body FRD, m/s^2 and rad/s)."""
+        t = s.t
+        last = self._imu_t
+        if t <= last:
+            self.counters["imu:late" if t < last else "imu:duplicate"] += 1
+            return
+        ax, ay, az = s.accel_frd.tolist()
+        gx, gy, gz = s.gyro_frd.tolist()
+        self._imu_t = t
+        if not self.initialized:
+            return
+        dt = t - self._t
+        if dt <= 0.0:
+            return
+        if dt > IMU_GAP_S:
+            self.counters["imu:gap"] += 1
+        st = self._s
+        psi = st[4]
+        att = self._att
+        if att is None or t - att.t > ATTITUDE_STALE_S:
+            self.counters["imu:unlevelled"] += 1
+            self._acc_unlevelled += dt
+            ux = uy = 0.0
+            rate = 0.0
+            cphi, sphi, cth, sth = 1.0, 0.0, 1.0, 0.0
+        else:
+            phi, th = att.roll, att.pitch
+            da = t - att.t
+            if da != 0.0:
+                # Euler-angle rates from body rates, to extrapolate between ATTITUDEs
+                sp, cp = math.sin(phi), math.cos(phi)
+                phi += (gx + (gy * sp + gz * cp) * math.tan(th)) * da
+                th += (gy * cp - gz * sp) * da
+            cphi, sphi, cth, sth = math.cos(phi), math.sin(phi), math.cos(th), math.sin(th)
+            ax -= st[7]
+            ay -= st[8]
+            az -= st[9]
+            uy = cphi * ay - sphi * az                                   # (E1)
+            ux = cth * ax + sth * (sphi * ay + cphi * az)
+            rate = -((gy - st[5]) * sphi + (gz - st[6]) * cphi) / cth    # (E3)
+        pm = psi + 0.5 * rate * dt
+        c, sn = math.cos(pm), math.sin(pm)
+        aE = c * ux + sn * uy                                            # (E2)
+        aN = sn * ux - c * uy
+        vx, vy = st[2], st[3]
+        h = 0.5 * dt * dt
+        st[0] += vx * dt + aE * h                                        # (E4)
+        st[1] += vy * dt + aN * h
+        st[2] = vx + aE * dt
+        st[3] = vy + aN * dt
+        psi += rate * dt
+        if psi > math.pi:
+            psi -= 2.0 * math.pi
+        elif psi < -math.pi:
+            psi += 2.0 * math.pi
+        st[4] = psi
+        self._t = t
+        acc = self._acc
+        acc[0] += dt
+        acc[1] += ux * dt
+        acc[2] += uy * dt
+        acc[3] += sphi * dt
+        acc[4] += cphi * dt
+        acc[5] += cth * dt
+        acc[6] += sth * sphi * dt
+        acc[7] += sth * cphi * dt
+        acc[8] += sphi / cth * dt
+        acc[9] += cphi / cth * dt
+        self._acc_n += 1
+        if self._acc_n >= COV_STEPS:
+            self._flush()
+
+    def _coast_to(self, t: float) -> None:
+        """Propagate at constant velocity to ``t`` (no IMU): mean and covariance."""
+        dt = t - self._t
+        if dt <= 0.0:
+            return
+        self._flush()
+        st = self._s
+        st[0] += st[2] * dt
+        st[1] += st[3] * dt
+        self._t = t
+        self._acc = [dt, 0.0, 0.0, 0.0, dt, dt, 0.0, 0.0, 0.0, dt]
+        self._acc_unlevelled = dt
+        self._acc_n = 1
+        self._flush()
+        self.counters["imu:coast"] += 1
+
+    def _flush(self) -> None:
+        """Propagate the covariance over the accumulated IMU batch (filterpy predict).
+
+        The Jacobian of (E1)-(E4) uses the batch means of the levelled
+        specific force and of the levelling terms.
+        """
+        acc = self._acc
+        dt = acc[0]
+        if dt <= 0.0:
+            self._record()
+            return
+        k = 1.0 / dt
+        ux, uy, sphi, cphi, cth, ssp, scp, kgy, kgz = (v * k for v in acc[1:10])
+        st = self._s
+        psi = st[4]
+        c, s = math.cos(psi), math.sin(psi)
+        jE = -s * ux + c * uy       # d a_E / d psi
+        jN = c * ux + s * uy        # d a_N / d psi
+        h = 0.5 * dt * dt
+        F = np.eye(NX)
+        F[0, 2] = F[1, 3] = dt
+        F[2, 4] = jE * dt
+        F[3, 4] = jN * dt
+        F[0, 4] = jE * h
+        F[1, 4] = jN * h
+        # gyro biases: d psi' / d bgy = sin(phi)/cos(theta), d psi' / d bgz = cos(phi)/cos(theta)
+        F[4, 5] = kgy * dt
+        F[4, 6] = kgz * dt
+        F[2, 5] = jE * kgy * h
+        F[3, 5] = jN * kgy * h
+        F[2, 6] = jE * kgz * h
+        F[3, 6] = jN * kgz * h
+        # accel biases: d u / d b_a = -(levelling rows), then rotated to ENU (E2)
+        lx = (cth, ssp, scp)
+        ly = (0.0, cphi, -sphi)
+        for j in range(3):
+            dE = -(c * lx[j] + s * ly[j])
+            dN = -(s * lx[j] - c * ly[j])
+            F[2, 7 + j] = dE * dt
+            F[3, 7 + j] = dN * dt
+            F[0, 7 + j] = dE * h
+            F[1, 7 + j] = dN * h
+        fh2 = ux * ux + uy * uy + 96.17  # |f|^2 incl. gravity, for the levelling error
+        qa = self._q_acc + self._q_level_per_g2 * fh2
+        if self._acc_unlevelled > 0.0:
+            qa += self.cfg.unlevelled_accel_noise ** 2 * self._acc_unlevelled / dt
+        Q = np.zeros((NX, NX))
+        qv = qa * dt
+        qp = qa * dt ** 3 / 3.0
+        qpv = qa * h
+        Q[0, 0] = Q[1, 1] = qp
+        Q[2, 2] = Q[3, 3] = qv
+        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = qpv
+        Q[4, 4] = self._q_gyro * dt
+        Q[5, 5] = Q[6, 6] = self._q_bg * dt
+        Q[7, 7] = Q[8, 8] = Q[9, 9] = self._q_ba * dt
+        f = self.f
+        f.F = F
+        f.Q = Q
+        f.predict()
+        self._acc = [0.0] * 10
+        self._acc_unlevelled = 0.0
+        self._acc_n = 0
+        self._record()
+        if not self._dead_reckoning and self._t - self._last_pos_fused_t > GPS_LOST_S:
+            self._dead_reckoning = True
+            self.events.append({"t": self._t, "kind": "gps_lost",
+                                "since": self._last_pos_fused_t})
+
+    def _record(self) -> None:
+        st = self._s
+        P = self.f.P
+        t = self._t
+        if self._hist_t and t <= self._hist_t[-1]:
+            self._hist_t.pop()
+            self._hist.pop()
+        self._hist_t.append(t)
+        self._hist.append((st[0], st[1], st[4], st[2], st[3], P[0, 0], P[0, 1], P[1, 1],
+                           P[4, 4], P[0, 4], P[1, 4]))
+        if t - self._hist_t[0] > 2 * HISTORY_S:
+            k = bisect_left(self._hist_t, t - HISTORY_S)
+            del self._hist_t[:k]
+            del self._hist[:k]
+
+    # ------------------------------------------------------------------
+    # updates
+    # ------------------------------------------------------------------
+    def _sync_in(self) -> None:
+        self.f.x = np.array(self._s)
+
+    def _sync_out(self) -> None:
+        s = self.f.x.tolist()
+        s[4] = _wrap(s[4])
+        self._s = s
+
+    def _gate(self, sensor: str, t: float, y: np.ndarray, H: np.ndarray, R: np.ndarray):
+        """NIS and test ratio of an innovation; records them. Returns (nis, ok)."""
+        P = self.f.P
+        S = H @ P @ H.T + R
+        nis = float(y @ np.linalg.solve(S, y))
+        ratio = nis / GATE_SIGMA ** 2
+        ok = math.isfinite(nis) and ratio < 1.0
+        self.last_innovation[sensor] = y.tolist()
+        self.last_test_ratio[sensor] = ratio
+        self.innovations.append((t, sensor, nis, ratio, ok))
+        self.counters[sensor + (":fused" if ok else ":rejected")] += 1
+        if ok:
+            self._nis_sum[sensor] += nis
+        return nis, ok
+
+    def _fuse_yaw(self, t: float, yaw: float, sigma: float) -> None:
+        self._flush()
+        H = np.zeros((1, NX))
+        H[0, IPSI] = 1.0
+        R = np.array([[sigma * sigma]])
+        y = np.array([_wrap(yaw - self._s[IPSI])])
+        _, ok = self._gate("yaw", t, y, H, R)
+        if not ok:
+            return
+        self._sync_in()
+        self.f.update(np.array([yaw]), lambda x: H, lambda x: x[IPSI:IPSI + 1], R=R,
+                      residual=_wrap_residual)
+        self._sync_out()
+        self._last_yaw_fused_t = t
+        self._record()
+
+    def gps(self, t: float, pos, vel, h_acc: float, v_acc: float,
+            fix_ok: bool = True, satellites: int = -1) -> None:
+        """Fuse one GPS fix at its own time ``t`` (s).
+
+        ``pos`` (2,) ENU m; ``vel`` (2,) ENU m/s or None when the course is
+        unknown; ``h_acc`` m and ``v_acc`` m/s 1-sigma per axis.
+        """
+        self._gps_quality = {"fix_ok": bool(fix_ok), "h_acc_ok": h_acc <= GOOD_H_ACC_M,
+                             "sats_ok": satellites < 0 or satellites >= GOOD_SATELLITES}
+        self._last_h_acc = h_acc
+        if not fix_ok:
+            self.counters["gps:no_fix"] += 1
+            return
+        if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and h_acc > 0 and math.isfinite(h_acc)):
+            self.counters["gps:bad"] += 1
+            return
+        if t <= self._last_gps_t:
+            self.counters["gps:late" if t < self._last_gps_t else "gps:duplicate"] += 1
+            return
+        if not self.initialized:
+            self._initialise(t, pos, vel, h_acc, v_acc)
+            self._last_gps_t = t
+            return
+        if t < self._t - GPS_MAX_AGE_S:
+            self.counters["gps:late"] += 1
+            return
+        self._last_gps_t = t
+        if t > max(self._imu_t, self._t) + IMU_STALE_S:
+            self._coast_to(t)
+        self._flush()
+        lag = self._t - t          # the fix is this much older than the state
+        # position, at the fix's time: h(x) = p - v * lag
+        H = np.zeros((2, NX))
+        H[0, IX] = H[1, IY] = 1.0
+        H[0, IVX] = H[1, IVY] = -lag
+        R = np.eye(2) * (h_acc * h_acc)
+        z = np.asarray(pos, float)
+        st = self._s
+        y = z - np.array([st[0] - st[2] * lag, st[1] - st[3] * lag])
+        _, ok = self._gate("gps_pos", t, y, H, R)
+        if ok:
+            self._update(z, H, R)
+            self._reject_since = None
+            self._last_pos_fused_t = t
+            if self._dead_reckoning:
+                self._dead_reckoning = False
+                self.events.append({"t": t, "kind": "gps_recovered"})
+        else:
+            if self._reject_since is None:
+                self._reject_since = t
+                self.events.append({"t": t, "kind": "gps_glitch",
+                                    "test_ratio": self.last_test_ratio["gps_pos"]})
+            elif t - self._reject_since >= GPS_RESET_AFTER_S:
+                self._reset_position(t, z, h_acc, lag)
+        if vel is not None and math.isfinite(vel[0]) and math.isfinite(vel[1]) and v_acc > 0:
+            Hv = np.zeros((2, NX))
+            Hv[0, IVX] = Hv[1, IVY] = 1.0
+            Rv = np.eye(2) * (v_acc * v_acc)
+            zv = np.asarray(vel, float)
+            yv = zv - np.array([self._s[2], self._s[3]])
+            _, okv = self._gate("gps_vel", t, yv, Hv, Rv)
+            if okv:
+                self._update(zv, Hv, Rv)
+                self._vel_reject_since = None
+            elif self._vel_reject_since is None:
+                self._vel_reject_since = t
+            elif t - self._vel_reject_since >= GPS_RESET_AFTER_S:
+                self._reset_velocity(t, zv, v_acc)
+        self._record()
+
+    def _update(self, z, H, R) -> None:
+        self._sync_in()
+        self.f.update(z, lambda x: H, lambda x: H @ x, R=R)
+        self._sync_out()
+
+    def _reset_position(self, t, z, h_acc, lag) -> None:
+        """EKF3-style: after a long run of rejections, trust GPS again."""
+        st = self._s
+        old = (st[0], st[1])
+        st[0] = float(z[0]) + st[2] * lag
+        st[1] = float(z[1]) + st[3] * lag
+        P = self.f.P
+        P[0:2, :] = 0.0
+        P[:, 0:2] = 0.0
+        P[0, 0] = P[1, 1] = h_acc * h_acc
+        self._reject_since = None
+        self._last_pos_fused_t = t
+        self._dead_reckoning = False
+        self.counters["gps_pos:reset"] += 1
+        self.events.append({"t": t, "kind": "gps_reset",
+                            "jump_m": math.hypot(st[0] - old[0], st[1] - old[1])})
+
+    def _reset_velocity(self, t, zv, v_acc) -> None:
+        st = self._s
+        st[2], st[3] = float(zv[0]), float(zv[1])
+        P = self.f.P
+        P[2:4, :] = 0.0
+        P[:, 2:4] = 0.0
+        P[2, 2] = P[3, 3] = v_acc * v_acc
+        self._vel_reject_since = None
+        self.counters["gps_vel:reset"] += 1
+        self.events.append({"t": t, "kind": "gps_velocity_reset"})
+
+    def _initialise(self, t, pos, vel, h_acc, v_acc) -> None:
+        c = self.cfg
+        P = np.zeros((NX, NX))
+        st = [float(pos[0]), float(pos[1])] + [0.0] * (NX - 2)
+        P[0, 0] = P[1, 1] = h_acc * h_acc
+        if vel is not None and math.isfinite(vel[0]) and math.isfinite(vel[1]):
+            st[2], st[3] = float(vel[0]), float(vel[1])
+            P[2, 2] = P[3, 3] = v_acc * v_acc
+        else:
+            P[2, 2] = P[3, 3] = 100.0
+        a = self._att
+        if a is not None and abs(a.t - t) < ATTITUDE_STALE_S and c.yaw_sigma is not None:
+            st[4] = a.yaw
+            P[4, 4] = c.yaw_sigma ** 2
+        elif vel is not None and math.hypot(vel[0], vel[1]) > MIN_COURSE_SPEED:
+            st[4] = math.atan2(vel[1], vel[0])
+            P[4, 4] = c.course_init_sigma ** 2
+        else:
+            P[4, 4] = math.pi ** 2
+        P[5, 5] = P[6, 6] = c.gyro_bias_init ** 2
+        P[7, 7] = P[8, 8] = P[9, 9] = c.accel_bias_init ** 2
+        self._s = st
+        self.f.x = np.array(st)
+        self.f.P = P
+        self._t = t
+        self.initialized = True
+        self._last_pos_fused_t = t
+        self.counters["gps_pos:init"] += 1
+        self.events.append({"t": t, "kind": "ekf_initialised"})
+        self._record()
+
+    # ------------------------------------------------------------------
+    # outputs
+    # ------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        """Time (s) of the newest estimate."""
+        return self._t
+
+    def pose(self) -> Pose | None:
+        """The newest pose (covariance propagated to it), or None before initialisation."""
+        if not self.initialized:
+            return None
+        self._flush()
+        return self._pose_from(self._t, self._hist[-1])
+
+    @staticmethod
+    def _pose_from(t, h) -> Pose:
+        x, y, psi, vx, vy, pxx, pxy, pyy, pss, pxs, pys = h
+        return Pose(t, x, y, psi, vx, vy, np.array([[pxx, pxy], [pxy, pyy]]), pss,
+                    np.array([pxs, pys]))
+
+    def pose_at(self, t: float) -> Pose | None:
+        """Pose at time ``t`` (s) inside the history window, interpolated; None outside.
+
+        A ``t`` up to ``MAX_EXTRAPOLATE_S`` past the newest state is
+        extrapolated at constant velocity.
+        """
+        if not self.initialized:
+            return None
+        ht = self._hist_t
+        if t > ht[-1] and self._acc_n:
+            self._flush()
+        if t >= ht[-1]:
+            dt = t - ht[-1]
+            if dt > MAX_EXTRAPOLATE_S:
+                return None
+            h = self._hist[-1]
+            if dt == 0.0:
+                return self._pose_from(t, h)
+            x, y, psi, vx, vy, *rest = h
+            return self._pose_from(t, (x + vx * dt, y + vy * dt, psi, vx, vy, *rest))
+        k = bisect_left(ht, t)
+        if k == 0:
+            return None
+        t0, t1 = ht[k - 1], ht[k]
+        a = (t - t0) / (t1 - t0)
+        h0, h1 = self._hist[k - 1], self._hist[k]
+        dpsi = _wrap(h1[2] - h0[2])
+        vals = [u + a * (v - u) for u, v in zip(h0, h1)]
+        vals[2] = _wrap(h0[2] + a * dpsi)
+        return self._pose_from(t, tuple(vals))
+
+    @property
+    def bound_m(self) -> float:
+        """99 % position region radius (m) at the newest time; inf before initialisation."""
+        p = self.pose()
+        return math.inf if p is None else p.bound_m
+
+    @property
+    def dead_reckoning(self) -> bool:
+        """True while no GPS position has been fused for ``GPS_LOST_S``."""
+        return self._dead_reckoning
+
+    def state_vector(self) -> np.ndarray:
+        """(10,) the mean [x, y, vx, vy, psi, bgy, bgz, bax, bay, baz] (ENU / body FRD, SI)."""
+        return np.array(self._s)
+
+    def covariance(self) -> np.ndarray:
+        """(10, 10) covariance at the newest time."""
+        self._flush()
+        return self.f.P.copy()
+
+    def status(self) -> dict:
+        """Observability, as PX4's estimator_status: JSON-able dict."""
+        fused = {}
+        for sensor in ("gps_pos", "gps_vel", "yaw"):
+            n_f = self.counters[sensor + ":fused"]
+            fused[sensor] = {
+                "fused": n_f,
+                "rejected": self.counters[sensor + ":rejected"],
+                "mean_nis": (self._nis_sum[sensor] / n_f) if n_f else None,
+                "innovation": self.last_innovation.get(sensor),
+                "test_ratio": self.last_test_ratio.get(sensor),
+            }
+        st = self._s
+        return {
+            "t": self._t if self.initialized else None,
+            "initialized": self.initialized,
+            "dead_reckoning": self._dead_reckoning,
+            "gps_glitching": self._reject_since is not None,
+            "gps_quality": dict(self._gps_quality, h_acc=self._last_h_acc),
+            "bound_m": self.bound_m if self.initialized else None,
+            "gyro_bias_frd": [None, st[IBGY], st[IBGZ]],
+            "accel_bias_frd": [st[IBAX], st[IBAY], st[IBAZ]],
+            "sensors": fused,
+            "counters": dict(self.counters),
+        }

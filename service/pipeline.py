@@ -1,0 +1,264 @@
+"""Samples -> EKF -> world-frame laser returns -> obstacle map. Pure.
+
+The one place where navigation meets mapping, shared by ``splinegon
+replay`` and the live service: feed it telemetry samples (from
+``service.telemetry``) in the order they arrived; it runs the GPS/INS EKF,
+turns every scan into ENU returns with the pose interpolated at the scan's
+own time, gives each return its 1-sigma horizontal uncertainty, and adds
+them to ``mapping.ObstacleMap``. No clock, no I/O: times are the samples'.
+
+Per-return uncertainty (first-order, ENU): a return at range r and absolute
+bearing a = psi + b lies at p + r u(a), u = (cos a, sin a), n = (-sin a, cos a):
+
+    C = P_pp + r^2 var(psi) n n' + sigma_r^2 u u' + r (P_p,psi n' + n P_p,psi')   (P1)
+    sigma = sqrt(lambda_max(C))                                                  (P2)
+
+The largest eigenvalue is taken so that the scalar sigma never understates
+the error in any direction.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+import pymap3d
+
+from service.navigation.ekf import EkfConfig, GpsEkf
+from service.navigation.samples import (
+    AttitudeSample,
+    GlobalPositionSample,
+    GpsSample,
+    ImuSample,
+    ScanSample,
+)
+
+__all__ = ["Pipeline", "TRAJECTORY_HEADER", "DEFAULT_RANGE_SIGMA_M"]
+
+#: trajectory.csv header (CONTRACT)
+TRAJECTORY_HEADER = ("t", "lat", "lon", "x", "y", "heading", "sigma_x", "sigma_y")
+#: laser range noise when the message does not give one, m (the CONTRACT world default)
+DEFAULT_RANGE_SIGMA_M = 0.1
+#: OBSTACLE_DISTANCE reports whole centimetres: quantisation sigma, m
+RANGE_QUANT_SIGMA_M = 0.01 / math.sqrt(12.0)
+#: the first fix taken as the origin must be at least this good (m)
+ORIGIN_MAX_H_ACC_M = 10.0
+#: returns are not mapped while the position is this uncertain (1-sigma, m)
+MAX_SCAN_POS_SIGMA_M = 20.0
+#: shared empty result of the hot path (never mutated)
+_NO_EVENTS: list = []
+#: one trajectory row per this much time, s
+TRAJECTORY_INTERVAL_S = 0.1
+
+
+class Pipeline:
+    """Estimation and mapping over telemetry samples (see the module docstring).
+
+    ``origin``: (lat deg, lon deg, alt m AMSL) of the map frame, or None to
+    take the first good GPS fix. ``map_config``: a ``mapping.MapConfig`` or
+    None for its defaults. ``mapping=False`` runs the navigation only (no
+    obstacle map; scans are counted and dropped).
+    """
+
+    def __init__(self, origin=None, map_config=None, *, ekf_config: EkfConfig | None = None,
+                 mapping: bool = True, range_sigma: float = DEFAULT_RANGE_SIGMA_M,
+                 trajectory_interval: float = TRAJECTORY_INTERVAL_S) -> None:
+        self.origin = None if origin is None else tuple(float(v) for v in origin)
+        self.ekf = GpsEkf(ekf_config)
+        self.range_sigma = float(range_sigma)
+        self.trajectory_interval = float(trajectory_interval)
+        self.map = None
+        if mapping:
+            from mapping import MapConfig, ObstacleMap
+
+            self.map = ObstacleMap(config=map_config if map_config is not None else MapConfig())
+        self.counters: Counter = Counter()
+        self._n_imu = 0
+        self.all_events: list[dict] = []
+        self._ekf_events_seen = 0
+        self._rows: list[tuple] = []
+        self._last_row_t = -math.inf
+        self._last_scan_t: dict[str, float] = {}
+        self.autopilot_position: GlobalPositionSample | None = None
+        self._dispatch = {
+            ImuSample: self._imu,
+            AttitudeSample: self._attitude,
+            GpsSample: self._gps,
+            ScanSample: self._scan,
+            GlobalPositionSample: self._global_position,
+        }
+
+    # -- input ------------------------------------------------------------
+    def feed(self, sample) -> list[dict]:
+        """Take one sample; return the events it caused (dicts ``{t, kind, ...}``)."""
+        handler = self._dispatch.get(type(sample))
+        if handler is None:
+            raise TypeError(f"Pipeline.feed: not a telemetry sample: {type(sample).__name__}")
+        out = handler(sample)
+        ev = self.ekf.events
+        if len(ev) == self._ekf_events_seen and not out:
+            return []
+        if len(ev) > self._ekf_events_seen:
+            new = ev[self._ekf_events_seen:]
+            self._ekf_events_seen = len(ev)
+            out = new + out if out else list(new)
+        if out:
+            self.all_events.extend(out)
+        return out
+
+    def _imu(self, s: ImuSample) -> list:
+        # the hot path (100 Hz and up): no Counter here, see ``stats``
+        self._n_imu += 1
+        ekf = self.ekf
+        ekf.imu(s)
+        if ekf._t - self._last_row_t >= self.trajectory_interval and ekf.initialized:
+            self._row()
+        return _NO_EVENTS
+
+    def _attitude(self, s: AttitudeSample) -> list:
+        self.counters["attitude"] += 1
+        self.ekf.attitude(s)
+        return []
+
+    def _global_position(self, s: GlobalPositionSample) -> list:
+        self.counters["global_position"] += 1
+        self.autopilot_position = s
+        return []
+
+    def _gps(self, s: GpsSample) -> list:
+        self.counters["gps"] += 1
+        out = []
+        fix_ok = s.fix_type >= 3
+        if not fix_ok:
+            self.ekf.gps(s.t, (math.nan, math.nan), None, s.h_acc, s.v_acc, False, s.satellites)
+            return out
+        if self.origin is None:
+            if s.h_acc > ORIGIN_MAX_H_ACC_M:
+                self.counters["gps:origin_wait"] += 1
+                return out
+            self.origin = (s.lat, s.lon, s.alt)
+            out.append({"t": s.t, "kind": "origin_set", "lat": s.lat, "lon": s.lon, "alt": s.alt})
+        e, n, _ = pymap3d.geodetic2enu(s.lat, s.lon, s.alt, *self.origin)
+        vel = None
+        if math.isfinite(s.speed) and math.isfinite(s.course):
+            vel = (s.speed * math.cos(s.course), s.speed * math.sin(s.course))
+        self.ekf.gps(s.t, (float(e), float(n)), vel, s.h_acc, s.v_acc, True, s.satellites)
+        return out
+
+    def _scan(self, s: ScanSample) -> list:
+        self.counters["scan"] += 1
+        if self.map is None:
+            self.counters["scan:no_map"] += 1
+            return []
+        last = self._last_scan_t.get(s.source)
+        if last is not None and s.t <= last:
+            self.counters["scan:late"] += 1
+            return []
+        pose = self.ekf.pose_at(s.t)
+        if pose is None:
+            self.counters["scan:no_pose"] += 1
+            return []
+        if math.sqrt(max(pose.cov[0, 0], pose.cov[1, 1])) > MAX_SCAN_POS_SIGMA_M:
+            self.counters["scan:pose_too_uncertain"] += 1
+            return []
+        self._last_scan_t[s.source] = s.t
+        pts, sigma = self.returns(pose, s)
+        if len(pts) == 0:
+            self.counters["scan:empty"] += 1
+            return []
+        self.counters["returns"] += len(pts)
+        events = self.map.add_scan(s.t, np.array([pose.x, pose.y]), pts, sigma)
+        return [{"t": ev.t, "kind": ev.kind, "obstacle_id": ev.obstacle_id} for ev in events]
+
+    def returns(self, pose, s: ScanSample) -> tuple[np.ndarray, np.ndarray]:
+        """ENU returns (K, 2) m of scan ``s`` seen from ``pose``, and their 1-sigma (K,) m (P1, P2)."""
+        r = s.ranges
+        ok = np.isfinite(r)
+        if not ok.any():
+            return np.empty((0, 2)), np.empty(0)
+        r = r[ok]
+        a = s.bearings[ok] if s.absolute else s.bearings[ok] + pose.heading
+        ca, sa = np.cos(a), np.sin(a)
+        pts = np.empty((len(r), 2))
+        pts[:, 0] = pose.x + r * ca
+        pts[:, 1] = pose.y + r * sa
+        sr = s.range_sigma if math.isfinite(s.range_sigma) else self.range_sigma
+        sr2 = sr * sr + RANGE_QUANT_SIGMA_M ** 2
+        P = pose.cov
+        hv = 0.0 if s.absolute else pose.heading_var
+        cph = pose.cov_pos_heading if not s.absolute else np.zeros(2)
+        # n = (-sin a, cos a), u = (cos a, sin a)                               (P1)
+        r2h = r * r * hv
+        cxx = P[0, 0] + r2h * sa * sa + sr2 * ca * ca - 2.0 * r * cph[0] * sa
+        cyy = P[1, 1] + r2h * ca * ca + sr2 * sa * sa + 2.0 * r * cph[1] * ca
+        cxy = P[0, 1] - r2h * sa * ca + sr2 * sa * ca + r * (cph[0] * ca - cph[1] * sa)
+        lmax = 0.5 * (cxx + cyy) + np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
+        return pts, np.sqrt(lmax)                                              # (P2)
+
+    # -- output ----------------------------------------------------------
+    def _row(self) -> None:
+        p = self.ekf.pose()
+        self._last_row_t = p.t
+        self._rows.append((p.t, p.x, p.y, p.heading, math.sqrt(p.cov[0, 0]), math.sqrt(p.cov[1, 1]),
+                           p.cov[0, 1], p.vx, p.vy))
+
+    def pose(self):
+        """(x m, y m, heading rad, cov (2, 2) m^2) ENU at the newest time, or None."""
+        p = self.ekf.pose()
+        if p is None:
+            return None
+        return p.x, p.y, p.heading, p.cov
+
+    def state(self) -> dict:
+        """The ``splinegon/<v>/state`` payload (CONTRACT keys, plus estimator extras)."""
+        p = self.ekf.pose()
+        if p is None or self.origin is None:
+            return {"t": None, "lat": None, "lon": None, "x": None, "y": None, "heading": None,
+                    "vx": None, "vy": None, "sigma_x": None, "sigma_y": None, "bound_m": None,
+                    "initialized": False}
+        lat, lon, _ = pymap3d.enu2geodetic(p.x, p.y, 0.0, *self.origin)
+        st = self.ekf.status()
+        return {
+            "t": p.t, "lat": float(lat), "lon": float(lon), "x": p.x, "y": p.y,
+            "heading": p.heading, "vx": p.vx, "vy": p.vy,
+            "sigma_x": math.sqrt(p.cov[0, 0]), "sigma_y": math.sqrt(p.cov[1, 1]),
+            "bound_m": p.bound_m, "initialized": True,
+            "dead_reckoning": st["dead_reckoning"], "gps_glitching": st["gps_glitching"],
+            "gps_quality": st["gps_quality"],
+            "test_ratio": {k: v["test_ratio"] for k, v in st["sensors"].items()},
+        }
+
+    @property
+    def trajectory_arrays(self) -> dict:
+        """Trajectory columns as arrays: t, x, y, heading, sigma_x, sigma_y, cov_xy, vx, vy."""
+        names = ("t", "x", "y", "heading", "sigma_x", "sigma_y", "cov_xy", "vx", "vy")
+        if not self._rows:
+            return {k: np.empty(0) for k in names}
+        a = np.asarray(self._rows, float)
+        return {k: a[:, i] for i, k in enumerate(names)}
+
+    @property
+    def trajectory_rows(self) -> list[tuple]:
+        """Rows for trajectory.csv, ``TRAJECTORY_HEADER`` order (lat/lon degrees, ENU m, rad)."""
+        if not self._rows or self.origin is None:
+            return []
+        a = self.trajectory_arrays
+        lat, lon, _ = pymap3d.enu2geodetic(a["x"], a["y"], np.zeros_like(a["x"]), *self.origin)
+        return [tuple(r) for r in zip(a["t"].tolist(), np.atleast_1d(lat).tolist(),
+                                      np.atleast_1d(lon).tolist(), a["x"].tolist(), a["y"].tolist(),
+                                      a["heading"].tolist(), a["sigma_x"].tolist(),
+                                      a["sigma_y"].tolist())]
+
+    @property
+    def stats(self) -> dict:
+        """Counters: samples per kind, fused/rejected per sensor, dropped, returns mapped."""
+        out = dict(self.counters)
+        out["imu"] = self._n_imu
+        out.update({"ekf:" + k: v for k, v in self.ekf.counters.items()})
+        return out
+
+    @property
+    def events(self) -> list[dict]:
+        """Every event so far, in order."""
+        return list(self.all_events)

@@ -1,0 +1,281 @@
+"""``splinegon replay FILE.tlog --out DIR [--origin LAT,LON,ALT]``.
+
+Reads a recorded MAVLink telemetry log with pymavlink, converts each message
+to a sample (``service.telemetry``), runs the pure estimation and mapping
+``Pipeline`` over them as fast as the machine allows, and writes in DIR:
+
+- ``map.json``, ``map.geojson``: the obstacle map (CONTRACT schema);
+- ``trajectory.csv``: the estimated trajectory, CONTRACT header;
+- ``estimator.json``: the estimator report (PX4 estimator_status-like:
+  fused / rejected per sensor, mean NIS, last innovations and test ratios,
+  GPS quality flags, biases, events), the telemetry counters (rejected
+  absurd values, duplicates, reboots) and what the decoder skipped;
+- ``innovations.csv``: every gated innovation ``t,sensor,nis,test_ratio,fused``.
+
+A truncated or corrupt log is read up to (and past) the damage: pymavlink's
+parser skips bytes that do not make a valid packet (they come back as
+BAD_DATA, counted); the report gives the bytes not accounted for by good
+packets and the undecoded tail of a truncated file. Bad arguments and files
+that hold no MAVLink at all raise ``CliError`` before anything is written;
+every output file is written atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import sys
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from service.errors import CliError
+from service.pipeline import TRAJECTORY_HEADER, Pipeline
+from service.telemetry import TelemetryDecoder
+
+__all__ = ["main", "parse_origin", "read_log", "replay", "DecodeReport"]
+
+#: tlog record header: 8-byte big-endian timestamp before every packet
+TLOG_STAMP_BYTES = 8
+#: refresh the progress display every this many messages
+PROGRESS_EVERY = 4096
+
+
+@dataclass
+class DecodeReport:
+    """What the pymavlink reader made of a file (bytes and message counts)."""
+
+    path: str
+    file_bytes: int = 0
+    messages: int = 0
+    bad_data: int = 0
+    bad_data_bytes: int = 0
+    #: bytes not inside a good packet or its tlog timestamp (damage, resync, tail)
+    bytes_skipped: int = 0
+    #: bytes left undecoded at the end of the file (a truncated last packet)
+    tail_bytes: int = 0
+    reader_errors: int = 0
+    types: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    @property
+    def damaged(self) -> bool:
+        return self.bytes_skipped > 0 or self.bad_data > 0 or self.reader_errors > 0
+
+
+def parse_origin(text: str | None):
+    """``"LAT,LON,ALT"`` (degrees, degrees, m AMSL) -> tuple, or None; CliError if malformed."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise CliError(f"--origin must be LAT,LON,ALT (three numbers), got {text!r}")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise CliError(f"--origin must be LAT,LON,ALT (three numbers), got {text!r}") from None
+    if not all(math.isfinite(v) for v in (lat, lon, alt)):
+        raise CliError(f"--origin has a non-finite number: {text!r}")
+    if not -90.0 <= lat <= 90.0:
+        raise CliError(f"--origin latitude {lat} is outside [-90, 90]")
+    if not -180.0 <= lon <= 180.0:
+        raise CliError(f"--origin longitude {lon} is outside [-180, 180]")
+    return lat, lon, alt
+
+
+def read_log(path, sink, progress=None) -> DecodeReport:
+    """Decode every packet of the .tlog at ``path``; call ``sink(msg)`` for each good one.
+
+    ``progress(bytes_read, file_bytes)`` is called now and then. Returns the
+    ``DecodeReport``.
+    """
+    from pymavlink import mavutil
+
+    path = Path(path)
+    rep = DecodeReport(str(path), file_bytes=path.stat().st_size)
+    t0 = time.perf_counter()
+    mlog = mavutil.mavlink_connection(str(path), robust_parsing=True)
+    types: Counter = Counter()
+    good_bytes = 0
+    n = 0
+    recv = mlog.recv_msg
+    try:
+        while True:
+            try:
+                msg = recv()
+            except Exception:  # noqa: BLE001 - a damaged packet must not end the replay
+                rep.reader_errors += 1
+                continue
+            if msg is None:
+                break
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                rep.bad_data += 1
+                rep.bad_data_bytes += len(msg.data)
+                continue
+            n += 1
+            types[mtype] += 1
+            good_bytes += len(msg.get_msgbuf()) + TLOG_STAMP_BYTES
+            sink(msg)
+            if progress is not None and n % PROGRESS_EVERY == 0:
+                progress(mlog.f.tell(), rep.file_bytes)
+        mav = mlog.mav
+        rep.tail_bytes = max(0, len(mav.buf) - mav.buf_index) if hasattr(mav, "buf_index") else 0
+    finally:
+        mlog.close()
+    rep.messages = n
+    rep.types = dict(types)
+    rep.bytes_skipped = max(0, rep.file_bytes - good_bytes)
+    rep.wall_s = time.perf_counter() - t0
+    if progress is not None:
+        progress(rep.file_bytes, rep.file_bytes)
+    return rep
+
+
+def _trajectory_csv(rows) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(TRAJECTORY_HEADER)
+    for t, lat, lon, x, y, h, sx, sy in rows:
+        w.writerow((f"{t:.3f}", f"{lat:.8f}", f"{lon:.8f}", f"{x:.3f}", f"{y:.3f}",
+                    f"{h:.5f}", f"{sx:.3f}", f"{sy:.3f}"))
+    return buf.getvalue()
+
+
+def _innovations_csv(rows) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(("t", "sensor", "nis", "test_ratio", "fused"))
+    for t, sensor, nis, ratio, ok in rows:
+        w.writerow((f"{t:.3f}", sensor, f"{nis:.4f}", f"{ratio:.4f}", int(ok)))
+    return buf.getvalue()
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _jsonable(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if hasattr(o, "item"):
+        return _jsonable(o.item())
+    return o
+
+
+def replay(path, out_dir, origin=None, *, progress=None, mapping: bool = True,
+           vehicle: str = "uav1") -> dict:
+    """Replay the .tlog at ``path`` into ``out_dir``; return the estimator report dict.
+
+    ``origin``: (lat, lon, alt) or None for the first good GPS fix.
+    ``progress``: callable(bytes_read, total) or None.
+    """
+    path = Path(path)
+    out_dir = Path(out_dir)
+    if not path.exists():
+        raise CliError(f"no such file: {path}")
+    if not path.is_file():
+        raise CliError(f"not a file: {path}")
+    decoder = TelemetryDecoder()
+    pipe = Pipeline(origin=origin, mapping=mapping)
+    convert = decoder.convert
+    feed = pipe.feed
+
+    def sink(msg):
+        s = convert(msg)
+        if s is not None:
+            feed(s)
+
+    try:
+        rep = read_log(path, sink, progress)
+    except OSError as exc:
+        raise CliError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if rep.messages == 0:
+        raise CliError(f"{path}: no MAVLink packets found (not a .tlog?)")
+    if pipe.origin is None:
+        raise CliError(f"{path}: no good GPS fix in the log to take as origin; give --origin LAT,LON,ALT")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"cannot create output directory {out_dir}: {exc.strerror or exc}") from None
+
+    status = pipe.ekf.status()
+    events = decoder.events + pipe.events
+    events.sort(key=lambda e: e["t"])
+    report = {
+        "schema": "splinegon.estimator/1",
+        "log": asdict(rep) | {"damaged": rep.damaged},
+        "origin": dict(zip(("lat", "lon", "alt"), pipe.origin)),
+        "telemetry": {"counters": dict(decoder.counters), "reboots": decoder.reboots},
+        "pipeline": pipe.stats,
+        "estimator": status,
+        "state": pipe.state(),
+        "events": events,
+    }
+    t_end = pipe.ekf.t if pipe.ekf.initialized else 0.0
+    if pipe.map is not None:
+        from mapping import map_document, write_map_geojson, write_map_json
+
+        doc = map_document(pipe.map.obstacles, origin=pipe.origin, vehicle=vehicle, t=t_end)
+        write_map_json(out_dir / "map.json", doc)
+        write_map_geojson(out_dir / "map.geojson", doc)
+        report["map"] = {"obstacles": len(pipe.map.obstacles),
+                         "closed": sum(1 for o in pipe.map.obstacles if o.closed)}
+    _atomic_write(out_dir / "trajectory.csv", _trajectory_csv(pipe.trajectory_rows))
+    _atomic_write(out_dir / "innovations.csv", _innovations_csv(pipe.ekf.innovations))
+    _atomic_write(out_dir / "estimator.json", json.dumps(_jsonable(report), indent=1))
+    return report
+
+
+def _print_summary(report: dict, out_dir, file=sys.stdout) -> None:
+    log = report["log"]
+    est = report["estimator"]["sensors"]
+    lines = [f"replayed {log['messages']} messages in {log['wall_s']:.2f} s "
+             f"({log['messages'] / max(log['wall_s'], 1e-9):.0f} msg/s)"]
+    if log["damaged"]:
+        lines.append(f"damaged log: skipped {log['bytes_skipped']} bytes, {log['bad_data']} bad packets, "
+                     f"{log['tail_bytes']} bytes of a truncated last packet")
+    for k, v in est.items():
+        lines.append(f"{k}: fused {v['fused']}, rejected {v['rejected']}")
+    if "map" in report:
+        lines.append(f"map: {report['map']['obstacles']} obstacles ({report['map']['closed']} closed)")
+    lines.append(f"wrote {out_dir}")
+    print("\n".join(lines), file=file)
+
+
+def main(args) -> int:
+    """Entry point for ``splinegon replay`` (args: tlog, out, origin)."""
+    origin = parse_origin(getattr(args, "origin", None))
+    progress = None
+    bar = None
+    if sys.stderr.isatty():
+        from rich.progress import BarColumn, Progress, TaskProgressColumn, TimeRemainingColumn
+
+        bar = Progress("replay", BarColumn(), TaskProgressColumn(), TimeRemainingColumn(),
+                       transient=True)
+        task = bar.add_task("replay", total=None)
+
+        def progress(done, total):
+            bar.update(task, completed=done, total=total)
+
+        bar.start()
+    try:
+        report = replay(args.tlog, args.out, origin, progress=progress)
+    finally:
+        if bar is not None:
+            bar.stop()
+    _print_summary(report, args.out)
+    return 0

@@ -1,0 +1,240 @@
+"""The GPS/INS EKF against generated flights with known truth.
+
+Why: the map's accuracy and its honest bounds rest on the navigation's. These
+tests fly the issue's scenarios (turns both ways in wind, a 50 m GPS
+glitch, a 30 s outage with biased IMU, ArduPilot-style IMU messages) as real
+.tlog files through the real decoder and pipeline, and check accuracy
+against the raw GPS and consistency of the reported covariance against the
+truth.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from loggen import cached, turns_flight
+from service.navigation.ekf import GpsEkf, region_radius
+from service.navigation.samples import AttitudeSample, ImuSample
+from service.pipeline import Pipeline
+from service.replay import read_log
+from service.telemetry import TelemetryDecoder
+
+#: the issue's figures
+RMS_RATIO_MAX = 0.7          # EKF RMS / raw GPS RMS
+INSIDE_MIN = 0.97            # fraction of time the truth lies inside the 99 % region
+MEDIAN_RADIUS_RATIO_MAX = 3.0
+NEES_FACTOR = 2.0            # mean position NEES within [2 / f, 2 f]
+GLITCH_MAX_ERR_M = 5.0
+OUTAGE_END_MAX_ERR_M = 15.0
+RECOVER_S = 10.0
+#: after recovery the error is back to the GPS-aided level (m)
+RECOVERED_ERR_M = 1.5
+#: ArduPilot-form RMS within this factor of the HIGHRES_IMU RMS of the same flight
+FORM_RMS_FACTOR = 1.3
+#: the filter settles this long after its first fix before it is scored, s
+SETTLE_S = 10.0
+CONSISTENCY_SEEDS = (11, 12, 13, 14)
+
+
+@pytest.fixture(scope="session")
+def logdir(tmp_path_factory):
+    return tmp_path_factory.getbasetemp() / "loggen"
+
+
+def navigate(log):
+    """Replay ``log`` through decoder and pipeline (no map); trajectory and errors."""
+    dec = TelemetryDecoder()
+    pipe = Pipeline(origin=log.spec.origin, mapping=False)
+
+    def sink(msg):
+        s = dec.convert(msg)
+        if s is not None:
+            pipe.feed(s)
+
+    read_log(log.path, sink)
+    tr = pipe.trajectory_arrays
+    d = np.stack([tr["x"], tr["y"]], 1) - log.truth_at(tr["t"])
+    cov = np.empty((len(d), 2, 2))
+    cov[:, 0, 0] = tr["sigma_x"] ** 2
+    cov[:, 1, 1] = tr["sigma_y"] ** 2
+    cov[:, 0, 1] = cov[:, 1, 0] = tr["cov_xy"]
+    bound = np.array([region_radius(c) for c in cov])
+    nees = np.einsum("ki,kij,kj->k", d, np.linalg.inv(cov), d)
+    t = tr["t"] - log.spec.boot_offset
+    return {"pipe": pipe, "decoder": dec, "t": t, "err": np.hypot(d[:, 0], d[:, 1]), "bound": bound, "nees": nees}
+
+
+def gps_rms(log) -> float:
+    ok = log.gps_flag == 0
+    e = log.gps_xy[ok] - log.truth_at(log.gps_t[ok])
+    return float(np.sqrt(np.mean(np.sum(e * e, 1))))
+
+
+def rms(a) -> float:
+    return float(np.sqrt(np.mean(np.square(a))))
+
+
+def test_accuracy_beats_raw_gps_in_turns_and_wind(logdir):
+    log = cached("turns_s1", turns_flight(seed=1), logdir)
+    r = navigate(log)
+    sel = r["t"] > SETTLE_S
+    ratio = rms(r["err"][sel]) / gps_rms(log)
+    assert ratio <= RMS_RATIO_MAX, f"EKF RMS / GPS RMS = {ratio:.3f}"
+    st = r["pipe"].ekf.status()["sensors"]
+    assert st["gps_pos"]["rejected"] == 0 and st["gps_pos"]["fused"] > 500
+
+
+def test_reported_region_is_honest(logdir):
+    """Pooled over several flights: errors are time-correlated, one flight is few samples."""
+    err, bound, nees = [], [], []
+    for seed in CONSISTENCY_SEEDS:
+        r = navigate(cached(f"turns_s{seed}", turns_flight(seed=seed), logdir))
+        sel = r["t"] > SETTLE_S
+        err.append(r["err"][sel])
+        bound.append(r["bound"][sel])
+        nees.append(r["nees"][sel])
+    err, bound, nees = map(np.concatenate, (err, bound, nees))
+    inside = float(np.mean(err <= bound))
+    radius_ratio = float(np.median(bound) / np.median(err))
+    mean_nees = float(np.mean(nees))
+    assert inside >= INSIDE_MIN, f"truth inside the 99 % region {inside:.3f} of the time"
+    assert radius_ratio <= MEDIAN_RADIUS_RATIO_MAX, f"median radius / median error {radius_ratio:.2f}"
+    assert 2.0 / NEES_FACTOR <= mean_nees <= 2.0 * NEES_FACTOR, f"mean NEES {mean_nees:.2f}"
+
+
+def test_50m_glitch_for_2s_is_ridden_out(logdir):
+    t0 = 60.0
+    log = cached("glitch", turns_flight(seed=2, glitches=[(t0, 2.0, (50.0, 0.0))]), logdir)
+    r = navigate(log)
+    sel = r["t"] > SETTLE_S
+    assert r["err"][sel].max() <= GLITCH_MAX_ERR_M
+    pipe = r["pipe"]
+    assert pipe.ekf.counters["gps_pos:rejected"] >= 9      # 2 s at 5 Hz, every glitched fix
+    kinds = [(e["kind"], e["t"] - log.spec.boot_offset) for e in pipe.events]
+    assert any(k == "gps_glitch" and abs(t - t0) < 0.5 for k, t in kinds)
+    assert not any(k == "gps_reset" for k, _ in kinds)
+
+
+def test_sustained_glitch_resets_to_gps(logdir):
+    """EKF3's behaviour: a disagreement that lasts is the filter's error, not the GPS's."""
+    t0, dur = 50.0, 15.0
+    log = cached("long_glitch", turns_flight(seed=3, glitches=[(t0, dur, (0.0, 80.0))]), logdir)
+    r = navigate(log)
+    resets = [e for e in r["pipe"].events if e["kind"] == "gps_reset"]
+    assert len(resets) == 2        # onto the offset GPS, and back when it ends
+    assert resets[0]["jump_m"] == pytest.approx(80.0, abs=5.0)
+    first = resets[0]["t"] - log.spec.boot_offset
+    assert 5.0 <= first - t0 <= 6.0
+    # once GPS is right again and the filter has reset, it is accurate again
+    late = r["t"] > t0 + dur + 8.0
+    assert r["err"][late].max() <= RECOVERED_ERR_M * 2
+
+
+def test_30s_outage_with_biased_imu(logdir):
+    s0, dur = 45.0, 30.0
+    spec = turns_flight(seed=4, outages=[(s0, dur)], accel_bias=(0.15, -0.12, 0.08),
+                        gyro_bias=(0.004, 0.003, -0.006))
+    log = cached("outage", spec, logdir)
+    r = navigate(log)
+    t, err, bound = r["t"], r["err"], r["bound"]
+    during = (t > s0) & (t < s0 + dur)
+    k_end = np.nonzero(during)[0][-1]
+    assert err[k_end] <= OUTAGE_END_MAX_ERR_M, f"error at the outage's end {err[k_end]:.2f} m"
+    assert np.all(err[during] <= bound[during]), "truth left the 99 % region while dead reckoning"
+    assert bound[k_end] > 3 * np.median(bound[t < s0])   # the covariance grew
+    kinds = [(e["kind"], e["t"] - log.spec.boot_offset) for e in r["pipe"].events]
+    assert any(k == "gps_lost" and s0 < tt < s0 + 1.5 for k, tt in kinds)
+    assert any(k == "gps_recovered" and s0 + dur <= tt < s0 + dur + 1.0 for k, tt in kinds)
+    after = t >= s0 + dur + RECOVER_S
+    assert err[after].max() <= RECOVERED_ERR_M
+    assert bound[after].max() <= 2 * RECOVERED_ERR_M
+
+
+@pytest.mark.parametrize("form", ["scaled", "ardupilot"])
+def test_ardupilot_imu_forms_match_highres(logdir, form):
+    base = navigate(cached("turns_s1", turns_flight(seed=1), logdir))
+    log = cached(f"form_{form}", turns_flight(seed=1, imu_form=form), logdir)
+    r = navigate(log)
+    sel, bsel = r["t"] > SETTLE_S, base["t"] > SETTLE_S
+    assert rms(r["err"][sel]) <= FORM_RMS_FACTOR * rms(base["err"][bsel])
+    assert rms(r["err"][sel]) / gps_rms(log) <= RMS_RATIO_MAX
+    counters = r["decoder"].counters
+    if form == "ardupilot":
+        # RAW_IMU drives the filter; the second IMU (SCALED_IMU2) is not mixed in
+        assert counters["imu_secondary"] == counters["SCALED_IMU2"] > 0
+        assert r["pipe"].stats["imu"] == counters["RAW_IMU"]
+    else:
+        assert r["pipe"].stats["imu"] == counters["SCALED_IMU"] > 0
+
+
+# -- unit-level checks on the filter itself --------------------------------------------
+
+def _level_turn_samples(t0, n, bank, airspeed, psi0):
+    """A steady coordinated turn: body FRD specific force and rates, analytically."""
+    g = 9.80665
+    rate_ned = g * math.tan(bank) / airspeed
+    f = np.array([0.0, 0.0, -g / math.cos(bank)])
+    w = np.array([0.0, rate_ned * math.sin(bank), rate_ned * math.cos(bank)])
+    for k in range(1, n + 1):
+        yield ImuSample(t0 + 0.01 * k, f, w)
+
+
+def test_banked_turn_dead_reckons_the_circle():
+    """No GPS after the first fix: the levelled IMU alone must fly the true circle."""
+    va, bank, psi0 = 18.0, math.radians(30.0), 0.0
+    radius = va * va / (9.80665 * math.tan(bank))
+    ekf = GpsEkf()
+    ekf.attitude(AttitudeSample(0.0, bank, 0.0, psi0))
+    ekf.gps(0.0, (0.0, 0.0), (va, 0.0), 0.01, 0.01)
+    k = 0
+    for s in _level_turn_samples(0.0, 1000, bank, va, psi0):
+        ekf.imu(s)
+        k += 1
+        if k % 4 == 0:   # ATTITUDE at 25 Hz; yaw follows the turn (right turn: ENU yaw decreases)
+            ekf.attitude(AttitudeSample(s.t, bank, 0.0, psi0 - va / radius * s.t))
+    p = ekf.pose()
+    ang = -va / radius * p.t
+    # centre of a right turn starting east at the origin: (0, -R)
+    true = np.array([radius * math.sin(-ang), -radius + radius * math.cos(ang)])
+    assert math.hypot(p.x - true[0], p.y - true[1]) < 0.5
+    assert abs(math.remainder(p.heading - ang, 2 * math.pi)) < 0.01
+
+
+def test_pose_at_interpolates_inside_the_window_only():
+    ekf = GpsEkf()
+    ekf.attitude(AttitudeSample(0.0, 0.0, 0.0, 0.0))
+    ekf.gps(0.0, (0.0, 0.0), (10.0, 0.0), 1.0, 0.1)
+    f, w = np.array([0.0, 0.0, -9.80665]), np.zeros(3)
+    for k in range(1, 301):
+        ekf.imu(ImuSample(0.01 * k, f, w))
+        if k % 10 == 0:
+            ekf.attitude(AttitudeSample(0.01 * k, 0.0, 0.0, 0.0))
+    p = ekf.pose_at(1.234)
+    assert p.x == pytest.approx(12.34, abs=1e-6) and p.y == pytest.approx(0.0, abs=1e-9)
+    assert ekf.pose_at(-5.0) is None
+    assert ekf.pose_at(3.0 + 10.0) is None
+    assert ekf.pose_at(3.1).x == pytest.approx(31.0, abs=1e-6)   # short extrapolation
+    assert ekf.pose_at(2.0).cov[0, 0] < ekf.pose_at(3.0).cov[0, 0]  # grows without GPS
+
+
+def test_bad_and_out_of_order_samples_are_counted_not_fused():
+    ekf = GpsEkf()
+    ekf.attitude(AttitudeSample(0.0, 0.0, 0.0, 0.0))
+    ekf.gps(0.0, (0.0, 0.0), (10.0, 0.0), 1.0, 0.1)
+    f, w = np.array([0.0, 0.0, -9.80665]), np.zeros(3)
+    for k in range(1, 101):
+        ekf.imu(ImuSample(0.01 * k, f, w))
+    ekf.imu(ImuSample(0.5, f, w))           # late
+    ekf.imu(ImuSample(1.0, f, w))           # duplicate
+    ekf.gps(0.9, (9.0, 0.0), (10.0, 0.0), 1.0, 0.1)
+    ekf.gps(0.8, (8.0, 0.0), (10.0, 0.0), 1.0, 0.1)     # older than the last fix
+    ekf.gps(0.95, (math.nan, 0.0), None, 1.0, 0.1)      # not finite
+    ekf.gps(0.97, (9.7, 0.0), None, 1.0, 0.1, fix_ok=False)
+    c = ekf.counters
+    assert c["imu:late"] == 1 and c["imu:duplicate"] == 1
+    assert c["gps:late"] == 1 and c["gps:bad"] == 1 and c["gps:no_fix"] == 1
+    assert c["gps_pos:fused"] == 1
+    assert ekf.state_vector()[0] == pytest.approx(10.0, abs=0.2)
