@@ -1,0 +1,198 @@
+"""The stub must pass for an autopilot with every real client the project meets.
+
+MAVSDK 4.x (the service's mission protocol), pymavlink by hand (the service's
+link) and MAVProxy (a ground station run as a subprocess) connect over real
+loopback sockets, read telemetry, and move 300-item missions and fences both
+ways; commands are always acknowledged.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from stub_helpers import mavproxy, mavsdk_gcs, mission_items, running, same_items, world
+
+N_ITEMS = 300
+#: the start pose of the default world, and how far a fix may wander from it in the first seconds (m)
+START_TOL_DEG = 0.01
+#: float32 resolution of a latitude near 52 deg, in 1e-7 deg units
+FLOAT32_DEG_1E7 = 60
+
+
+def test_mavsdk_telemetry_mission_and_fence_roundtrip():
+    with running(world("default"), speedup=5) as sim:
+        with mavsdk_gcs(f"tcpout://127.0.0.1:{sim.ports[0]}") as (_, system):
+            from mavsdk.plugins.mission_raw import MissionRaw
+            from mavsdk.plugins.telemetry import Telemetry
+
+            tel = Telemetry(system)
+            deadline = time.monotonic() + 10
+            while (tel.gps_info().num_satellites == 0 or not tel.armed()) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            pos, gps, hdg = tel.position(), tel.gps_info(), tel.heading()
+            lat0, lon0, _ = sim.world.origin
+            assert abs(pos.latitude_deg - lat0) < START_TOL_DEG and abs(pos.longitude_deg - lon0) < START_TOL_DEG
+            assert abs(pos.relative_altitude_m - sim.world.vehicle.altitude) < 1.0
+            assert gps.num_satellites == sim.world.sensors.gps.satellites and int(gps.fix_type) == 3
+            assert 0.0 <= hdg.heading_deg < 360.0
+            assert tel.armed()
+
+            mr = MissionRaw(system)
+            items = mission_items(sim, N_ITEMS)
+            mr.upload_mission(items)
+            assert same_items(items, mr.download_mission()) == []
+            fence = mission_items(sim, 40, mission_type=1)
+            mr.upload_geofence(fence)
+            assert same_items(fence, mr.download_geofence()) == []
+            # the mission is untouched by the fence upload
+            assert sim.call(lambda ap: len(ap.missions[0])) == N_ITEMS
+        assert sim.stats["uploads"] == 2 and sim.stats["uploads_failed"] == 0
+
+
+def _download(m, mission_type=0, use_int=True):
+    m.mav.mission_request_list_send(1, 1, mission_type)
+    c = m.recv_match(type="MISSION_COUNT", blocking=True, timeout=5)
+    got = []
+    for seq in range(c.count):
+        for _ in range(5):
+            if use_int:
+                m.mav.mission_request_int_send(1, 1, seq, mission_type)
+                it = m.recv_match(type="MISSION_ITEM_INT", blocking=True, timeout=1)
+            else:
+                m.mav.mission_request_send(1, 1, seq, mission_type)
+                it = m.recv_match(type="MISSION_ITEM", blocking=True, timeout=1)
+            if it is not None and it.seq == seq:
+                got.append(it)
+                break
+    m.mav.mission_ack_send(1, 1, 0, mission_type)
+    return got
+
+
+def test_pymavlink_and_mavproxy_download_the_mavsdk_mission(tmp_path):
+    with running(world("default"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"]) as sim:
+        with mavsdk_gcs(f"tcpout://127.0.0.1:{sim.ports[0]}") as (_, system):
+            from mavsdk.plugins.mission_raw import MissionRaw
+            items = mission_items(sim, N_ITEMS)
+            MissionRaw(system).upload_mission(items)
+        # a second client on the second endpoint, by hand
+        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[1]}", source_system=254)
+        try:
+            assert m.wait_heartbeat(timeout=5) is not None
+            got = _download(m)
+            assert [(g.seq, g.x, g.y, g.command) for g in got] == [(i.seq, i.x, i.y, i.command) for i in items]
+            got_f = _download(m, use_int=False)      # plain MISSION_REQUEST -> float MISSION_ITEM
+            # float32 degrees keep ~4e-6 deg (why MISSION_ITEM_INT exists)
+            assert all(abs(g.x * 1e7 - i.x) <= FLOAT32_DEG_1E7 for g, i in zip(got_f, items))
+            assert len(got_f) == len(items)
+        finally:
+            m.close()
+        lines, took = mavproxy(sim.ports[1], ["wp save wp.txt"], until="Saved", cwd=tmp_path)
+        assert took is not None, "\n".join(lines[-20:])
+        rows = (tmp_path / "wp.txt").read_text().splitlines()
+        assert rows[0].startswith("QGC WPL 110") and len(rows) == 1 + N_ITEMS
+        for row, it in zip(rows[1:], items):
+            f = row.split("\t")
+            assert int(f[0]) == it.seq and int(f[3]) == it.command
+            # the file keeps 6 decimals of a degree
+            assert abs(float(f[8]) * 1e7 - it.x) <= 5.5 and abs(float(f[9]) * 1e7 - it.y) <= 5.5
+
+
+def test_mavproxy_upload_is_what_mavsdk_downloads(tmp_path):
+    with running(world("calm"), speedup=5) as sim:
+        lat0, lon0, _ = sim.world.origin
+        rows = ["QGC WPL 110"]
+        for i in range(N_ITEMS):
+            frame = 0 if i == 0 else 3
+            rows.append("\t".join(str(v) for v in (i, int(i == 0), frame, 16, 0, 0, 0, 0,
+                                                    f"{lat0 + i * 1e-5:.7f}", f"{lon0 - i * 1e-5:.7f}",
+                                                    f"{100 + i % 5:.6f}", 1)))
+        (tmp_path / "up.txt").write_text("\n".join(rows) + "\n")
+        lines, took = mavproxy(sim.ports[0], ["wp load up.txt"], until="Sent all", cwd=tmp_path)
+        assert took is not None, "\n".join(lines[-20:])
+        deadline = time.monotonic() + 10
+        while sim.stats["uploads"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with mavsdk_gcs(f"tcpout://127.0.0.1:{sim.ports[0]}") as (_, system):
+            from mavsdk.plugins.mission_raw import MissionRaw
+            got = MissionRaw(system).download_mission()
+        assert len(got) == N_ITEMS
+        # item 0 is home, as on ArduPilot; the rest as MAVProxy sent them (its float -> 1e7 conversion
+        # truncates, so allow one unit)
+        for g in got[1:]:
+            assert abs(g.x - (lat0 + g.seq * 1e-5) * 1e7) <= 1.01 and abs(g.y - (lon0 - g.seq * 1e-5) * 1e7) <= 1.01
+
+
+def test_every_command_is_acknowledged_and_modes_change():
+    with running(world("calm"), speedup=5) as sim:
+        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        try:
+            m.wait_heartbeat(timeout=5)
+
+            def cmd(c, *p):
+                p = list(p) + [0] * (7 - len(p))
+                m.mav.command_long_send(1, 1, c, 0, *p)
+                while True:
+                    a = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+                    assert a is not None, f"no COMMAND_ACK for {c}"
+                    if a.command == c:
+                        return a.result
+
+            M = mavutil.mavlink
+            assert cmd(M.MAV_CMD_DO_SET_MODE, 1, 11) == M.MAV_RESULT_ACCEPTED      # RTL
+            hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
+            deadline = time.monotonic() + 3
+            while hb.custom_mode != 11 and time.monotonic() < deadline:
+                hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
+            assert hb.custom_mode == 11 and hb.type == M.MAV_TYPE_FIXED_WING
+            assert hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+            assert cmd(M.MAV_CMD_DO_SET_MODE, 1, 99) == M.MAV_RESULT_FAILED
+            assert cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_FAILED     # in flight
+            assert cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == M.MAV_RESULT_ACCEPTED
+            assert cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+            assert cmd(M.MAV_CMD_DO_SET_MISSION_CURRENT, 3) == M.MAV_RESULT_ACCEPTED
+            assert cmd(M.MAV_CMD_DO_SET_MISSION_CURRENT, 99) == M.MAV_RESULT_DENIED
+            assert cmd(M.MAV_CMD_MISSION_START, 0) == M.MAV_RESULT_ACCEPTED
+            assert cmd(M.MAV_CMD_DO_FENCE_ENABLE, 1) == M.MAV_RESULT_UNSUPPORTED
+            assert cmd(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
+            av = m.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=3)
+            assert av.capabilities & M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            assert av.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            m.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 12)
+            deadline = time.monotonic() + 3
+            while time.monotonic() < deadline:
+                hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
+                if hb.custom_mode == 12:
+                    break
+            assert hb.custom_mode == 12
+            m.mav.param_request_read_send(1, 1, b"WP_RADIUS", -1)
+            pv = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=3)
+            assert pv.param_id == "WP_RADIUS" and pv.param_value == sim.world.vehicle.wp_radius
+        finally:
+            m.close()
+
+
+def test_udpin_answers_every_peer_and_udpout_sends():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        gcs_port = s.getsockname()[1]
+        s.settimeout(3)
+        with running(world("calm"), speedup=5,
+                     endpoints=["udpin:127.0.0.1:0", f"udpout:127.0.0.1:{gcs_port}"]) as sim:
+            data, _ = s.recvfrom(65536)                 # udpout: the stub talks first
+            assert data[0] == 0xFD
+            peers = [mavutil.mavlink_connection(f"udpout:127.0.0.1:{sim.ports[0]}", source_system=200 + i)
+                     for i in range(2)]
+            try:
+                for p in peers:
+                    p.mav.heartbeat_send(6, 8, 0, 0, 0)
+                for p in peers:
+                    assert p.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None
+                    p.mav.mission_request_list_send(1, 1, 0)
+                    assert p.recv_match(type="MISSION_COUNT", blocking=True, timeout=5).count == 5
+            finally:
+                for p in peers:
+                    p.close()
