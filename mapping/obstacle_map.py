@@ -288,8 +288,11 @@ class ObstacleMap:
                     self._tracks[tr.id] = tr
                     events.append(MapEvent("obstacle_found", tr.id, t))
                     hits = [tr.id]
-                keep = hits[0]
-                for other in hits[1:]:
+                # the oldest id survives a merge: ids others already know stay valid
+                keep = min(hits)
+                for other in sorted(hits):
+                    if other == keep:
+                        continue
                     self._merge(keep, other)
                     events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
                     touched.discard(other)
@@ -338,8 +341,10 @@ class ObstacleMap:
         ev = []
         was_closed = tr.closed
         cov = tr.coverage()
-        tr.closed = (cov >= cfg.closed_coverage and
-                     tr.max_gap_bins() * 360.0 / cfg.n_bins <= cfg.closed_max_gap_deg)
+        # once seen all the way round it stays closed (a re-binning may thin a
+        # bin or two; the boundary was still observed)
+        tr.closed = tr.closed or (cov >= cfg.closed_coverage and
+                                  tr.max_gap_bins() * 360.0 / cfg.n_bins <= cfg.closed_max_gap_deg)
         if (tr.splinegon is None or tr.scans_since_fit >= cfg.refit_every
                 or cov - tr.coverage_at_fit >= cfg.refit_coverage_step
                 or tr.closed != was_closed):

@@ -39,8 +39,9 @@ STENCIL_FRACTION = 1.0 / 48.0
 #: reproduces constant curvature exactly, so its error grows with the change of
 #: curvature along an edge (~ |dk/ds| h^3): vertex density ~ |dk/ds|^(1/3).
 #: The 1 keeps vertices on stretches of steady curvature. Gain measured on the
-#: test shapes (0.03-0.3 within 5 %; 0.03 best on the superellipse).
-KP_GAIN = 0.03
+#: test shapes: 1.0 halves the worst Hausdorff error of 0.03 (peanut waist)
+#: for a few per cent on the mean.
+KP_GAIN = 1.0
 #: box-filter width (ring points) applied to curvature and its derivative
 SMOOTH = 7
 #: phases of the vertex comb tried by select_weighted
@@ -97,9 +98,10 @@ def _smooth(x, w=SMOOTH):
     return np.convolve(np.r_[x[-pad:], x, x[:pad]], np.ones(w) / w, "same")[pad:-pad]
 
 
-def select_weighted(ring, max_vertices: int = 20, gain: float = KP_GAIN):
+def select_weighted(ring, max_vertices: int = 20, gain: float | None = None):
     """At most ``max_vertices`` points on an ordered ring (M, 2), uniform in the
     weighted length w = integral (1 + gain |dk/ds| (L/2pi)^2)^(1/3) ds."""
+    gain = KP_GAIN if gain is None else gain
     s, seg = _cumlen(ring)
     total = s[-1]
     k = _smooth(ring_curvature(ring))

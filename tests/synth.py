@@ -168,3 +168,26 @@ def boundary_errors(shape, curve_distance, n=4000):
     pts = np.stack([np.interp(si, s, closed[:, 0]), np.interp(si, s, closed[:, 1])], 1)
     e = curve_distance(pts)
     return float(e.mean()), float(e.max()), e
+
+
+def splinegon_errors(shape, sg):
+    """(mean, hausdorff) m of a splinegon against a true shape: mean along the
+    true boundary; Hausdorff over both directions (arcs exact one way, a 0.1 m
+    polyline of the splinegon the other)."""
+    m, h, _ = boundary_errors(shape, sg.distance)
+    return m, max(h, float(shape.distance(sg.polyline(0.1)).max()))
+
+
+def polygon_errors(shape, vertices):
+    """(mean, hausdorff) m of the polygon on ``vertices`` against a true shape."""
+    import shapely
+
+    ring = shapely.LinearRing(vertices)
+    m, h, _ = boundary_errors(shape, lambda p: shapely.distance(ring, shapely.points(p)))
+    dense = np.asarray(ring.segmentize(0.1).coords)
+    return m, max(h, float(shape.distance(dense).max()))
+
+
+def all_points(scans):
+    """(K, 2) every return of a list of scans."""
+    return np.vstack([s.points for s in scans])
