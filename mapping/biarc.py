@@ -37,6 +37,7 @@ __all__ = [
     "biarc_edges",
     "arc_points",
     "arc_distance",
+    "arc_distance_paired",
     "arc_winding",
     "arc_segment_area",
     "circle_tangents",
@@ -135,8 +136,9 @@ def arc_points(p0, a, k, s, sigma):
     return p0 + r[:, None] * np.stack([np.cos(a + h), np.sin(a + h)], 1)
 
 
-def _arc_dist_chunk(P, p0, p1, a0, a1, k, sweep):
-    q = P[:, None, :] - p0[None, :, :]
+def _arc_dist(P, p0, p1, a0, a1, k, sweep):
+    """Distance from P to arcs; all arguments broadcast together (P, p0, p1 end in 2)."""
+    q = P - p0
     ux, uy = np.cos(a0), np.sin(a0)
     qu = q[..., 0] * ux + q[..., 1] * uy
     qn = -q[..., 0] * uy + q[..., 1] * ux          # along the left normal n
@@ -147,7 +149,7 @@ def _arc_dist_chunk(P, p0, p1, a0, a1, k, sweep):
     gx = k * q[..., 0] + uy
     gy = k * q[..., 1] - ux
     dcirc = np.abs(f) / (np.hypot(gx, gy) + 1.0)
-    r1 = P[:, None, :] - p1[None, :, :]
+    r1 = P - p1
     b = r1[..., 0] * np.cos(a1) + r1[..., 1] * np.sin(a1)
     # the normal lines at both ends pass through the centre: the arc's wedge
     # is "ahead of p0 and behind p1" (or the complement of the opposite cone)
@@ -155,6 +157,15 @@ def _arc_dist_chunk(P, p0, p1, a0, a1, k, sweep):
     inw = np.where(minor, (qu >= 0) & (b <= 0), ~((qu < 0) & (b > 0)))
     dend = np.minimum(np.sqrt(qq), np.hypot(r1[..., 0], r1[..., 1]))
     return np.where(inw, np.minimum(dcirc, dend), dend)
+
+
+def _arc_dist_chunk(P, p0, p1, a0, a1, k, sweep):
+    return _arc_dist(P[:, None, :], p0[None], p1[None], a0[None], a1[None], k[None], sweep[None])
+
+
+def arc_distance_paired(P, p0, p1, a0, k, sweep):
+    """(K,) distance from each point P[i] to its own arc i (all arrays aligned)."""
+    return _arc_dist(np.asarray(P, float), p0, p1, a0, a0 + sweep, k, sweep)
 
 
 def arc_distance(P, p0, p1, a0, k, sweep, reduce=True):

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapping import biarc
 from mapping.splinegon import Splinegon, _as_points
 
 __all__ = ["boundary_ring", "select_vertices", "select_paper", "select_weighted",
@@ -114,17 +115,34 @@ def select_weighted(ring, max_vertices: int = 20, gain: float | None = None):
     # try a few and keep the one whose splinegon fits the ring best
     for j in range(PHASES):
         targets_w = np.mod(w[-1] * (np.arange(n) + j / PHASES) / n, w[-1])
-        v = _interp_ring(ring, s, np.interp(targets_w, w, s))
+        ts = np.interp(targets_w, w, s)
+        v = _interp_ring(ring, s, ts)
         try:
             sg = Splinegon.from_vertices(v)
         except ValueError:
             continue
-        d = sg.distance(ring)
+        if len(sg) != n:
+            continue             # merged duplicates: the edge lookup below needs all n
+        d = _edge_residuals(sg, ring, s[:-1], ts)
         cost = float(np.mean(d * d))
         if cost < best_cost:
             best, best_cost = v, cost
     return best if best is not None else _interp_ring(ring, s, np.interp(
         w[-1] * np.arange(n) / n, w, s))
+
+
+def _edge_residuals(sg, ring, s_ring, s_vert):
+    """Distance of each ring point to the two arcs of the edge it lies on
+    (ring order known), instead of to all 2N arcs: N times cheaper."""
+    e = (np.searchsorted(s_vert, s_ring, side="right") - 1) % len(s_vert)
+    arcs = sg.arcs()
+    out = None
+    for j in (0, 1):
+        i = 2 * e + j
+        d = biarc.arc_distance_paired(ring, arcs["p0"][i], arcs["p1"][i], arcs["a0"][i],
+                                      arcs["k"][i], arcs["sweep"][i])
+        out = d if out is None else np.minimum(out, d)
+    return out
 
 
 def select_paper(ring, max_vertices: int = 20):

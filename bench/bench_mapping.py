@@ -1,0 +1,150 @@
+"""Mapping benchmarks: speed of the fit and of one incremental update, and the
+accuracy figures of issue 2 (ratios measured in one run, never asserted).
+
+Run: ``python bench/bench_mapping.py`` (``--quick`` for fewer seeds).
+Scenario (tests/synth.py): a vehicle circling each shape at 45 m standoff,
+18 m/s, 10 Hz, 72 sectors of 5 degrees, range noise 0.1 m, position error
+0.5 m (Gauss-Markov, 20 s correlation time).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import synth  # noqa: E402
+from mapping import ObstacleMap, Splinegon, fit_splinegon, select_vertices  # noqa: E402
+from mapping.vertices import boundary_ring, select_paper  # noqa: E402
+
+AREA = "mapping"
+SHAPES = ["ellipse", "superellipse", "bean", "peanut"]
+
+
+def _best_ms(fn, repeat):
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(ts))
+
+
+def _row(what, value, unit, goal="", note=""):
+    return {"area": AREA, "what": what, "value": value, "unit": unit, "goal": goal, "note": note}
+
+
+def speed_rows(quick):
+    import shapely
+
+    rows = []
+    sh = synth.shape_by_name("ellipse")
+    pts = synth.all_points(synth.orbit_scans([sh], seed=0))
+    rng = np.random.default_rng(0)
+    p5k = pts[rng.choice(len(pts), 5000, replace=False)]
+    rep = 10 if quick else 40
+    fit_splinegon(p5k)
+    t_fit = _best_ms(lambda: fit_splinegon(p5k), rep)
+    mp = shapely.multipoints(p5k)
+    t_hull = _best_ms(lambda: shapely.concave_hull(mp), rep)
+    t_hull3 = _best_ms(lambda: shapely.concave_hull(mp, ratio=0.3), rep)
+    rows.append(_row("fit_splinegon, 5000 points, 20 vertices", round(t_fit, 2), "ms", "<= 20",
+                     "median"))
+    rows.append(_row("shapely concave_hull, same points (ratio=0, default)", round(t_hull, 2), "ms", "",
+                     f"fit / hull = {t_fit / t_hull:.2f} (goal <= 1)"))
+    rows.append(_row("shapely concave_hull, same points (ratio=0.3)", round(t_hull3, 2), "ms", "",
+                     f"fit / hull = {t_fit / t_hull3:.2f}"))
+    # one incremental update: a 72-sector scan into the map, over a whole lap
+    scans = synth.orbit_scans([sh], seed=1, laps=2.2)
+    om = ObstacleMap()
+    ts, refit = [], []
+    for s in scans:
+        v = om.obstacles[0].splinegon if om.obstacles else None
+        t = time.perf_counter()
+        om.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
+        ts.append(time.perf_counter() - t)
+        refit.append(bool(om.obstacles) and om.obstacles[0].splinegon is not v)
+    ts, refit = 1e3 * np.array(ts), np.array(refit)
+    rows.append(_row("ObstacleMap.add_scan, 72-sector scan, mean incl. refits", round(float(ts.mean()), 3),
+                     "ms", "<= 1", f"{len(ts)} scans, {int(refit.sum())} refits"))
+    rows.append(_row("ObstacleMap.add_scan without a refit, median", round(float(np.median(ts[~refit])), 3),
+                     "ms", "<= 1", f"p95 {np.percentile(ts[~refit], 95):.3f} ms"))
+    rows.append(_row("ObstacleMap.add_scan with a refit, median", round(float(np.median(ts[refit])), 3),
+                     "ms", "", "every 10 scans with new data or +5 % coverage"))
+    rows.append(_row("obstacle state", om.memory_floats(), "floats", "constant",
+                     f"after {len(scans)} scans, {om.obstacles[0].n_measurements} returns"))
+    return rows
+
+
+def accuracy_rows(quick):
+    import shapely
+
+    rows = []
+    seeds = [0] if quick else [0, 1, 2]
+    for name in SHAPES:
+        sh = synth.shape_by_name(name)
+        acc = {k: [] for k in ("rm", "rh", "rd", "pm", "ph", "pd", "nm", "nh", "cov", "br", "inc")}
+        for seed in seeds:
+            for pos_sigma in (0.5, 0.0):
+                scans = synth.orbit_scans([sh], seed=seed, pos_sigma=pos_sigma)
+                pts = synth.all_points(scans)
+                v = select_vertices(pts, 20)
+                ms, hs = synth.splinegon_errors(sh, Splinegon.from_vertices(v))
+                mp, hp = synth.polygon_errors(sh, v)
+                if pos_sigma == 0.0:
+                    acc["nm"].append(ms / mp)
+                    acc["nh"].append(hs / hp)
+                    continue
+                md, _ = synth.splinegon_errors(sh, fit_splinegon(pts, 200))
+                ring, _ = boundary_ring(pts, 360)
+                vp = select_paper(ring, 20)
+                pm, ph = synth.splinegon_errors(sh, Splinegon.from_vertices(vp))
+                ppm, pph = synth.polygon_errors(sh, vp)
+                acc["rm"].append(ms / mp)
+                acc["rh"].append(hs / hp)
+                acc["rd"].append(ms / md)
+                acc["pm"].append(pm / ppm)
+                acc["ph"].append(ph / pph)
+                acc["pd"].append(pm / md)
+                om = ObstacleMap()
+                for s in scans:
+                    om.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
+                om.refit()
+                ob = om.obstacles[0]
+                mi, _ = synth.splinegon_errors(sh, ob.splinegon)
+                lr = shapely.LinearRing(ob.ring(0.5))
+                _, _, err = synth.boundary_errors(sh, lambda p: shapely.distance(lr, shapely.points(p)))
+                acc["cov"].append(float(np.mean(err <= ob.bound_m)))
+                acc["br"].append(ob.bound_m / mi)
+                acc["inc"].append(mi / ms)
+        w = lambda k: round(float(np.max(acc[k])), 3)  # noqa: E731
+        n = f"worst of seeds {seeds}"
+        rows += [
+            _row(f"{name}: splinegon/polygon mean error", w("rm"), "ratio", "<= 0.5", n),
+            _row(f"{name}: splinegon/polygon Hausdorff", w("rh"), "ratio", "<= 0.6", n),
+            _row(f"{name}: splinegon(20)/dense(200) mean error", w("rd"), "ratio", "<= 1.3", n),
+            _row(f"{name}: same, no position error: mean / Hausdorff vs polygon",
+                 f"{w('nm')} / {w('nh')}", "ratio", "<= 0.5 / 0.6", n),
+            _row(f"{name}: paper's rule: splinegon/polygon mean, Hausdorff, /dense",
+                 f"{w('pm')} / {w('ph')} / {w('pd')}", "ratio", "", n),
+            _row(f"{name}: incremental map / batch fit mean error", w("inc"), "ratio", "~1", n),
+            _row(f"{name}: bound_m coverage of true boundary", round(float(np.min(acc["cov"])), 4),
+                 "fraction", ">= 0.99", f"min over seeds {seeds}"),
+            _row(f"{name}: bound_m / mean error", w("br"), "ratio", "<= 4", n),
+        ]
+    return rows
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Benchmark rows (see module docstring)."""
+    return speed_rows(quick) + accuracy_rows(quick)
+
+
+if __name__ == "__main__":
+    for r in run(quick="--quick" in sys.argv):
+        print(f"{r['what']:<66} {r['value']!s:>22} {r['unit']:<9} goal {r['goal']:<12} {r['note']}")
