@@ -880,6 +880,11 @@ class Autopilot:
         mtype = getattr(m, "mission_type", 0)
         up = link.uploads.get(mtype)
         if up is None:
+            done = link.completed.get(mtype)
+            if done is not None and m.seq == done[0] and self.now() - done[2] < TRANSFER_GIVE_UP_S:
+                # the peer resent its last item: our MISSION_ACK was lost, say it again
+                self._mack(link, m, done[1], mtype)
+                return
             if m.current == 2 and mtype == 0:
                 self._guided_item(link, m)
             elif m.current == 3 and mtype == 0:
@@ -910,6 +915,8 @@ class Autopilot:
 
     def _commit(self, link, m, mtype, new, count):
         bad = self._validate(new, mtype)
+        link.completed[mtype] = (m.seq if count else -1,
+                                 M.MAV_MISSION_ACCEPTED if bad is None else bad, self.now())
         if bad is not None:
             self._mack(link, m, bad, mtype)
             return

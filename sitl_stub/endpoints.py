@@ -65,6 +65,8 @@ class Link:
         self.loss, self.corruption = hub.link_faults(url)
         self.out: list[bytes] = []
         self.uploads = {}
+        #: mission_type -> (last seq, MISSION_ACK result, wall time) of the last finished upload
+        self.completed = {}
         self.prefers_int = True
         self.request_reboot = False
         self._turnaround = None
