@@ -18,6 +18,12 @@ grows with range; a cluster within the gate of a known obstacle joins it (one
 touching two obstacles merges them); any other cluster of enough returns starts
 a new obstacle.
 
+``bound_m`` (CONTRACT: the true boundary within it of the polyline along
+99 % of its length) combines the claimed 1-sigma of the returns (EKF + laser),
+less the part that is seen to vary between the scans of one bin (it averages
+out in the bin's mean), with the fit residual, at the two-sided 99 % normal
+quantile; an open boundary claims at least half the obstacle's size.
+
 Refit is lazy: an obstacle's splinegon is rebuilt when it has gathered new
 data for ``refit_every`` scans, when its coverage grew markedly, or when it
 closes, so that one ``add_scan`` of 72 returns costs well under a millisecond
@@ -37,6 +43,13 @@ __all__ = ["MapConfig", "Obstacle", "MapEvent", "ObstacleMap"]
 
 #: two-sided 99 % quantile of a normal distribution (bound_m covers 99 % of length)
 Z99 = 2.576
+#: the shared (non-averaging) part of the claimed variance is taken as at
+#: least this fraction of it, whatever the scatter says
+SHARED_FLOOR = 0.1
+#: bins need this many returns (since the last re-binning) to measure scatter ...
+SCATTER_MIN_RETURNS = 5
+#: ... and this fraction of all bins must, else the bound assumes no averaging
+SCATTER_MIN_BINS = 0.3
 #: pieces each bin's content is split into when the bins are re-centred
 REBIN_SPLIT = 8
 
@@ -110,6 +123,12 @@ class _Track:
         self.sx = np.zeros(nb)       # sums of positions relative to the centre
         self.sy = np.zeros(nb)
         self.ss = np.zeros(nb)       # sums of sigma^2
+        # per-bin moments of (u, rho): u the angle from the bin's middle, rho the
+        # range from the centre. A line rho(u) per bin leaves the scatter of the
+        # returns across the boundary, which tells how much of the position
+        # error varied between the scans of one bin (and so averaged out)
+        # (reset when the bins move: they describe the current bins only)
+        self.mom = np.zeros((6, nb))  # count, su, suu, sr, srr, sur
         self.n_meas = 0
         self.closed = False
         self.splinegon: Splinegon | None = None
@@ -132,8 +151,34 @@ class _Track:
         self.sx += np.bincount(b, weights=rel[:, 0], minlength=nb)
         self.sy += np.bincount(b, weights=rel[:, 1], minlength=nb)
         self.ss += np.bincount(b, weights=sig2, minlength=nb)
+        u = np.arctan2(rel[:, 1], rel[:, 0]) - (-np.pi + (b + 0.5) * (2 * np.pi / nb))
+        r = np.hypot(rel[:, 0], rel[:, 1])
+        for i, wgt in enumerate((None, u, u * u, r, r * r, u * r)):
+            self.mom[i] += np.bincount(b, weights=wgt, minlength=nb)
         self.n_meas += len(pts)
         self.dirty = True
+
+    def scatter_var(self):
+        """Variance (m^2) of single returns across the boundary about their bin's
+        line rho(u): the median over bins with enough returns (robust to bins
+        that straddle a corner or an occlusion edge), or None if too few bins
+        have been filled since the last re-binning."""
+        c, su, suu, sr, srr, sur = self.mom
+        ok = c >= SCATTER_MIN_RETURNS
+        if ok.sum() < SCATTER_MIN_BINS * len(c):
+            return None
+        c, su, suu, sr, srr, sur = (m[ok] for m in self.mom)
+        sxx = suu - su * su / c
+        sxy = sur - su * sr / c
+        syy = srr - sr * sr / c
+        good = sxx > 1e-12
+        beta = np.where(good, sxy / np.where(good, sxx, 1.0), 0.0)
+        rss = np.maximum(syy - np.where(good, beta * sxy, 0.0), 0.0)
+        # radial scatter -> scatter along the normal: cos^2 of the angle
+        # between radius and normal, tan = (drho/du) / rho
+        rho = sr / c
+        var = rss / (c - 2) / (1.0 + (beta / np.maximum(rho, 1e-9)) ** 2)
+        return float(np.median(var))
 
     def samples(self):
         ok = self.n > 0
@@ -162,6 +207,7 @@ class _Track:
         is binned about the new centre. Unobserved gaps stay unobserved.
         """
         nb = len(self.n)
+        self.mom[:] = 0.0
         occ = self.n > 0
         if not occ.any():
             self.center = np.asarray(new_center, float).copy()
@@ -199,6 +245,7 @@ class _Track:
         self.sx += np.bincount(b, weights=rel[:, 0] * n, minlength=nb)
         self.sy += np.bincount(b, weights=rel[:, 1] * n, minlength=nb)
         self.ss += np.bincount(b, weights=ss, minlength=nb)
+        self.mom[:] = 0.0
         self.n_meas += other.n_meas
         self.dirty = True
 
@@ -236,10 +283,16 @@ class _Track:
         self.splinegon = sg
         w = self.n[ok]
         resid2 = float(np.sum(w * sg.distance(ring) ** 2) / w.sum())
-        sig2 = float(self.ss.sum() / max(self.n.sum(), 1))
-        # bound_m: position uncertainty of the returns (EKF + laser) and the
-        # fit residual, independent, at the 99 % two-sided quantile
-        b = Z99 * np.sqrt(sig2 + cfg.laser_sigma_m ** 2 + resid2)
+        sig2 = float(self.ss.sum() / max(self.n.sum(), 1)) + cfg.laser_sigma_m ** 2
+        # The claimed variance of one return (EKF + laser) splits into what
+        # varied between the scans of a bin (seen as scatter across the
+        # boundary; it averages out in the bin's mean) and what they shared
+        # (it does not). Var(e) = E[Var within a bin] + Var(bin mean).
+        sc = self.scatter_var()
+        shared = sig2 if sc is None else max(sig2 - sc, SHARED_FLOOR * sig2)
+        # bound_m: the shared error and the fit residual, independent, at the
+        # 99 % two-sided quantile
+        b = Z99 * np.sqrt(shared + resid2)
         if not self.closed:
             # the unseen side is only the chord across the gap: claim no more
             # than the obstacle's own size
@@ -379,8 +432,8 @@ class ObstacleMap:
         return out
 
     def memory_floats(self) -> int:
-        """Number of floats held by all tracks (bounded: 4 n_bins + a few per obstacle)."""
-        return sum(4 * len(tr.n) + 2 for tr in self._tracks.values())
+        """Number of floats held by all tracks (bounded: 10 n_bins + 2 per obstacle)."""
+        return sum(4 * len(tr.n) + tr.mom.size + 2 for tr in self._tracks.values())
 
     def to_dict(self) -> dict:
         """JSON-able state (restores with :meth:`from_dict`)."""
@@ -393,6 +446,7 @@ class ObstacleMap:
             "tracks": [{
                 "id": tr.id, "center": tr.center.tolist(), "n": tr.n.tolist(),
                 "sx": tr.sx.tolist(), "sy": tr.sy.tolist(), "ss": tr.ss.tolist(),
+                "mom": tr.mom.tolist(),
                 "n_meas": tr.n_meas, "closed": tr.closed,
             } for tr in self._tracks.values()],
         }
@@ -415,6 +469,10 @@ class ObstacleMap:
                     if arr.shape != (cfg.n_bins,):
                         raise ValueError(f"track {tr.id}: '{k}' must have {cfg.n_bins} bins")
                     setattr(tr, k, arr)
+                mom = np.asarray(td.get("mom", np.zeros((6, cfg.n_bins))), float)
+                if mom.shape != (6, cfg.n_bins):
+                    raise ValueError(f"track {tr.id}: 'mom' must be 6 x {cfg.n_bins} bins")
+                tr.mom = mom
                 tr.n_meas = int(td["n_meas"])
                 tr.closed = bool(td["closed"])
                 tr.fit(cfg)
