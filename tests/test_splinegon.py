@@ -189,3 +189,38 @@ def test_segments_describe_each_edge():
     assert s.start == tuple(v[1]) and s.end == tuple(v[2])
     assert np.allclose(s.junction, sg.junctions[1])
     assert s.curvatures == tuple(sg.curvatures[1])
+
+
+@st.composite
+def star_polygons(draw):
+    n = draw(st.integers(5, 24))
+    gaps = np.array(draw(st.lists(st.floats(0.3, 1.0), min_size=n, max_size=n)))
+    th = np.cumsum(gaps) / gaps.sum() * 2 * np.pi
+    r = 30.0 * (1 + 0.25 * np.array(draw(st.lists(st.floats(-1, 1), min_size=n, max_size=n))))
+    v = np.stack([r * np.cos(th), r * np.sin(th)], 1) + draw(st.tuples(st.floats(-500, 500), st.floats(-500, 500)))
+    return v if draw(st.booleans()) else v[::-1]
+
+
+@settings(max_examples=40, deadline=None)
+@given(star_polygons())
+def test_random_splinegons_are_closed_smooth_and_exact(v):
+    from hypothesis import assume
+
+    sg = Splinegon.from_vertices(v)
+    arcs = sg.arcs()
+    # positions and headings continuous at every vertex and junction
+    assert np.abs(arcs["p1"] - np.roll(arcs["p0"], -1, axis=0)).max() < 1e-9
+    if not sg.tangent_fixed.any():
+        assert np.abs(wrap(arcs["a0"] + arcs["sweep"] - np.roll(arcs["a0"], -1))).max() < 1e-9
+    assert sg.distance(sg.vertices).max() < 1e-9
+    dense = sg.polyline(0.02)
+    poly = shapely.Polygon(dense)
+    assume(poly.is_valid)                      # a self-crossing curve has no even-odd interior to compare
+    assert sg.area == pytest.approx(poly.area, rel=1e-5)
+    rng = np.random.default_rng(0)
+    lo, hi = dense.min(0) - 5, dense.max(0) + 5
+    q = rng.uniform(lo, hi, (800, 2))
+    d_ref = shapely.distance(poly.exterior, shapely.points(q))
+    assert np.abs(sg.distance(q) - d_ref).max() < 1e-4
+    clear = d_ref > 1e-3
+    assert np.array_equal(sg.contains(q)[clear], shapely.contains_xy(poly, q[clear, 0], q[clear, 1]))
