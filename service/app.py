@@ -345,7 +345,7 @@ class Service:
                 self._replan.set()
             if self.route is not None:
                 self._progress()
-                if not started and self.last_items and self.cfg.start:
+                if not started and self.cfg.start and (self.last_items or _planning_missing()):
                     started = await self._start_vehicle()
             self._publish_periodic()
             if self.done and self.cfg.exit_when_done:
@@ -413,6 +413,8 @@ class Service:
         log.info("event %s", ev)
 
     def _error(self, text: str) -> None:
+        # MAVSDK errors append every parameter of the failed call: keep the reason
+        text = text.split("; params:")[0]
         self.errors.append(text)
         log.warning("%s", text)
 
@@ -482,7 +484,7 @@ class Service:
             return False
         cur = self.link.mission_current
         k = max(0, (cur - self.mission_first) if cur is not None else 0)
-        rest = pts[max(0, k - 1):]
+        rest = pts[max(0, k):]  # pts[0] is the plan's start, item `first` is pts[1]
         if len(rest) < 2:
             return False
         line = LineString(rest)
@@ -494,6 +496,9 @@ class Service:
     # -- planning and upload ----------------------------------------------------------
 
     async def _planner(self) -> None:
+        if _planning_missing():
+            self._error(f"planner unavailable ({_planning_missing()}): flying the autopilot's mission as is")
+            return
         while True:
             await self._replan.wait()
             self._replan.clear()
@@ -529,7 +534,7 @@ class Service:
         return "route", None, None
 
     async def _plan_and_upload(self) -> None:
-        from service import planning
+        planning = PLANNING
 
         pose = self._pose()
         x, y, heading = float(pose[0]), float(pose[1]), float(pose[2])
@@ -550,9 +555,13 @@ class Service:
 
         def plan():
             if mode == "orbit":
-                route = planning.orbit(start, ring, cfg.turn_radius, cfg.standoff, cfg.laser_range)
+                if hasattr(PLANNING, "orbit"):
+                    route = planning.orbit(start, ring, cfg.turn_radius, cfg.standoff, cfg.laser_range)
+                else:
+                    return None, orbit_points(start, ring, cfg.standoff, cfg.turn_radius, cfg.sagitta)
             else:
-                route = planning.plan_safe_path(start, waypoints, obstacles, cfg.turn_radius, cfg.margin)
+                route = planning.plan_safe_path(start, waypoints, obstacles, cfg.turn_radius, cfg.margin,
+                                                drop_blocked_waypoints=True)
             sampled = planning.sample_route(route, sagitta_tol=cfg.sagitta)
             return route, np.asarray(sampled.points, float)
 
@@ -573,16 +582,16 @@ class Service:
         return (origin[0], origin[1], origin[2])
 
     async def _upload(self, points: np.ndarray, route, reason: str) -> None:
-        from service import planning
+        planning = PLANNING
 
         origin = self.est.origin
         home = self._home_latlon() if self.client.home_item else None
-        items = planning.mission_items(points, origin, self.route_alt, acceptance_radius=self.cfg.acceptance,
+        # row 0 is where the plan starts (just ahead of the vehicle): not uploaded,
+        # so the vehicle flies on to the next point instead of turning back
+        items = planning.mission_items(points[1:], origin, self.route_alt, acceptance_radius=self.cfg.acceptance,
                                        home=home)
         first = 1 if self.client.home_item else 0
-        # the first sampled point is where the plan starts (just ahead of the
-        # vehicle): fly on to the one after it, so the vehicle does not turn back
-        current = min(first + 1, len(items) - 1)
+        current = first
         try:
             await self.client.upload(items)
             await self.client.set_current(current)
@@ -652,7 +661,8 @@ class Service:
             if hb is None or not hb.armed:
                 await self.client.arm()
             await self.client.start_mission()
-            await self.client.set_current(min(self.mission_first + 1, len(self.last_items) - 1))
+            if self.last_items:
+                await self.client.set_current(self.mission_first)
         except Exception as exc:  # noqa: BLE001
             self._error(f"cannot start the mission: {exc}")
             await asyncio.sleep(0.5)
@@ -757,6 +767,78 @@ class Service:
 # helpers that adapt to the other parts
 # ----------------------------------------------------------------------------
 
+_PLANNING_API = ("plan_safe_path", "sample_route", "mission_items", "NoSafePath")
+
+
+_PLANNING_HOMES = {"plan_safe_path": "avoid", "NoSafePath": "avoid", "sample_route": "mission",
+                   "mission_items": "mission", "orbit": "orbit", "read_plan": "qgc_plan",
+                   "write_plan": "qgc_plan", "path_lengths": "dubins"}
+
+
+class _PlanningApi:
+    """``service.planning``'s names, taken from the package or, while its
+    ``__init__`` does not export them yet, from the submodule that defines them."""
+
+    def __getattr__(self, name):
+        import importlib
+
+        from service import planning
+
+        if hasattr(planning, name):
+            return getattr(planning, name)
+        sub = _PLANNING_HOMES.get(name)
+        if sub is not None:
+            try:
+                mod = importlib.import_module(f"service.planning.{sub}")
+            except ImportError:
+                mod = None
+            if mod is not None and hasattr(mod, name):
+                return getattr(mod, name)
+        raise AttributeError(name)
+
+
+PLANNING = _PlanningApi()
+
+
+def _planning_missing() -> str:
+    """The names the planner does not (yet) provide, comma-separated; "" when complete."""
+    return ", ".join(n for n in _PLANNING_API if not hasattr(PLANNING, n))
+
+
+def orbit_points(pose, ring, standoff: float, radius: float, sagitta: float) -> np.ndarray:
+    """One lap around an obstacle at ``standoff`` from its ring, as mission points.
+
+    A stand-in while ``service.planning`` has no ``orbit``: the ring inflated
+    by ``standoff`` (shapely buffer: its curvature radius is >= standoff
+    everywhere), flown in the sense that matches the vehicle's heading,
+    entered at the point with the shortest Dubins path from ``pose`` (ENU m,
+    rad), sampled so that chords stay within ``sagitta`` m of a circle of
+    ``radius`` m, and closed with a quarter lap of overlap so the laser sees
+    where it started. Row 0 is ``pose``'s position. ENU m.
+    """
+    from shapely.geometry import LineString, Polygon
+
+    planning = PLANNING
+    ring = np.asarray(ring, float)
+    poly = Polygon(ring).buffer(0).buffer(float(standoff), quad_segs=16)
+    lap = LineString(poly.exterior.coords)
+    step = max(5.0, 2.0 * math.sqrt(max(1e-6, 2.0 * max(radius, standoff) * sagitta)))
+    n = max(12, int(math.ceil(lap.length / step)))
+    pts = np.asarray([lap.interpolate(i * lap.length / n).coords[0] for i in range(n)])
+    x, y, th = (float(v) for v in pose[:3])
+    d = np.diff(np.vstack([pts, pts[:1]]), axis=0)
+    tang = np.arctan2(d[:, 1], d[:, 0])
+    if float(np.mean(np.cos(tang - th)[np.argsort(np.hypot(pts[:, 0] - x, pts[:, 1] - y))[:3]])) < 0:
+        pts = pts[::-1]
+        d = np.diff(np.vstack([pts, pts[:1]]), axis=0)
+        tang = np.arctan2(d[:, 1], d[:, 0])
+    starts = np.tile([x, y, th], (n, 1))
+    goals = np.column_stack([pts, tang])
+    k = int(np.argmin(planning.path_lengths(starts, goals, radius)))
+    order = [(k + i) % n for i in range(n + n // 4 + 1)]
+    return np.vstack([[x, y], pts[order]])
+
+
 def _set_map(est, om) -> None:
     """Put a restored ObstacleMap into the Pipeline."""
     if hasattr(est, "set_map"):
@@ -773,7 +855,7 @@ def _same_route(a, b, tol_deg: float = 1e-6) -> bool:
 
 def _read_route_from_plan(path: str):
     """The route (lat, lon) and altitude of a QGroundControl .plan; CliError when unusable."""
-    from service import planning
+    planning = PLANNING
     from service.missions import NAV_COMMANDS
 
     p = Path(path)

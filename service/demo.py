@@ -1,0 +1,420 @@
+"""``splinegon demo``: the SITL stub, an embedded zenoh router and the service in one process.
+
+The stub runs in its own thread (``sitl_stub.sim.Simulator``), the router is
+a zenoh session in router mode listening on ``--zenoh-listen`` (so other
+processes can subscribe), and the service is the same :class:`service.app.Service`
+that ``serve`` runs, connected to the stub over loopback TCP like any
+autopilot. The demo is the harness: it may read the world file (the truth)
+to score the result; the service never sees it.
+
+Outputs in ``--out`` (CONTRACT.md): map.json, map.geojson, map.png,
+mission.plan, trajectory.csv, truth.csv, summary.json.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.errors import CliError
+
+__all__ = ["main", "extend_parser", "run_demo", "score", "DEFAULT_SPEEDUP"]
+
+log = logging.getLogger(__name__)
+
+#: default sim/wall ratio: what this 2-core machine sustains with stub, router
+#: and service in one process (measured in bench/bench_service.py)
+DEFAULT_SPEEDUP = 25.0
+#: a route waypoint counts as reached when the true track passes this close, m
+#: (the stub's default WP_RADIUS is 30 m; the service's reach radius is 40 m)
+WAYPOINT_REACHED_M = 40.0
+#: the demo gives up after this much sim time, s (a default-world flight is ~900 s)
+DEFAULT_MAX_SIM_S = 3600.0
+#: boundary-error goal (issue 6), m
+MEAN_ERROR_GOAL_M = 1.0
+VERTEX_RANGE = (16, 20)
+#: spacing of the sampled boundaries used for the error figures, m
+ERROR_SAMPLE_M = 0.5
+#: turn radius the service plans with, as a multiple of the vehicle's minimum
+#: (wind makes the ground-track radius larger than the air-relative one)
+TURN_RADIUS_FACTOR = 1.3
+
+
+def extend_parser(p) -> None:
+    p.add_argument("--max-sim-time", type=float, default=DEFAULT_MAX_SIM_S,
+                   help="give up after this many simulated seconds")
+    p.add_argument("--margin", type=float, default=20.0, help="safety margin, m")
+    p.add_argument("--standoff", type=float, default=50.0, help="orbit standoff from a boundary, m")
+    p.add_argument("--vehicle", default="uav1", help="vehicle name in zenoh keys")
+    p.add_argument("--no-live", action="store_true", help="plain progress lines instead of a live display")
+    p.add_argument("--link-cut", type=float, nargs=2, metavar=("START", "DURATION"), default=None,
+                   help="cut the MAVLink link for DURATION sim seconds at sim time START")
+
+
+
+def main(args) -> int:
+    summary = asyncio.run(run_demo(args))
+    return 0 if summary is not None else 2
+
+
+# ----------------------------------------------------------------------------
+
+def _load_world(path):
+    from sitl_stub.world import WorldError, default_world_path, load_world
+
+    try:
+        return load_world(path or default_world_path())
+    except WorldError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _service_config(world, args, port, router_ep, state_dir, speedup):
+    from service.app import ServiceConfig
+
+    v = world.vehicle
+    return ServiceConfig(
+        mavlink=f"tcp:127.0.0.1:{port}", zenoh_connect=[router_ep], vehicle=args.vehicle,
+        state_dir=str(state_dir), turn_radius=TURN_RADIUS_FACTOR * v.min_turn_radius,
+        margin=args.margin, standoff=args.standoff, laser_range=world.sensors.laser.max_range,
+        altitude=v.altitude, start=True, exit_when_done=True, max_sim_time=args.max_sim_time,
+        # heartbeats come at 1 Hz sim: 3 sim seconds of silence, but never under
+        # 0.5 s wall, which a busy 2-core machine can stall for
+        link_timeout=max(0.5, 3.0 / speedup))
+
+
+async def run_demo(args) -> dict:
+    """Run the demo described by ``args`` (the ``demo`` flags); returns the summary dict."""
+    from service.app import Service
+    from service.bus import make_config, open_session
+    from sitl_stub.sim import Simulator
+
+    world = _load_world(args.world)
+    if args.link_cut:
+        world = _with_link_cut(world, *args.link_cut)
+    speedup = float(args.speedup) if args.speedup else DEFAULT_SPEEDUP
+    if not speedup > 0:
+        raise CliError(f"--speedup must be > 0, got {args.speedup}")
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"--out {out}: {exc.strerror}") from None
+    state_dir = out / "state"
+    if (state_dir / "state.json").exists():
+        (state_dir / "state.json").unlink()  # a demo starts from an empty map
+    router = open_session(make_config(listen=[args.zenoh_listen], mode="router"))
+    wall0 = time.monotonic()
+    sim = None
+    try:
+        try:
+            sim = Simulator(world, speedup=speedup, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"],
+                            truth_path=str(out / "truth.csv"), keep_truth=True).start()
+        except OSError as exc:
+            raise CliError(f"cannot start the SITL stub: {exc}") from None
+        cfg = _service_config(world, args, sim.ports[0], _connect_ep(args.zenoh_listen), state_dir, speedup)
+        progress = _Progress(world, sim, live=not args.no_live)
+        svc = Service(cfg)
+        svc.prepare()
+        progress.svc = svc
+        ptask = asyncio.create_task(progress.run())
+        try:
+            await svc.run()
+        finally:
+            ptask.cancel()
+            try:
+                await ptask
+            except asyncio.CancelledError:
+                pass
+            progress.close()
+        sim.stop()
+        wall = time.monotonic() - wall0
+        summary = write_outputs(out, world, sim, svc, wall, speedup)
+        summary["second_endpoint_port"] = sim.ports[1]
+        _print_summary(summary)
+        return summary
+    finally:
+        if sim is not None and sim.is_running():
+            sim.stop()
+        router.close()
+
+
+def _connect_ep(listen_ep: str) -> str:
+    """Where the service connects for a router listening on ``listen_ep``."""
+    proto, _, addr = listen_ep.partition("/")
+    host, _, port = addr.rpartition(":")
+    if host in ("0.0.0.0", "[::]", ""):
+        host = "127.0.0.1"
+    return f"{proto}/{host}:{port}"
+
+
+def _with_link_cut(world, start, duration):
+    import dataclasses
+
+    from sitl_stub.world import Window
+
+    faults = dataclasses.replace(world.faults, link_cut=Window(float(start), float(duration)))
+    return dataclasses.replace(world, faults=faults)
+
+
+# ----------------------------------------------------------------------------
+# progress display
+# ----------------------------------------------------------------------------
+
+class _Progress:
+    """Live progress: sim time, speedup, obstacles found/closed, waypoints, errors."""
+
+    def __init__(self, world, sim, live: bool):
+        self.world = world
+        self.sim = sim
+        self.svc = None
+        self.live = None
+        self.wall0 = time.monotonic()
+        self._last_line = 0.0
+        if live and sys.stdout.isatty():
+            from rich.live import Live
+
+            self.live = Live(self._table(), refresh_per_second=4, transient=False)
+            self.live.start()
+
+    def _row(self) -> dict:
+        svc = self.svc
+        wall = time.monotonic() - self.wall0
+        obs = svc.est.map.obstacles if svc is not None and svc.est is not None and svc.est.map is not None else []
+        return {"sim": self.sim.t, "wall": wall, "speedup": self.sim.t / wall if wall > 0 else 0.0,
+                "found": len(obs), "closed": sum(1 for o in obs if o.closed),
+                "truth": len(self.world.shapes),
+                "wp": (svc.next_wp if svc is not None else 0), "route": len(self.world.route),
+                "mode": svc.mode if svc is not None else "-",
+                "errors": len(svc.errors) if svc is not None else 0,
+                "dropped": svc.link.stats.dropped if svc is not None and svc.link is not None else 0}
+
+    def _table(self):
+        from rich.table import Table
+
+        r = self._row() if self.svc is not None else None
+        t = Table(title="splinegon demo", show_header=True)
+        for c in ("sim time", "speedup", "obstacles found/closed", "waypoints", "mode", "errors", "dropped"):
+            t.add_column(c)
+        if r is not None:
+            t.add_row(f"{r['sim']:.0f} s", f"{r['speedup']:.1f}x", f"{r['found']}/{r['closed']} (of {r['truth']})",
+                      f"{r['wp']}/{r['route']}", r["mode"], str(r["errors"]), str(r["dropped"]))
+        return t
+
+    async def run(self):
+        while True:
+            await asyncio.sleep(0.25)
+            if self.svc is None:
+                continue
+            if self.live is not None:
+                self.live.update(self._table())
+            elif time.monotonic() - self._last_line >= 5.0:
+                self._last_line = time.monotonic()
+                r = self._row()
+                print(f"demo: sim {r['sim']:.0f} s ({r['speedup']:.1f}x), obstacles {r['found']} found "
+                      f"{r['closed']} closed, waypoint {r['wp']}/{r['route']}, mode {r['mode']}, "
+                      f"errors {r['errors']}", flush=True)
+
+    def close(self):
+        if self.live is not None:
+            self.live.update(self._table())
+            self.live.stop()
+
+
+# ----------------------------------------------------------------------------
+# outputs and scoring
+# ----------------------------------------------------------------------------
+
+def _to_world_enu(xy, from_origin, world_origin):
+    """ENU m about ``from_origin`` -> ENU m about ``world_origin`` (through WGS84, pymap3d)."""
+    import pymap3d
+
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    if not len(xy):
+        return xy
+    lat, lon, h = pymap3d.enu2geodetic(xy[:, 0], xy[:, 1], np.zeros(len(xy)), *from_origin)
+    e, n, _ = pymap3d.geodetic2enu(lat, lon, h, *world_origin)
+    return np.column_stack([e, n])
+
+
+def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float = WAYPOINT_REACHED_M) -> dict:
+    """Score a map document and the true track against the world's truth.
+
+    ``doc``: CONTRACT map JSON (ENU about its own origin); ``truth_xy`` (M, 2)
+    the true track, ENU m about the world origin. Returns per-obstacle
+    figures (world obstacle index order) and the checks of issue 6.
+    """
+    from shapely.geometry import LineString, Polygon
+
+    origin = (doc["origin"]["lat"], doc["origin"]["lon"], doc["origin"]["alt"])
+    mapped = []
+    for ob in doc["obstacles"]:
+        poly = _to_world_enu(ob["polyline"], origin, world.origin)
+        mapped.append((ob, poly))
+    used = set()
+    per = []
+    for i, shape in enumerate(world.shapes):
+        ring = np.asarray(shape.polygon().exterior.coords)[:-1]
+        c = ring.mean(axis=0)
+        best = None
+        for j, (ob, poly) in enumerate(mapped):
+            if j in used or len(poly) < 3:
+                continue
+            d = float(np.hypot(*(poly.mean(axis=0) - c)))
+            if best is None or d < best[0]:
+                best = (d, j)
+        if best is None or not Polygon(ring).intersects(Polygon(mapped[best[1]][1]).buffer(0)):
+            per.append({"truth_index": i, "shape": shape.kind, "mapped_id": None, "closed": False})
+            continue
+        used.add(best[1])
+        ob, poly = mapped[best[1]]
+        dense = np.asarray(LineString(np.vstack([poly, poly[:1]])).segmentize(ERROR_SAMPLE_M).coords)
+        err = shape.distance(dense)
+        truth_line = LineString(np.vstack([ring, ring[:1]]))
+        tdense = np.asarray(truth_line.segmentize(ERROR_SAMPLE_M).coords)
+        import shapely
+
+        d_truth_to_map = shapely.distance(shapely.points(tdense), LineString(np.vstack([poly, poly[:1]])))
+        bound = ob.get("bound_m")
+        cover = float(np.mean(d_truth_to_map <= bound)) if isinstance(bound, (int, float)) else None
+        per.append({
+            "truth_index": i, "shape": shape.kind, "mapped_id": ob["id"], "closed": bool(ob["closed"]),
+            "vertices": len(ob["vertices"]), "mean_error_m": float(np.mean(err)),
+            "hausdorff_m": float(max(np.max(err), np.max(d_truth_to_map))),
+            "bound_m": bound, "bound_coverage": cover, "n_measurements": ob.get("n_measurements")})
+    extra = [ob["id"] for j, (ob, _p) in enumerate(mapped) if j not in used]
+    clear = math.inf
+    for shape in world.shapes:
+        if len(truth_xy):
+            d = shape.distance(truth_xy)
+            inside = shape.contains(truth_xy)
+            d = np.where(inside, -d, d)
+            clear = min(clear, float(np.min(d)))
+    reached = []
+    for wp in np.asarray(world.route, float):
+        d = float(np.min(np.hypot(truth_xy[:, 0] - wp[0], truth_xy[:, 1] - wp[1]))) if len(truth_xy) else math.inf
+        reached.append({"waypoint": wp.tolist(), "closest_m": d, "reached": d <= reach_m})
+    ok = [p for p in per if p.get("mapped_id") is not None]
+    checks = {
+        "every_obstacle_closed": len(ok) == len(per) and all(p["closed"] for p in per) and not extra,
+        "vertices_16_20": all(VERTEX_RANGE[0] <= p["vertices"] <= VERTEX_RANGE[1] for p in ok) and len(ok) == len(per),
+        "mean_error_le_1m": all(p["mean_error_m"] <= MEAN_ERROR_GOAL_M for p in ok) and len(ok) == len(per),
+        "clearance_ge_margin": clear >= margin,
+        "every_waypoint_reached": all(r["reached"] for r in reached),
+    }
+    return {"obstacles": per, "extra_mapped_ids": extra, "min_clearance_m": clear, "margin_m": margin,
+            "waypoints": reached, "checks": checks, "all_checks_pass": all(checks.values())}
+
+
+def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> dict:
+    """Write CONTRACT.md's demo outputs in ``out`` and return the summary."""
+    from mapping import write_map_geojson, write_map_json
+    from mapping.mapio import atomic_write_text
+
+    doc = svc.map_document()
+    write_map_json(out / "map.json", doc)
+    write_map_geojson(out / "map.geojson", doc)
+    rows = svc.est.trajectory_rows
+    lines = ["t,lat,lon,x,y,heading,sigma_x,sigma_y"]
+    lines += [",".join(f"{v:.8f}" if k in (1, 2) else f"{v:.4f}" for k, v in enumerate(r)) for r in rows]
+    atomic_write_text(out / "trajectory.csv", "\n".join(lines) + "\n")
+    _write_plan(out / "mission.plan", svc)
+    truth_xy = np.asarray([(r[1], r[2]) for r in sim.truth], float).reshape(-1, 2)
+    sc = score(world, doc, truth_xy, svc.cfg.margin)
+    _plot(out / "map.png", doc, rows, world, truth_xy)
+    started = next((e["t"] for e in svc.events_log if e.get("kind") == "mission_started"), None)
+    finished = next((e["t"] for e in svc.events_log if e.get("kind") == "route_complete"), None)
+    lat = np.asarray(svc.latencies, float)
+    summary = {
+        "world": world.name, "speedup_requested": speedup,
+        "sim_time_s": sim.t, "wall_time_s": wall, "speedup_achieved": sim.t / wall if wall > 0 else None,
+        "flight_time_s": (finished - started) if started is not None and finished is not None else None,
+        "route_complete": svc.done,
+        **sc,
+        "scan_to_map_latency_ms": {"p50": float(np.percentile(lat, 50) * 1e3) if len(lat) else None,
+                                   "p99": float(np.percentile(lat, 99) * 1e3) if len(lat) else None,
+                                   "n": int(len(lat))},
+        "service": {"counts": svc.counts, "errors": svc.errors[:50], "link": svc.link.stats.as_dict()
+                    if svc.link is not None else None, "pipeline": _jsonable(svc.est.stats)},
+        "stub": _jsonable({k: v for k, v in sim.stats.items()}),
+    }
+    from service.bus import dumps
+
+    atomic_write_text(out / "summary.json", json.dumps(json.loads(dumps(summary)), indent=2) + "\n")
+    return summary
+
+
+def _jsonable(d):
+    out = {}
+    for k, v in dict(d).items():
+        if isinstance(v, (int, float, str, bool)) or v is None:
+            out[str(k)] = v
+        elif isinstance(v, dict):
+            out[str(k)] = _jsonable(v)
+    return out
+
+
+def _write_plan(path: Path, svc) -> None:
+    from service.app import PLANNING as planning
+
+    if not svc.last_items or not hasattr(planning, "write_plan"):
+        return
+    fences = [np.asarray(r) for r in svc.last_fences]
+    planning.write_plan(path, svc.last_items, svc.est.origin, fences)
+
+
+def _plot(path: Path, doc, rows, world, truth_xy) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from service.plot import plot_map, save_png
+
+    origin = (doc["origin"]["lat"], doc["origin"]["lon"], doc["origin"]["alt"])
+    truth_rings = [_to_world_enu(np.asarray(s.polygon().exterior.coords)[:-1], world.origin, origin)
+                   for s in world.shapes]
+    traj = np.asarray([(r[3], r[4]) for r in rows], float).reshape(-1, 2)
+    fig, ax = plt.subplots(figsize=(9, 9))
+    plot_map(doc, ax=ax, trajectory=traj, truth=truth_rings)
+    tr = _to_world_enu(truth_xy, world.origin, origin)
+    if len(tr):
+        ax.plot(tr[:, 0], tr[:, 1], ":", color="tab:orange", lw=0.8, label="true track")
+    save_png(fig, path)
+    plt.close(fig)
+
+
+def _print_summary(s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    t = Table(title=f"splinegon demo: {s['world']}")
+    for c in ("obstacle", "shape", "closed", "vertices", "mean err (m)", "Hausdorff (m)", "bound (m)", "coverage"):
+        t.add_column(c)
+    for p in s["obstacles"]:
+        if p.get("mapped_id") is None:
+            t.add_row(str(p["truth_index"]), p["shape"], "not mapped", "-", "-", "-", "-", "-")
+            continue
+        cov = p.get("bound_coverage")
+        t.add_row(f"#{p['mapped_id']}", p["shape"], "yes" if p["closed"] else "no", str(p["vertices"]),
+                  f"{p['mean_error_m']:.2f}", f"{p['hausdorff_m']:.2f}",
+                  f"{p['bound_m']:.2f}" if isinstance(p["bound_m"], (int, float)) else "-",
+                  f"{cov:.0%}" if cov is not None else "-")
+    con.print(t)
+    lat = s["scan_to_map_latency_ms"]
+    ft = s["flight_time_s"]
+    con.print(f"sim {s['sim_time_s']:.0f} s in {s['wall_time_s']:.1f} s wall ({s['speedup_achieved']:.1f}x); "
+              f"flight time {ft:.0f} s; " if ft is not None else
+              f"sim {s['sim_time_s']:.0f} s in {s['wall_time_s']:.1f} s wall ({s['speedup_achieved']:.1f}x); ",
+              end="")
+    con.print(f"min clearance {s['min_clearance_m']:.1f} m (margin {s['margin_m']:.0f} m); "
+              f"scan->map latency p50 {lat['p50'] or float('nan'):.1f} ms, p99 {lat['p99'] or float('nan'):.1f} ms")
+    for k, v in s["checks"].items():
+        con.print(f"  {'PASS' if v else 'FAIL'}  {k}")
