@@ -4,8 +4,10 @@ From noisy, unordered boundary returns of one obstacle:
 
 1. order them round the boundary and denoise: returns are binned by angle about
    their centroid and each bin keeps its mean point (:func:`boundary_ring`).
-   This assumes the boundary is star-shaped about the centroid, true of the
-   convex and mildly concave obstacles the paper maps (a bean, a peanut);
+   That needs a boundary star-shaped about the centroid (convex shapes, a
+   bean, a peanut); where bins show returns at two distinct ranges the
+   boundary folds back, and the returns are ordered along shapely's concave
+   hull instead (:func:`hull_ring`, slower);
 2. choose at most ``max_vertices`` vertices on that ring:
 
    * ``method="paper"``: the paper's rule: eliminate any vertex whose segment
@@ -45,6 +47,14 @@ STENCIL_FRACTION = 1.0 / 48.0
 KP_GAIN = 1.0
 #: box-filter width (ring points) applied to curvature and its derivative
 SMOOTH = 7
+#: a bin whose returns' ranges spread more than this (m, or this fraction of
+#: the median range) holds two stretches of boundary ...
+FOLD_STD_M = 2.0
+FOLD_STD_REL = 0.05
+#: ... and when this fraction of bins does, the shape is ordered by its concave hull
+FOLD_FRACTION = 0.01
+#: shapely concave_hull ratio used for that ordering (small: follows concavities)
+HULL_RATIO = 0.05
 #: phases of the vertex comb tried by select_weighted
 PHASES = 4
 
@@ -66,6 +76,55 @@ def boundary_ring(points, nbins: int | None = None, center=None):
     ok = n > 0
     ring = c + np.stack([sx[ok], sy[ok]], 1) / n[ok, None]
     return ring, n[ok]
+
+
+def _fold_fraction(p, nbins):
+    """Fraction of angular bins about the centroid whose returns lie at clearly
+    different ranges: the boundary folds back (not star-shaped), so the angular
+    order would cut across the obstacle."""
+    c = p.mean(axis=0)
+    rel = p - c
+    th = np.arctan2(rel[:, 1], rel[:, 0])
+    rho = np.hypot(rel[:, 0], rel[:, 1])
+    b = np.minimum((th + np.pi) * (nbins / (2 * np.pi)), nbins - 1).astype(int)
+    n = np.bincount(b, minlength=nbins)
+    m1 = np.bincount(b, weights=rho, minlength=nbins)
+    m2 = np.bincount(b, weights=rho * rho, minlength=nbins)
+    ok = n >= 3
+    if not ok.any():
+        return 0.0
+    var = m2[ok] / n[ok] - (m1[ok] / n[ok]) ** 2
+    lim = max(FOLD_STD_M, FOLD_STD_REL * float(np.median(rho)))
+    return float(np.mean(var > lim * lim))
+
+
+def hull_ring(points, nbins: int):
+    """Order and denoise boundary returns of a shape that is not star-shaped:
+    each return is located along shapely's concave hull of all of them
+    (a ring order that survives deep concavities) and binned by that arc
+    length. Returns (M, 2) bin means, counter-clockwise."""
+    import shapely
+    from shapely.geometry.polygon import orient
+
+    p = np.asarray(points, float)
+    hull = shapely.concave_hull(shapely.multipoints(p), ratio=HULL_RATIO)
+    if hull.geom_type != "Polygon" or hull.area <= 0:
+        return boundary_ring(p, nbins)[0]
+    from scipy.spatial import cKDTree
+
+    ext = orient(hull, 1.0).exterior
+    # locate each return at its nearest point of the densified hull (a k-d tree
+    # is ~20x faster than shapely's line_locate_point here)
+    dense = np.asarray(ext.segmentize(ext.length / (8 * nbins)).coords)[:-1]
+    s_dense = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
+    _, j = cKDTree(dense).query(p)
+    t = s_dense[j] / ext.length
+    b = np.minimum((t * nbins).astype(int), nbins - 1)
+    n = np.bincount(b, minlength=nbins)
+    sx = np.bincount(b, weights=p[:, 0], minlength=nbins)
+    sy = np.bincount(b, weights=p[:, 1], minlength=nbins)
+    ok = n > 0
+    return np.stack([sx[ok], sy[ok]], 1) / n[ok, None]
 
 
 def _cumlen(ring):
@@ -193,6 +252,8 @@ def select_vertices(points, max_vertices: int = 20, method: str = DEFAULT_METHOD
     nb = int(np.clip(len(p) // POINTS_PER_BIN, max(MIN_BINS, 2 * max_vertices),
                      max(MAX_BINS, 2 * max_vertices)))
     ring, _ = boundary_ring(p, nb)
+    if _fold_fraction(p, nb) > FOLD_FRACTION:
+        ring = hull_ring(p, nb)
     if len(ring) < 3:
         raise ValueError(f"points span fewer than 3 distinct directions about their centroid "
                          f"({len(ring)} bins): not the boundary of an obstacle")

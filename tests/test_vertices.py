@@ -119,3 +119,26 @@ def test_fan_raycast_matches_the_stubs_ray_casting():
         ok = np.isfinite(ref)
         assert ok.sum() > 5
         assert np.abs(ref[ok] - got[ok]).max() < 1e-9
+
+
+def test_a_shape_that_folds_back_is_ordered_along_its_concave_hull():
+    # a disc with a deep slot: rays from the centroid cross the boundary
+    # several times, so angular order would cut across the slot
+    from shapely.geometry import Point, box
+
+    from mapping.vertices import _fold_fraction
+    from sitl_stub.shapes import make_polygon
+
+    poly = Point(0, 0).buffer(60, 128).difference(box(-15, 0, 15, 70))
+    ext = poly.exterior
+    rng = np.random.default_rng(0)
+    pts = np.array([ext.interpolate(f, normalized=True).coords[0] for f in rng.uniform(0, 1, 5000)])
+    pts += rng.normal(0, 0.2, pts.shape)
+    sh = make_polygon(np.asarray(ext.coords)[:-1])
+    assert _fold_fraction(pts, 360) > 0.5
+    m, h = synth.splinegon_errors(sh, fit_splinegon(pts, 30))
+    assert m < 0.3 and h < 3.0          # the slot's square corners cost ~2 m at 30 vertices
+    # the shapes are star-shaped about their centroid: no fallback
+    for name in SHAPES:
+        p = synth.all_points(synth.orbit_scans([synth.shape_by_name(name)], seed=0))
+        assert _fold_fraction(p, 360) == 0.0
