@@ -50,6 +50,8 @@ MAX_SCAN_POS_SIGMA_M = 20.0
 _NO_EVENTS: list = []
 #: one trajectory row per this much time, s
 TRAJECTORY_INTERVAL_S = 0.1
+#: slack on the row grid, s (IMU stamps are not exact multiples of the interval)
+ROW_TIME_TOL_S = 1e-3
 
 
 class Pipeline:
@@ -78,7 +80,7 @@ class Pipeline:
         self.all_events: list[dict] = []
         self._ekf_events_seen = 0
         self._rows: list[tuple] = []
-        self._last_row_t = -math.inf
+        self._next_row_t = -math.inf
         self._last_scan_t: dict[str, float] = {}
         self.autopilot_position: GlobalPositionSample | None = None
         self._dispatch = {
@@ -102,7 +104,7 @@ class Pipeline:
         if len(ev) > self._ekf_events_seen:
             new = ev[self._ekf_events_seen:]
             self._ekf_events_seen = len(ev)
-            out = new + out if out else list(new)
+            out = out + new if out else list(new)
         if out:
             self.all_events.extend(out)
         return out
@@ -112,7 +114,7 @@ class Pipeline:
         self._n_imu += 1
         ekf = self.ekf
         ekf.imu(s)
-        if ekf._t - self._last_row_t >= self.trajectory_interval and ekf.initialized:
+        if ekf._t >= self._next_row_t and ekf.initialized:
             self._row()
         return _NO_EVENTS
 
@@ -199,7 +201,9 @@ class Pipeline:
     # -- output ----------------------------------------------------------
     def _row(self) -> None:
         p = self.ekf.pose()
-        self._last_row_t = p.t
+        # rows on a fixed grid of the log's clock (tolerant of float steps)
+        nxt = self._next_row_t + self.trajectory_interval
+        self._next_row_t = nxt if nxt > p.t else p.t + self.trajectory_interval - ROW_TIME_TOL_S
         self._rows.append((p.t, p.x, p.y, p.heading, math.sqrt(p.cov[0, 0]), math.sqrt(p.cov[1, 1]),
                            p.cov[0, 1], p.vx, p.vy))
 

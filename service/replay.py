@@ -240,7 +240,7 @@ def replay(path, out_dir, origin=None, *, progress=None, mapping: bool = True,
     return report
 
 
-def _print_summary(report: dict, out_dir, file=sys.stdout) -> None:
+def _print_summary(report: dict, out_dir, file=None) -> None:
     log = report["log"]
     est = report["estimator"]["sensors"]
     lines = [f"replayed {log['messages']} messages in {log['wall_s']:.2f} s "
@@ -253,7 +253,7 @@ def _print_summary(report: dict, out_dir, file=sys.stdout) -> None:
     if "map" in report:
         lines.append(f"map: {report['map']['obstacles']} obstacles ({report['map']['closed']} closed)")
     lines.append(f"wrote {out_dir}")
-    print("\n".join(lines), file=file)
+    print("\n".join(lines), file=file if file is not None else sys.stdout)
 
 
 def main(args) -> int:

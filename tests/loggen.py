@@ -419,3 +419,35 @@ def cached(name: str, spec: FlightSpec, directory) -> GeneratedLog:
         d.mkdir(parents=True, exist_ok=True)
         g = _CACHE[name] = generate(spec, d / f"{name}.tlog")
     return g
+
+
+def three_shapes():
+    """An ellipse 2:1, a superellipse of exponent 4 and a bean, far enough apart
+    that an orbit of one barely sees the others (ENU m)."""
+    from sitl_stub.shapes import make_bean, make_ellipse, make_superellipse
+
+    return {
+        "ellipse": make_ellipse((0.0, 0.0), (80.0, 40.0), rotation=0.5),
+        "superellipse": make_superellipse((450.0, 0.0), (50.0, 50.0), 4.0, rotation=0.2),
+        "bean": make_bean((225.0, 420.0), 60.0, dent=0.35, width=0.6, rotation=0.3),
+    }
+
+
+def mapping_flight(**kw) -> FlightSpec:
+    """One orbit (a little over a lap, to close the capture) round each of ``three_shapes``
+    at a standoff of about 45 m, turning both ways, in wind, after a 20 s run-in
+    (the filter's heading settles before the first obstacle, as after a take-off)."""
+    sh = three_shapes()
+    legs = [
+        ("straight", 20.0),
+        ("orbit", (0.0, 0.0), 125.0, 1.15, +1),
+        ("goto", (330.0, 0.0)),
+        ("orbit", (450.0, 0.0), 110.0, 1.15, -1),
+        ("goto", (225.0, 300.0)),
+        ("orbit", (225.0, 420.0), 105.0, 1.15, +1),
+    ]
+    kw.setdefault("legs", legs)
+    kw.setdefault("shapes", list(sh.values()))
+    kw.setdefault("start", (-20.0 * 20.0, -125.0))
+    kw.setdefault("heading", 0.0)
+    return FlightSpec(**kw)
