@@ -65,6 +65,10 @@ ITEM_RETRY_MAX_S = 0.25
 ITEM_RETRY_MIN_S = 0.03
 #: and gives the transfer up after this long without progress (old mission kept)
 TRANSFER_GIVE_UP_S = 5.0
+#: the final MISSION_ACK of an upload is repeated after these delays (wall s) unless a new
+#: transfer starts: a lost final ACK otherwise leaves the sender waiting until it gives up
+#: (MAVSDK does not resend the last item), so one lost message would fail a whole upload.
+ACK_REPEATS_S = (0.04, 0.12)
 #: ArduPlane refuses to disarm in flight unless param2 carries this magic number
 FORCE_DISARM_MAGIC = 21196
 #: MISSION_ITEM_REACHED / loiter geometry tolerances
@@ -823,6 +827,7 @@ class Autopilot:
         if mtype not in self.missions:
             self._mack(link, m, M.MAV_MISSION_UNSUPPORTED, mtype)
             return
+        link.pending_acks = [p for p in link.pending_acks if p[2] != mtype]
         if m.count > CAPACITY[mtype]:
             self._mack(link, m, M.MAV_MISSION_NO_SPACE, mtype)
             return
@@ -853,6 +858,7 @@ class Autopilot:
         if not (0 <= m.start_index <= end < len(items)):
             self._mack(link, m, M.MAV_MISSION_ERROR, mtype)
             return
+        link.pending_acks = [p for p in link.pending_acks if p[2] != mtype]
         now = self.now()
         up = MissionUpload(mtype, end - m.start_index + 1, m.start_index, {}, m.start_index,
                            link.prefers_int, now, now, 0)
@@ -924,6 +930,9 @@ class Autopilot:
         self._sync_totals()
         self.stats["uploads"] += 1
         self._mack(link, m, M.MAV_MISSION_ACCEPTED, mtype)
+        now = self.now()
+        link.pending_acks = [p for p in link.pending_acks if p[2] != mtype] + [
+            (now + d, (m.get_srcSystem(), m.get_srcComponent()), mtype) for d in ACK_REPEATS_S]
         if mtype == 0:
             self.jump_counts = {}
             n = len(new)
@@ -969,6 +978,11 @@ class Autopilot:
     def poll_transfers(self, link) -> None:
         """Re-request overdue items on ``link``; give a stalled upload up (wall clock)."""
         now = self.now()
+        if link.pending_acks:
+            due = [p for p in link.pending_acks if p[0] <= now]
+            link.pending_acks = [p for p in link.pending_acks if p[0] > now]
+            for _, peer, mtype in due:
+                link.send(self.mav.mission_ack_encode(peer[0], peer[1], M.MAV_MISSION_ACCEPTED, mtype))
         for mtype, up in list(link.uploads.items()):
             if now - up.last_progress > TRANSFER_GIVE_UP_S:
                 del link.uploads[mtype]

@@ -67,6 +67,8 @@ class Link:
         self.uploads = {}
         #: mission_type -> (last seq, MISSION_ACK result, wall time) of the last finished upload
         self.completed = {}
+        #: (due wall time, peer, mission_type) of repeats of a final MISSION_ACK
+        self.pending_acks = []
         self.prefers_int = True
         self.request_reboot = False
         self._turnaround = None

@@ -323,7 +323,7 @@ class Simulator:
             if now >= poll_next:
                 poll_next = now + 0.01
                 for lk in self.links:
-                    if lk.uploads:
+                    if lk.uploads or lk.pending_acks:
                         ap.poll_transfers(lk)
                         lk.flush()
             if self.speedup == math.inf:

@@ -19,6 +19,8 @@ from sitl_stub.world import Window
 
 N_ITEMS = 300
 LOSS_PCT = 20.0
+#: a ground station's whole-upload retries (each MAVSDK attempt fails with p ~ 0.35 at 20% loss)
+UPLOAD_ATTEMPTS = 8
 M = mavutil.mavlink
 
 
@@ -29,12 +31,35 @@ def _connect(port, **kw):
 
 
 def test_300_item_upload_survives_20_percent_loss():
+    """20% of messages lost in each direction.
+
+    MAVSDK counts every re-request of an item against a small retry budget, so
+    at this loss about a third of single 300-item uploads give up (measured in
+    bench/bench_stub.py); a ground station then uploads again. The stub must
+    keep the old mission through a failed attempt and end up exact.
+    """
+    from mavsdk.plugins.mission_raw import MissionRawError
+
     with running(world("calm", packet_loss=LOSS_PCT), speedup=5) as sim:
+        before = sim.call(lambda ap: list(ap.missions[0]))
         with mavsdk_gcs(f"tcpout://127.0.0.1:{sim.ports[0]}", timeout=20) as (_, system):
             from mavsdk.plugins.mission_raw import MissionRaw
             mr = MissionRaw(system)
             items = mission_items(sim, N_ITEMS)
-            mr.upload_mission(items)
+            for attempt in range(UPLOAD_ATTEMPTS):
+                try:
+                    mr.upload_mission(items)
+                    break
+                except MissionRawError:
+                    # a failed upload leaves the old mission intact (or, when only every copy
+                    # of the final ACK was lost, the new one complete)
+                    now = sim.call(lambda ap: list(ap.missions[0]))
+                    assert now == before or [(s.x, s.y) for s in now] == [(i.x, i.y) for i in items]
+            else:
+                raise AssertionError(f"{UPLOAD_ATTEMPTS} uploads failed at {LOSS_PCT}% loss")
+            stored = sim.call(lambda ap: ap.mission_items_for_download(0))
+            assert len(stored) == N_ITEMS
+            assert [(s.x, s.y, s.command) for s in stored] == [(i.x, i.y, i.command) for i in items]
             lk = sim.links[0]
             dropped = lk.stats["dropped_rx"], lk.stats["dropped_tx"]
             # the loss really happened, both ways, and the stub re-requested what it missed
