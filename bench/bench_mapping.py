@@ -88,7 +88,8 @@ def accuracy_rows(quick):
     seeds = [0] if quick else [0, 1, 2]
     for name in SHAPES:
         sh = synth.shape_by_name(name)
-        acc = {k: [] for k in ("rm", "rh", "rd", "pm", "ph", "pd", "nm", "nh", "cov", "br", "inc")}
+        acc = {k: [] for k in ("rm", "rh", "rd", "pm", "ph", "pd", "nm", "nh", "cov", "br", "inc",
+                               "am", "ah", "apm", "aph")}
         for seed in seeds:
             for pos_sigma in (0.5, 0.0):
                 scans = synth.orbit_scans([sh], seed=seed, pos_sigma=pos_sigma)
@@ -105,6 +106,10 @@ def accuracy_rows(quick):
                 vp = select_paper(ring, 20)
                 pm, ph = synth.splinegon_errors(sh, Splinegon.from_vertices(vp))
                 ppm, pph = synth.polygon_errors(sh, vp)
+                acc["am"].append(ms)
+                acc["ah"].append(hs)
+                acc["apm"].append(pm)
+                acc["aph"].append(ph)
                 acc["rm"].append(ms / mp)
                 acc["rh"].append(hs / hp)
                 acc["rd"].append(ms / md)
@@ -124,7 +129,12 @@ def accuracy_rows(quick):
                 acc["inc"].append(mi / ms)
         w = lambda k: round(float(np.max(acc[k])), 3)  # noqa: E731
         n = f"worst of seeds {seeds}"
+        mean = lambda k: round(float(np.mean(acc[k])), 3)  # noqa: E731
         rows += [
+            _row(f"{name}: splinegon mean / Hausdorff error, curvature placement",
+                 f"{mean('am')} / {mean('ah')}", "m", "", f"mean of seeds {seeds}"),
+            _row(f"{name}: splinegon mean / Hausdorff error, paper's rule",
+                 f"{mean('apm')} / {mean('aph')}", "m", "", f"mean of seeds {seeds}"),
             _row(f"{name}: splinegon/polygon mean error", w("rm"), "ratio", "<= 0.5", n),
             _row(f"{name}: splinegon/polygon Hausdorff", w("rh"), "ratio", "<= 0.6", n),
             _row(f"{name}: splinegon(20)/dense(200) mean error", w("rd"), "ratio", "<= 1.3", n),

@@ -7,6 +7,9 @@ t1 = wrap(a1 - phi), the junction tangent is chosen as
 
     psi = phi - (t0 + t1) / 2                      (reproduces a circle exactly)
 
+(the paper's eqs. 5-7 tie the two chord-to-arc angles to psi; this psi is the
+member of that one-parameter family with equal arc chords)
+
 and then the two arc chords are equal (the paper's sine rule, eq. 9, reduces to
 it for this psi):
 

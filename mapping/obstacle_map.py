@@ -86,7 +86,7 @@ class MapEvent:
     merged_id: int | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Obstacle:
     """One mapped obstacle (ENU m). ``splinegon`` is None until enough of it is seen.
 
