@@ -1,0 +1,269 @@
+"""Missions from routes: waypoint sampling and MAVLink MISSION_ITEM_INT items.
+
+This module (with qgc_plan.py) is where planning meets MAVLink conventions:
+ENU metres about the map origin go out as WGS84 latitude/longitude in 1e-7
+degree integers (through pymap3d) and altitudes in metres relative to home
+(MAV_FRAME_GLOBAL_RELATIVE_ALT_INT).
+
+Sampling: a straight piece is flown between its end points, so it costs
+one item; an arc of radius r and angle phi is cut into n equal chords, the
+fewest for which every chord's sagitta r (1 - cos(phi / 2n)) stays under
+the tolerance. Items sit on the path itself, so the deviation between the
+item polyline and the path is exactly the largest sagitta.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+__all__ = [
+    "SampledMission",
+    "sample_route",
+    "MissionItemInt",
+    "mission_items",
+    "items_as_dicts",
+    "polyline_deviation",
+    "MAV_FRAME_GLOBAL",
+    "MAV_FRAME_GLOBAL_INT",
+    "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT",
+    "MAV_CMD_NAV_WAYPOINT",
+    "MAV_CMD_NAV_TAKEOFF",
+    "MAV_MISSION_TYPE_MISSION",
+    "DEFAULT_SAGITTA_TOL",
+    "DEFAULT_ACCEPTANCE_RADIUS",
+]
+
+# MAVLink enum values (common.xml)
+MAV_FRAME_GLOBAL = 0
+MAV_FRAME_GLOBAL_INT = 5
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_MISSION_TYPE_MISSION = 0
+
+#: default largest chord sagitta (m) when cutting arcs into items
+DEFAULT_SAGITTA_TOL = 2.0
+#: default NAV_WAYPOINT acceptance radius (param2, m)
+DEFAULT_ACCEPTANCE_RADIUS = 10.0
+#: pieces shorter than this (m) add no item
+MIN_PIECE = 1e-6
+#: sine of the angle under which three items are collinear (middle one dropped)
+COLLINEAR_TOL = 1e-9
+#: consecutive items closer than this (m) are merged
+MERGE_TOL = 1e-6
+
+
+@dataclass
+class SampledMission:
+    """Waypoints sampled from a route.
+
+    ``points``: (M, 2) ENU m, row 0 the route's start (the vehicle's
+    position; usually not uploaded), the last row its end; ``max_deviation``:
+    largest distance (m) between the polyline through ``points`` and the
+    route; ``n_items``: M - 1, the waypoints after the start;
+    ``route_length`` m.
+    """
+
+    points: np.ndarray
+    max_deviation: float
+    n_items: int
+    route_length: float
+    sagitta_tol: float
+
+    def report(self) -> dict:
+        """Item count and deviation, for logs and the mission event."""
+        return {"items": self.n_items, "max_deviation_m": self.max_deviation,
+                "route_length_m": self.route_length, "sagitta_tol_m": self.sagitta_tol}
+
+
+def _arc_chords(angle: float, radius: float, tol: float) -> int:
+    """Fewest equal chords of an arc (angle rad, radius m) with sagitta <= tol m."""
+    if tol >= radius:
+        max_step = math.pi  # sagitta of a half turn is r: any split into >= 2 halves is fine
+    else:
+        max_step = 2.0 * math.acos(1.0 - tol / radius)
+    return max(1, int(math.ceil(angle / max_step - 1e-12)))
+
+
+def sample_route(route, sagitta_tol: float = DEFAULT_SAGITTA_TOL) -> SampledMission:
+    """Cut a Route (or anything with ``segments()``) into waypoints.
+
+    ``sagitta_tol`` m (> 0): the largest allowed distance between an arc
+    and the chord replacing it. Lines cost one item (their end), arcs the
+    fewest chords that keep the sagitta under the tolerance.
+    """
+    tol = float(sagitta_tol)
+    if not (tol > 0 and math.isfinite(tol)):
+        raise ValueError(f"sagitta_tol must be > 0 m, got {sagitta_tol!r}")
+    segs = route.segments()
+    start = np.array(route.poses[0][:2], float)
+    pts = [start]
+    dev = 0.0
+    for sg in segs:
+        if sg.length < MIN_PIECE:
+            continue
+        if sg.kind == "S":
+            pts.append(np.array(sg.end[:2]))
+            continue
+        ang = sg.length / sg.radius
+        n = _arc_chords(ang, sg.radius, tol)
+        s = np.linspace(0.0, sg.length, n + 1)[1:]
+        pts.extend(sg.poses(s)[:, :2])
+        dev = max(dev, sg.radius * (1.0 - math.cos(ang / (2 * n))))
+    out = [pts[0]]
+    for p in pts[1:]:
+        if math.dist(p, out[-1]) > MERGE_TOL:
+            out.append(p)
+    if len(out) == 1:
+        out.append(np.array(route.end_pose[:2], float))
+    # collinear consecutive line items: the middle one is redundant
+    arr = np.array(out)
+    keep = np.ones(len(arr), bool)
+    last = 0
+    for i in range(1, len(arr) - 1):
+        u, v = arr[i] - arr[last], arr[i + 1] - arr[i]
+        if abs(u[0] * v[1] - u[1] * v[0]) <= COLLINEAR_TOL * (np.hypot(*u) * np.hypot(*v)) and float(u @ v) > 0:
+            keep[i] = False
+        else:
+            last = i
+    arr = arr[keep]
+    return SampledMission(points=arr, max_deviation=float(dev), n_items=len(arr) - 1,
+                          route_length=float(route.length), sagitta_tol=tol)
+
+
+def polyline_deviation(route, points, step: float = 0.25) -> float:
+    """Hausdorff distance (m) between a route (sampled every ``step`` m) and a polyline.
+
+    Used to check sample_route's bound independently of its arithmetic.
+    """
+    from shapely import LineString, distance, points as spoints
+
+    path = route.sample(step)[:, :2]
+    line = LineString(points)
+    d1 = float(np.max(distance(line, spoints(path))))
+    poly = LineString(path)
+    d2 = float(np.max(distance(poly, spoints(np.asarray(points)))))
+    return max(d1, d2)
+
+
+@dataclass
+class MissionItemInt:
+    """The fields of MAVLink MISSION_ITEM_INT (#73), in MAVLink units.
+
+    ``x``, ``y``: latitude, longitude in 1e-7 degrees; ``z``: altitude m
+    (relative to home in frame 6, AMSL in frames 0/5); ``param2`` of
+    NAV_WAYPOINT: acceptance radius m.
+    """
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+    mission_type: int = MAV_MISSION_TYPE_MISSION
+
+    @property
+    def lat(self) -> float:
+        """Latitude, degrees."""
+        return self.x / 1e7
+
+    @property
+    def lon(self) -> float:
+        """Longitude, degrees."""
+        return self.y / 1e7
+
+
+def _latlon(points_enu, origin):
+    import pymap3d
+
+    lat0, lon0, alt0 = (float(v) for v in origin)
+    e = np.asarray(points_enu, float)[:, 0]
+    n = np.asarray(points_enu, float)[:, 1]
+    lat, lon, _ = pymap3d.enu2geodetic(e, n, np.zeros_like(e), lat0, lon0, alt0)
+    return np.asarray(lat, float), np.asarray(lon, float)
+
+
+def _check_origin(origin):
+    try:
+        lat0, lon0, alt0 = (float(v) for v in origin)
+    except (TypeError, ValueError):
+        raise ValueError(f"origin must be (lat deg, lon deg, alt m AMSL), got {origin!r}") from None
+    if not (-90 <= lat0 <= 90 and -180 <= lon0 <= 180 and math.isfinite(alt0)):
+        raise ValueError(f"origin out of range: {origin!r}")
+    return lat0, lon0, alt0
+
+
+def mission_items(points_enu, origin, altitude: float,
+                  acceptance_radius: float = DEFAULT_ACCEPTANCE_RADIUS,
+                  home=None, takeoff_altitude: float | None = None) -> list[MissionItemInt]:
+    """MISSION_ITEM_INT items flying through ``points_enu`` in order.
+
+    Parameters
+    ----------
+    points_enu : (M, 2)
+        Waypoints, ENU metres about ``origin`` (pass ``sampled.points[1:]``
+        to leave out the vehicle's own position).
+    origin : (lat, lon, alt)
+        Map origin, degrees and metres AMSL.
+    altitude : float
+        Flight altitude, metres relative to home (MAV_FRAME_GLOBAL_RELATIVE_ALT_INT).
+    acceptance_radius : float
+        NAV_WAYPOINT param2, metres.
+    home : None or (lat, lon, alt)
+        ArduPilot: item 0 of a mission is home. Given a home (degrees,
+        metres AMSL), item 0 is a NAV_WAYPOINT at home in MAV_FRAME_GLOBAL
+        and the route starts at seq 1. None (PX4) starts the route at seq 0.
+    takeoff_altitude : float or None
+        If given, a NAV_TAKEOFF to that relative altitude (m) precedes the
+        waypoints (ArduPlane needs one to leave the ground).
+
+    Items are numbered 0..n-1 with exactly one ``current`` = 1 (the first),
+    as MAVSDK's MissionRaw requires.
+    """
+    _check_origin(origin)
+    pts = np.asarray(points_enu, float).reshape(-1, 2)
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("mission points must be finite ENU metres")
+    alt = float(altitude)
+    acc = float(acceptance_radius)
+    if not (math.isfinite(alt) and math.isfinite(acc) and acc >= 0):
+        raise ValueError(f"bad altitude {altitude!r} or acceptance_radius {acceptance_radius!r}")
+    items: list[MissionItemInt] = []
+    if home is not None:
+        hlat, hlon, halt = _check_origin(home)
+        items.append(MissionItemInt(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
+                                    int(round(hlat * 1e7)), int(round(hlon * 1e7)), float(halt)))
+    lat, lon = _latlon(pts, origin) if len(pts) else (np.zeros(0), np.zeros(0))
+    if takeoff_altitude is not None:
+        x0 = int(round(lat[0] * 1e7)) if len(pts) else 0
+        y0 = int(round(lon[0] * 1e7)) if len(pts) else 0
+        items.append(MissionItemInt(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_TAKEOFF, 0, 1,
+                                    0.0, 0.0, 0.0, 0.0, x0, y0, float(takeoff_altitude)))
+    for la, lo in zip(lat, lon):
+        items.append(MissionItemInt(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                    0.0, acc, 0.0, 0.0, int(round(la * 1e7)), int(round(lo * 1e7)), alt))
+    if items:
+        items[0].current = 1
+    return items
+
+
+def items_as_dicts(items) -> list[dict]:
+    """Items as JSON-able dicts with ``lat``/``lon`` degrees (for the zenoh mission key)."""
+    out = []
+    for it in items:
+        d = asdict(it)
+        d["lat"] = it.x / 1e7
+        d["lon"] = it.y / 1e7
+        d["alt"] = it.z
+        out.append(d)
+    return out
