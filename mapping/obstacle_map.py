@@ -73,6 +73,21 @@ class MapConfig:
     closed_max_gap_deg: float = 15.0  # ... and no unobserved gap wider than this
     laser_sigma_m: float = 0.1        # range noise, 1-sigma (enters bound_m)
 
+    def __post_init__(self):
+        if int(self.n_bins) != self.n_bins or self.n_bins < 16:
+            raise ValueError(f"MapConfig.n_bins must be an integer >= 16, got {self.n_bins!r}")
+        if int(self.max_vertices) != self.max_vertices or not 3 <= self.max_vertices <= self.n_bins:
+            raise ValueError(f"MapConfig.max_vertices must be an integer in [3, n_bins], got {self.max_vertices!r}")
+        if self.method not in ("curvature", "paper"):
+            raise ValueError(f"MapConfig.method must be 'curvature' or 'paper', got {self.method!r}")
+        for k in ("assoc_gate_m", "cluster_gap_m", "laser_sigma_m", "cluster_gap_per_m", "rebin_shift",
+                  "refit_coverage_step"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"MapConfig.{k} must be a finite number >= 0, got {v!r}")
+        if not 0 < self.closed_coverage <= 1:
+            raise ValueError(f"MapConfig.closed_coverage must be in (0, 1], got {self.closed_coverage!r}")
+
 
 @dataclass(frozen=True)
 class MapEvent:

@@ -168,3 +168,15 @@ def test_add_scan_tolerates_empty_and_bad_returns_and_ignores_specks():
     assert om.obstacles is first
     assert first[0].splinegon is None                  # too little seen to fit yet
     assert np.array_equal(first[0].ring(), first[0].samples)
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"n_bins": 4}, "n_bins"),
+    ({"max_vertices": 2}, "max_vertices"),
+    ({"method": "best"}, "method"),
+    ({"assoc_gate_m": float("nan")}, "assoc_gate_m"),
+    ({"closed_coverage": 1.5}, "closed_coverage"),
+])
+def test_bad_config_is_refused_by_name(kw, message):
+    with pytest.raises(ValueError, match=message):
+        MapConfig(**kw)
