@@ -454,7 +454,7 @@ def _faults(ctx, f) -> Faults:
         if not isinstance(e, dict):
             ctx.fail(where, "must be a table")
         _check_keys(ctx, e, {"packet_loss", "corruption"}, where)
-        out[url] = {"packet_loss": _num(ctx, e, "packet_loss", where, 0.0, nonneg=True, hi=100.0),
-                    "corruption": _num(ctx, e, "corruption", where, 0.0, nonneg=True, hi=100.0)}
+        out[url] = {k: _num(ctx, e, k, where, nonneg=True, hi=100.0) for k in ("packet_loss", "corruption")
+                    if k in e}
     kw["endpoint"] = out
     return Faults(**kw)
