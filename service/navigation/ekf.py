@@ -14,6 +14,10 @@ into the yaw rate. A model with horizontal-only biases (tried first) was
 over-confident by a factor of ~2 in position after a 30 s GPS outage in
 turns, for exactly that reason.
 
+The paper describes its EKF in prose and a block diagram only (section III,
+fig. 5: GPS aiding an INS, explicit bounds on the position); the equations
+below are numbered (E1)-(E4) here for want of paper numbers.
+
 Prediction (the paper's INS mechanisation in the plane): each IMU sample's
 body FRD specific force is levelled with the autopilot's roll and pitch
 (ATTITUDE, extrapolated between messages with the body rates), so that in a
@@ -29,10 +33,13 @@ as they do in a real IMU:
 The mean is integrated at the IMU rate in scalar Python; the covariance is
 propagated by filterpy's ``ExtendedKalmanFilter.predict`` every
 ``COV_STEPS`` IMU samples with the Jacobian of (E2)-(E4) over the batch
-(PX4's EKF2 likewise predicts the covariance below the IMU rate). Why:
-``bench/bench_replay.py`` measures filterpy's predict (F P F' + Q and two
-copies) at ~10-15 us; at 100 Hz and 20-50x real time once per sample it
-would cost more than the whole rest of the replay.
+(PX4's EKF2 likewise predicts the covariance below the IMU rate). Why,
+measured by ``bench/bench_replay.py`` on this machine: with the covariance
+propagated at every IMU sample (building F and Q, filterpy's predict of
+F P F' + Q with its two copies, the history record) one IMU step costs
+~35 us; with ``COV_STEPS`` = 10 it costs ~3-5 us, which is what lets the
+live service run at 20-50x real time on a 100 Hz IMU and replay stay
+within reach of pymavlink's own decoding.
 
 Updates, through filterpy's ``ExtendedKalmanFilter.update`` (Joseph form):
 GPS position (with the fix's own time: h(x) = p - v dt), GPS velocity
@@ -425,7 +432,14 @@ class GpsEkf:
         """NIS and test ratio of an innovation; records them. Returns (nis, ok)."""
         P = self.f.P
         S = H @ P @ H.T + R
-        nis = float(y @ np.linalg.solve(S, y))
+        if len(y) == 2:
+            # closed-form 2x2: np.linalg.solve costs ~10 us of overhead at this size
+            (a, b), (c, d) = S.tolist()
+            y0, y1 = y.tolist()
+            det = a * d - b * c
+            nis = (d * y0 * y0 - (b + c) * y0 * y1 + a * y1 * y1) / det if det > 0 else math.inf
+        else:
+            nis = float(y @ np.linalg.solve(S, y))
         ratio = nis / GATE_SIGMA ** 2
         ok = math.isfinite(nis) and ratio < 1.0
         self.last_innovation[sensor] = y.tolist()
