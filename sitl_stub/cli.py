@@ -107,7 +107,7 @@ def main(args) -> int:
     if args.attach:
         from sitl_stub.proxy import Proxy
         try:
-            parse_url(args.attach if ":" in args.attach and args.attach.count(":") == 2 else "x")
+            parse_url(args.attach)
         except ValueError as exc:
             raise CliError(f"--attach: {exc}") from None
         runner = Proxy(world, args.attach, endpoints=urls, truth_path=args.truth, duration=args.duration)
@@ -126,7 +126,7 @@ def main(args) -> int:
         try:
             runner.start()
         except OSError as exc:
-            raise CliError(f"cannot open an endpoint: {exc.strerror or exc}") from None
+            raise CliError(f"cannot open an endpoint or reach --attach: {exc.strerror or exc}") from None
         print(f"splinegon sitl: {world.name}: serving MAVLink on "
               + ", ".join(ep.bound_url for ep in runner.endpoints), file=sys.stderr, flush=True)
         while runner.is_running() and not done.is_set():

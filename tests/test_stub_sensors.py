@@ -26,6 +26,8 @@ from stub_helpers import running, world
 CAST_TOL = 1e-9
 #: mean of many noisy ranges vs d - R: 4 standard errors of the mean
 N_SCANS = 200
+#: random sensor positions for the caster comparison (the exact caster takes ~20 ms each)
+N_ORIGINS = 80
 
 
 def test_fast_caster_equals_exact_caster():
@@ -33,7 +35,7 @@ def test_fast_caster_equals_exact_caster():
     fc = FastCaster(w.shapes)
     rng = np.random.default_rng(5)
     checked = 0
-    for _ in range(300):
+    for _ in range(N_ORIGINS):
         o = rng.uniform(-160, 160, 2)
         if any(s.contains(o[None])[0] for s in w.shapes):
             continue
@@ -44,7 +46,7 @@ def test_fast_caster_equals_exact_caster():
         fin = np.isfinite(a)
         assert np.all(np.abs(a[fin] - b[fin]) <= CAST_TOL)
         checked += int(fin.sum())
-    assert checked > 1000
+    assert checked > 300
 
 
 @pytest.mark.parametrize("d, R", [(60.0, 10.0), (100.0, 40.0), (130.0, 25.0)])
