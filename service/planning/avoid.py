@@ -53,6 +53,9 @@ CHECK_CUSHION = 0.1
 POLYGON_SIDES = 16
 #: pads (in turning radii) tried in turn: room left for the turns at bypass vertices
 PADS = (0.15, 0.4, 0.8, 1.5)
+#: refinement sweeps of the route's free headings (route.py uses 3 off-line;
+#: online one sweep after the joint grid gives nearly the same length)
+AVOID_SWEEPS = 1
 #: samples this far (m) beyond the margin of an obstacle's bounding box are
 #: measured too, so the reported clearance is the route's, up to this band
 REPORT_BAND = 50.0
@@ -380,7 +383,7 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
     else:
         dropped = []
     attempts = 0
-    direct = plan_route(s, wp, r)
+    direct = plan_route(s, wp, r, sweeps=AVOID_SWEEPS)
     attempts += 1
     ok, clr, _ = check_route(direct, prep, m, check_step) if prep else (True, math.inf, -1)
     if ok:
@@ -397,7 +400,7 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
             rows.extend([[p[0], p[1], np.nan] for p in mid])
             rows.append(list(w))
         pts = np.array(rows, float)
-        route = plan_route(s, pts, r)
+        route = plan_route(s, pts, r, sweeps=AVOID_SWEEPS)
         attempts += 1
         ok, clr, who = check_route(route, prep, m, check_step)
         if ok:

@@ -125,7 +125,7 @@ def _leg_cost_grid(pa, ha, pb, hb, r):
 
 
 def optimise_headings(start, wp, radius, candidates=HEADING_CANDIDATES, refine=True,
-                      guess=None, spread=None):
+                      guess=None, spread=None, sweeps=REFINE_SWEEPS):
     """Headings (N,) for waypoints ``wp`` (N, 3; NaN = free) minimising the route length.
 
     ``start``: (x, y, theta); ENU m / rad; ``radius`` m. Joint dynamic
@@ -164,16 +164,16 @@ def optimise_headings(start, wp, radius, candidates=HEADING_CANDIDATES, refine=T
     heads = np.array([opts[i + 1][idx[i]] for i in range(n)])
     free = np.flatnonzero(np.isnan(wp[:, 2]))
     if refine and len(free):
-        heads = _refine(start, wp, heads, free, radius, width)
+        heads = _refine(start, wp, heads, free, radius, width, sweeps)
     return heads
 
 
-def _refine(start, wp, heads, free, r, width):
+def _refine(start, wp, heads, free, r, width, sweeps=REFINE_SWEEPS):
     """Shrinking-bracket search on each free heading, neighbours held fixed (red-black)."""
     n = len(wp)
     pos = np.vstack([np.asarray(start[:2], float)[None], wp[:, :2]])
     offs = np.linspace(-1.0, 1.0, REFINE_POINTS)
-    for _ in range(REFINE_SWEEPS):
+    for _ in range(sweeps):
         for parity in (0, 1):
             sel = free[free % 2 == parity]
             if len(sel) == 0:
@@ -209,7 +209,7 @@ def _refine(start, wp, heads, free, r, width):
 
 
 def plan_route(start_pose, waypoints, radius, candidates: int = HEADING_CANDIDATES,
-               refine: bool = True, guess=None, spread=None) -> Route:
+               refine: bool = True, guess=None, spread=None, sweeps: int = REFINE_SWEEPS) -> Route:
     """Dubins route from ``start_pose`` through every waypoint, in order.
 
     Parameters
@@ -222,8 +222,9 @@ def plan_route(start_pose, waypoints, radius, candidates: int = HEADING_CANDIDAT
         jointly to minimise the total length.
     radius : float
         Minimum turning radius, metres.
-    candidates, refine, guess, spread
-        How free headings are searched (see optimise_headings).
+    candidates, refine, guess, spread, sweeps
+        How free headings are searched (see optimise_headings; fewer
+        ``sweeps`` trade a little length for speed).
 
     Returns
     -------
@@ -234,7 +235,7 @@ def plan_route(start_pose, waypoints, radius, candidates: int = HEADING_CANDIDAT
     s = _check_pose(start_pose, "start_pose")
     r = _check_radius(radius)
     wp = _parse_waypoints(waypoints)
-    heads = optimise_headings(s, wp, r, candidates, refine, guess, spread)
+    heads = optimise_headings(s, wp, r, candidates, refine, guess, spread, sweeps)
     poses = np.vstack([np.array(s)[None], np.column_stack([wp[:, :2], heads])])
     paths = [shortest_path(poses[i], poses[i + 1], r) for i in range(len(wp))]
     return Route(paths=paths, poses=poses, meta={"radius": r})
