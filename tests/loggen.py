@@ -15,7 +15,8 @@ each with its own seeded noise:
 - ATTITUDE at ``att_rate`` Hz: the true roll, pitch and yaw with noise.
 - GPS_RAW_INT at ``gps_rate`` Hz: position noise ``gps_noise`` m per axis,
   velocity noise ``gps_vel_noise`` m/s, h_acc / vel_acc as reported
-  accuracies; glitches (position offsets) and outages (fix_type 1) on request.
+  accuracies; glitches (position offsets) and outages (fix_type 1) on
+  request; sent ``gps_latency`` s after its fix time, as a receiver does.
 - GLOBAL_POSITION_INT (the autopilot's own estimate: truth plus noise).
 - OBSTACLE_DISTANCE at ``laser_rate`` Hz: 72 sectors of ``increment_deg``
   clockwise from the nose (MAV_FRAME_BODY_FRD, increment_f and angle_offset
@@ -90,6 +91,8 @@ class FlightSpec:
     yaw_noise: float = 0.015              # rad
     gps_noise: float = 1.5                # m per axis
     gps_vel_noise: float = 0.15           # m/s per axis
+    #: GPS_RAW_INT leaves this long after its fix time (time_usec), s: receiver latency
+    gps_latency: float = 0.0
     #: (t_start, duration, (dx, dy)) position offsets, m
     glitches: list = field(default_factory=list)
     #: (t_start, duration) no fix
@@ -235,6 +238,11 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
         out.extend(msg.pack(mav))
         n_msgs += 1
 
+    gps_queue: list = []   # (send time, message): a receiver's latency
+
+    def gps_emit(msg):
+        gps_queue.append((t + spec.gps_latency, msg))
+
     sectors = spec.laser_sectors
     inc = spec.laser_increment_deg
     sector_rad = np.radians(spec.laser_angle_offset_deg + inc * np.arange(sectors))
@@ -333,7 +341,7 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
             out_now = any(s <= t < s + d for s, d in spec.outages)
             gl = [off for s, d, off in spec.glitches if s <= t < s + d]
             if out_now:
-                emit(mav.gps_raw_int_encode(boot_us, 1, 0, 0, 0, 9999, 9999, 0, 0, 3,
+                gps_emit(mav.gps_raw_int_encode(boot_us, 1, 0, 0, 0, 9999, 9999, 0, 0, 3,
                                             0, 0, 0, 0, 0, 0))
                 gps_t.append(t + spec.boot_offset)
                 gps_xy.append((math.nan, math.nan))
@@ -351,7 +359,7 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
                 lat, lon, alt = pymap3d.enu2geodetic(ex, ny, spec.altitude, lat0, lon0, alt0)
                 spd = math.hypot(ve, vn)
                 cog = math.degrees(math.atan2(ve, vn)) % 360.0
-                emit(mav.gps_raw_int_encode(
+                gps_emit(mav.gps_raw_int_encode(
                     boot_us, 3, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
                     100, 150, int(round(spd * 100)), int(round(cog * 100)) % 36000, 12,
                     int(round(alt * 1000)), int(spec.gps_noise * 1000), 2500,
@@ -359,6 +367,8 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
                 gps_t.append(t + spec.boot_offset)
                 gps_xy.append((ex, ny))
                 gps_flag.append(flag)
+        while gps_queue and gps_queue[0][0] <= t + 1e-9:
+            emit(gps_queue.pop(0)[1])
         if t >= next_gpi:
             next_gpi += 1.0 / spec.gpi_rate
             lat, lon, alt = pymap3d.enu2geodetic(x + rng.normal(0, 0.5), y + rng.normal(0, 0.5),

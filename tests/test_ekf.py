@@ -153,6 +153,17 @@ def test_30s_outage_with_biased_imu(logdir):
     assert bound[after].max() <= 2 * RECOVERED_ERR_M
 
 
+def test_late_gps_is_fused_at_its_own_time(logdir):
+    """A receiver's 0.2 s latency: each fix arrives 20 IMU samples after its time_usec."""
+    log = cached("gps_late", turns_flight(seed=1, gps_latency=0.2), logdir)
+    r = navigate(log)
+    sel = r["t"] > SETTLE_S
+    assert rms(r["err"][sel]) / gps_rms(log) <= RMS_RATIO_MAX
+    assert np.mean(r["err"][sel] <= r["bound"][sel]) >= INSIDE_MIN
+    c = r["pipe"].ekf.counters
+    assert c["gps_pos:rejected"] == 0 and c["gps:late"] == 0
+
+
 @pytest.mark.parametrize("form", ["scaled", "ardupilot"])
 def test_ardupilot_imu_forms_match_highres(logdir, form):
     base = navigate(cached("turns_s1", turns_flight(seed=1), logdir))

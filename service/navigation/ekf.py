@@ -217,6 +217,8 @@ class GpsEkf:
         self._acc = [0.0] * 10
         self._acc_n = 0
         self._acc_unlevelled = 0.0
+        #: the newest ENU acceleration (m/s^2), to carry a late GPS velocity to now
+        self._a_enu = (0.0, 0.0)
         self._hist_t: list[float] = []
         self._hist: list[tuple] = []
         self._last_gps_t = -math.inf
@@ -302,6 +304,7 @@ class GpsEkf:
             psi += 2.0 * math.pi
         st[4] = psi
         self._t = t
+        self._a_enu = (aE, aN)
         acc = self._acc
         acc[0] += dt
         acc[1] += ux * dt
@@ -525,10 +528,13 @@ class GpsEkf:
             Hv[0, IVX] = Hv[1, IVY] = 1.0
             Rv = np.eye(2) * (v_acc * v_acc)
             zv = np.asarray(vel, float)
-            yv = zv - np.array([self._s[2], self._s[3]])
+            # velocity at the fix's time: h(x) = v - a lag, a from the IMU (an input)
+            ae, an = self._a_enu
+            hv = np.array([self._s[2] - ae * lag, self._s[3] - an * lag])
+            yv = zv - hv
             _, okv = self._gate("gps_vel", t, yv, Hv, Rv)
             if okv:
-                self._update(zv, Hv, Rv)
+                self._update(zv + np.array([ae * lag, an * lag]), Hv, Rv)
                 self._vel_reject_since = None
             elif self._vel_reject_since is None:
                 self._vel_reject_since = t
