@@ -65,6 +65,8 @@ class MapConfig:
     cluster_gap_m: float = 5.0        # consecutive returns further apart split a cluster ...
     cluster_gap_per_m: float = 0.15   # ... plus this much per metre of range (5 deg rays at grazing incidence)
     min_new_points: int = 3           # smallest cluster that starts an obstacle
+    confirm_scans: int = 3            # scans that must see a new obstacle before it is reported
+    forget_scans: int = 100           # an unconfirmed one not seen for this many scans is dropped
     min_fit_bins: int = 8             # bins needed before a splinegon is fitted
     refit_every: int = 10             # scans with new data between refits
     refit_coverage_step: float = 0.05 # ... or when coverage grew by this much
@@ -145,6 +147,8 @@ class _Track:
         # (reset when the bins move: they describe the current bins only)
         self.mom = np.zeros((6, nb))  # count, su, suu, sr, srr, sur
         self.n_meas = 0
+        self.n_seen = 0              # scans that contributed returns
+        self.last_seen = 0           # ObstacleMap.n_scans when it last did
         self.closed = False
         self.splinegon: Splinegon | None = None
         self.bound = float("inf")
@@ -262,6 +266,7 @@ class _Track:
         self.ss += np.bincount(b, weights=ss, minlength=nb)
         self.mom[:] = 0.0
         self.n_meas += other.n_meas
+        self.n_seen += other.n_seen
         self.dirty = True
 
     def recentre(self, cfg: MapConfig):
@@ -354,26 +359,42 @@ class ObstacleMap:
                     tr = _Track(self._next_id, cp.mean(axis=0), cfg.n_bins)
                     self._next_id += 1
                     self._tracks[tr.id] = tr
-                    events.append(MapEvent("obstacle_found", tr.id, t))
                     hits = [tr.id]
-                # the oldest id survives a merge: ids others already know stay valid
-                keep = min(hits)
+                # the oldest reported id survives a merge: ids others know stay valid
+                known = [h for h in hits if self._confirmed(h)]
+                keep = min(known) if known else min(hits)
                 for other in sorted(hits):
                     if other == keep:
                         continue
+                    was_known = self._confirmed(other)
                     self._merge(keep, other)
-                    events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
+                    if was_known:
+                        events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
                     touched.discard(other)
                 self._tracks[keep].add(cp, cs * cs)
                 touched.add(keep)
-        for tid in touched:
+        for tid in sorted(touched):
+            tr = self._tracks[tid]
+            before = self._confirmed(tid)
+            tr.n_seen += 1
+            tr.last_seen = self.n_scans
+            if self._confirmed(tid) and not before:
+                events.append(MapEvent("obstacle_found", tid, t))
             events.extend(self._update(tid, t))
+        # specks (a stray return, a navigation glitch) that never became obstacles
+        stale = [tid for tid, tr in self._tracks.items() if not self._confirmed(tid)
+                 and self.n_scans - tr.last_seen > cfg.forget_scans]
+        for tid in stale:
+            del self._tracks[tid]
         for tr in self._tracks.values():
             if tr.id not in touched and tr.dirty:
                 tr.scans_since_fit += 1
         if touched:
             self.version += 1
         return events
+
+    def _confirmed(self, tid: int) -> bool:
+        return self._tracks[tid].n_seen >= self.config.confirm_scans
 
     def _associate(self, cp, cs) -> list[int]:
         cfg = self.config
@@ -437,17 +458,20 @@ class ObstacleMap:
     # -- output ------------------------------------------------------------
     @property
     def obstacles(self) -> list[Obstacle]:
-        """Snapshot of the obstacles (cached until the next change)."""
+        """Snapshot of the confirmed obstacles (seen in ``confirm_scans`` scans),
+        by id; cached until the next change."""
         if self._cache is not None and self._cache[0] == self.version:
             return self._cache[1]
         out = [Obstacle(tr.id, tr.closed, tr.splinegon, tr.bound, tr.n_meas, tr.coverage(),
                         (float(tr.center[0]), float(tr.center[1])), tr.samples())
-               for tr in sorted(self._tracks.values(), key=lambda x: x.id)]
+               for tr in sorted(self._tracks.values(), key=lambda x: x.id)
+               if tr.n_seen >= self.config.confirm_scans]
         self._cache = (self.version, out)
         return out
 
     def memory_floats(self) -> int:
-        """Number of floats held by all tracks (bounded: 10 n_bins + 2 per obstacle)."""
+        """Number of floats held by all tracks, reported or not (bounded:
+        10 n_bins + 2 per obstacle)."""
         return sum(4 * len(tr.n) + tr.mom.size + 2 for tr in self._tracks.values())
 
     def to_dict(self) -> dict:
@@ -462,7 +486,8 @@ class ObstacleMap:
                 "id": tr.id, "center": tr.center.tolist(), "n": tr.n.tolist(),
                 "sx": tr.sx.tolist(), "sy": tr.sy.tolist(), "ss": tr.ss.tolist(),
                 "mom": tr.mom.tolist(),
-                "n_meas": tr.n_meas, "closed": tr.closed,
+                "n_meas": tr.n_meas, "closed": tr.closed, "n_seen": tr.n_seen,
+                "last_seen": tr.last_seen,
             } for tr in self._tracks.values()],
         }
 
@@ -490,6 +515,8 @@ class ObstacleMap:
                 tr.mom = mom
                 tr.n_meas = int(td["n_meas"])
                 tr.closed = bool(td["closed"])
+                tr.n_seen = int(td.get("n_seen", cfg.confirm_scans))
+                tr.last_seen = int(td.get("last_seen", om.n_scans))
                 tr.fit(cfg)
                 om._tracks[tr.id] = tr
         except (KeyError, TypeError) as exc:

@@ -114,8 +114,9 @@ def test_two_pieces_of_one_obstacle_merge_when_they_grow_together():
             np.stack([np.cos(ang[ok]), np.sin(ang[ok])], 1)
         return om.add_scan(t, sensor, p, 0.3)
 
-    look((-100.0, 0.0), 0.0)
-    look((100.0, 0.0), 0.1)
+    for i in range(MapConfig().confirm_scans):
+        look((-100.0, 0.0), 0.2 * i)
+        look((100.0, 0.0), 0.2 * i + 0.1)
     assert len(om.obstacles) == 2
     ev = []
     for i, a in enumerate(np.linspace(0.3, np.pi - 0.3, 9)):
@@ -160,14 +161,25 @@ def test_add_scan_tolerates_empty_and_bad_returns_and_ignores_specks():
     assert om.add_scan(0.2, (0, 0), [[50.0, 0.0], [0.0, 60.0]], 0.5) == []
     assert om.obstacles == [] and om.version == 0
     pts = np.array([[50.0, y] for y in np.linspace(-5, 5, 6)])
-    ev = om.add_scan(0.3, (0, 0), pts, 0.5)
-    assert [e.kind for e in ev] == ["obstacle_found"] and om.version == 1
+    # reported only once confirm_scans scans have seen it
+    n = MapConfig().confirm_scans
+    for i in range(n - 1):
+        assert om.add_scan(0.3 + 0.1 * i, (0, 0), pts, 0.5) == []
+        assert om.obstacles == []
+    ev = om.add_scan(0.3 + 0.1 * n, (0, 0), pts, 0.5)
+    assert [e.kind for e in ev] == ["obstacle_found"]
     first = om.obstacles
     assert om.obstacles is first                       # cached until something changes
-    om.add_scan(0.4, (0, 0), np.zeros((0, 2)), 0.5)
+    om.add_scan(1.0, (0, 0), np.zeros((0, 2)), 0.5)
     assert om.obstacles is first
     assert first[0].splinegon is None                  # too little seen to fit yet
     assert np.array_equal(first[0].ring(), first[0].samples)
+    # a cluster seen once (a glitch) is never reported and is forgotten
+    om.add_scan(1.1, (0, 0), [[-80.0, 0.0], [-80.0, 2.0], [-80.0, 4.0]], 0.5)
+    assert len(om.obstacles) == 1 and om.memory_floats() == 2 * (10 * MapConfig().n_bins + 2)
+    for i in range(MapConfig().forget_scans + 1):
+        om.add_scan(2.0 + 0.1 * i, (0, 0), np.zeros((0, 2)), 0.5)
+    assert om.memory_floats() == 10 * MapConfig().n_bins + 2 and len(om.obstacles) == 1
 
 
 @pytest.mark.parametrize("kw, message", [
