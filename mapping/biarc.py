@@ -37,6 +37,7 @@ import numpy as np
 
 __all__ = [
     "wrap",
+    "roll",
     "biarc_edges",
     "arc_points",
     "arc_distance",
@@ -54,6 +55,18 @@ MAX_TANGENT_CHORD = 0.95 * np.pi
 MAX_SWEEP = np.pi
 #: points per chunk when evaluating distances (bounds temporary memory)
 CHUNK = 8192
+
+
+def roll(a, shift: int):
+    """np.roll(a, shift, axis=0) for a 1-D or 2-D array, without np.roll's
+    generic overhead (it dominated a scan update)."""
+    n = len(a)
+    if n == 0:
+        return a.copy()
+    k = shift % n
+    if k == 0:
+        return a.copy()
+    return np.concatenate([a[-k:], a[:-k]])
 
 
 def wrap(a):
@@ -75,8 +88,8 @@ def circle_tangents(v: np.ndarray) -> np.ndarray:
     half an arc angle alpha1 with tan(alpha1) = |a| sin(delta) / (|b| + |a| cos(delta))
     (sine rule on the inscribed triangle), and the tangent is heading(a) + alpha1.
     """
-    a = v - np.roll(v, 1, axis=0)
-    b = np.roll(v, -1, axis=0) - v
+    a = v - roll(v, 1)
+    b = roll(v, -1) - v
     la = np.hypot(a[:, 0], a[:, 1])
     lb = np.hypot(b[:, 0], b[:, 1])
     ha = np.arctan2(a[:, 1], a[:, 0])

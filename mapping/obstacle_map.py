@@ -36,6 +36,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from mapping.biarc import roll as _roll
+
 from mapping.splinegon import Splinegon
 from mapping.vertices import select_from_ring
 
@@ -50,6 +52,8 @@ SHARED_FLOOR = 0.1
 SCATTER_MIN_RETURNS = 5
 #: ... and this fraction of all bins must, else the bound assumes no averaging
 SCATTER_MIN_BINS = 0.3
+#: scans between checks of whether an obstacle's bins need re-centring
+RECENTRE_EVERY = 5
 #: pieces each bin's content is split into when the bins are re-centred
 REBIN_SPLIT = 8
 
@@ -212,7 +216,7 @@ class _Track:
             return len(occ)
         # longest circular run of empty bins
         k = int(np.argmax(occ))
-        o = np.roll(occ, -k)
+        o = _roll(occ, -k)
         idx = np.flatnonzero(o)
         gaps = np.diff(np.concatenate([idx, [idx[0] + len(o)]])) - 1
         return int(gaps.max())
@@ -233,8 +237,8 @@ class _Track:
             return
         pos = np.full((nb, 2), np.nan)
         pos[occ] = self.samples()
-        prev = np.roll(pos, 1, axis=0)
-        nxt = np.roll(pos, -1, axis=0)
+        prev = _roll(pos, 1)
+        nxt = _roll(pos, -1)
         a = np.where(np.isfinite(prev), 0.5 * (prev + pos), pos)[occ]
         b = np.where(np.isfinite(nxt), 0.5 * (nxt + pos), pos)[occ]
         p = pos[occ]
@@ -278,11 +282,11 @@ class _Track:
             # area centroid of the ring: the mean of the bin points leans
             # towards the side the bins crowd on
             x, y = s[:, 0] - c[0], s[:, 1] - c[1]
-            cr = x * np.roll(y, -1) - np.roll(x, -1) * y
+            cr = x * _roll(y, -1) - _roll(x, -1) * y
             a = cr.sum() / 2
             if abs(a) > 0:
-                c = c + np.array([((x + np.roll(x, -1)) * cr).sum(),
-                                  ((y + np.roll(y, -1)) * cr).sum()]) / (6 * a)
+                c = c + np.array([((x + _roll(x, -1)) * cr).sum(),
+                                  ((y + _roll(y, -1)) * cr).sum()]) / (6 * a)
         r = float(np.mean(np.hypot(*(s - c).T)))
         if np.hypot(*(c - self.center)) > cfg.rebin_shift * max(r, 1e-9):
             self.rebin(c)
@@ -425,7 +429,9 @@ class ObstacleMap:
     def _update(self, tid: int, t: float) -> list[MapEvent]:
         cfg = self.config
         tr = self._tracks[tid]
-        tr.recentre(cfg)
+        # the centre drifts slowly; checking it every few scans is enough
+        if tr.n_seen % RECENTRE_EVERY == 1 or tr.n_seen < RECENTRE_EVERY:
+            tr.recentre(cfg)
         tr.scans_since_fit += 1
         ev = []
         was_closed = tr.closed
@@ -533,8 +539,8 @@ def _clusters(pts, sensor, cfg: MapConfig) -> list[np.ndarray]:
     rng = np.hypot(*rel[order].T)
     if len(p) == 1:
         return [order]
-    step = np.hypot(*(np.roll(p, -1, axis=0) - p).T)          # i -> i+1, last -> first
-    gap = cfg.cluster_gap_m + cfg.cluster_gap_per_m * np.maximum(rng, np.roll(rng, -1))
+    step = np.hypot(*(_roll(p, -1) - p).T)          # i -> i+1, last -> first
+    gap = cfg.cluster_gap_m + cfg.cluster_gap_per_m * np.maximum(rng, _roll(rng, -1))
     # the wrap-around step only joins if the scan really closes the circle there
     wrap_ok = (ang[order][0] + 2 * np.pi - ang[order][-1]) < np.pi / 2
     brk = step > gap
@@ -544,7 +550,7 @@ def _clusters(pts, sensor, cfg: MapConfig) -> list[np.ndarray]:
         return [order]
     # rotate so that a break ends the sequence, then split after every break
     k = int(np.flatnonzero(brk)[-1]) + 1
-    o = np.roll(order, -k)
-    b = np.roll(brk, -k)
+    o = _roll(order, -k)
+    b = _roll(brk, -k)
     cuts = np.flatnonzero(b[:-1]) + 1
     return np.split(o, cuts)

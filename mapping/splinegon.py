@@ -15,6 +15,8 @@ from functools import cached_property
 
 import numpy as np
 
+from mapping.biarc import roll as _roll
+
 from mapping import biarc
 
 __all__ = ["Splinegon", "Biarc"]
@@ -70,7 +72,7 @@ class Splinegon:
         self.tangents = tangents
         self._e = edges
         n = len(vertices)
-        vs, vf = vertices, np.roll(vertices, -1, axis=0)
+        vs, vf = vertices, _roll(vertices, -1)
         j = edges["junction"]
         # 2N arcs in boundary order: v_i -> J_i -> v_{i+1}
         self._p0 = np.empty((2 * n, 2))
@@ -120,14 +122,14 @@ class Splinegon:
         v = v[keep]
         tg = None if tg is None else tg[keep]
         x, y = v[:, 0], v[:, 1]
-        area2 = float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+        area2 = float(np.dot(x, _roll(y, -1)) - np.dot(_roll(x, -1), y))
         if abs(area2) <= 2 * COLLINEAR_REL * diag * diag:
             raise ValueError("vertices are collinear: the polygon has no interior")
         if tg is None:
             tg = biarc.circle_tangents(v)
         else:
             tg = biarc.wrap(tg)
-        edges = biarc.biarc_edges(v, np.roll(v, -1, axis=0), tg, np.roll(tg, -1))
+        edges = biarc.biarc_edges(v, _roll(v, -1), tg, _roll(tg, -1))
         return cls(v.copy(), tg, edges)
 
     # -- description -------------------------------------------------------
@@ -136,7 +138,7 @@ class Splinegon:
         """One :class:`Biarc` per edge (ENU m, 1/m, rad)."""
         e = self._e
         v = self.vertices
-        vf = np.roll(v, -1, axis=0)
+        vf = _roll(v, -1)
         return tuple(
             Biarc(tuple(v[i]), tuple(e["junction"][i]), tuple(vf[i]),
                   (float(e["k"][i, 0]), float(e["k"][i, 1])), float(e["psi"][i]))
@@ -162,7 +164,7 @@ class Splinegon:
         """Area (m^2), positive for counter-clockwise vertices."""
         # about the first point: the shoelace loses digits far from the origin
         x, y = self._p0[:, 0] - self._p0[0, 0], self._p0[:, 1] - self._p0[0, 1]
-        chord = 0.5 * (np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+        chord = 0.5 * (np.dot(x, _roll(y, -1)) - np.dot(_roll(x, -1), y))
         return float(chord + biarc.arc_segment_area(self._s, self._sweep).sum())
 
     @property

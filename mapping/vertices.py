@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapping.biarc import roll as _roll
+
 from mapping import biarc
 from mapping.splinegon import Splinegon, _as_points
 
@@ -128,7 +130,7 @@ def hull_ring(points, nbins: int):
 
 
 def _cumlen(ring):
-    seg = np.hypot(*(np.roll(ring, -1, axis=0) - ring).T)
+    seg = np.hypot(*(_roll(ring, -1) - ring).T)
     return np.concatenate([[0.0], np.cumsum(seg)]), seg
 
 
@@ -138,8 +140,8 @@ def ring_curvature(ring, h: int | None = None):
     m = len(ring)
     if h is None:
         h = max(1, int(round(m * STENCIL_FRACTION)))
-    a = np.roll(ring, h, axis=0)
-    b = np.roll(ring, -h, axis=0)
+    a = _roll(ring, h)
+    b = _roll(ring, -h)
     u, w = ring - a, b - ring
     cross = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
     la, lb = np.hypot(*u.T), np.hypot(*w.T)
@@ -165,7 +167,7 @@ def select_weighted(ring, max_vertices: int = 20, gain: float | None = None):
     s, seg = _cumlen(ring)
     total = s[-1]
     k = _smooth(ring_curvature(ring))
-    kp = _smooth(np.abs(np.roll(k, -1) - k) / np.maximum(seg, 1e-12 * total))
+    kp = _smooth(np.abs(_roll(k, -1) - k) / np.maximum(seg, 1e-12 * total))
     dens = (1.0 + gain * kp * (total / (2 * np.pi)) ** 2) ** (1.0 / 3.0)
     w = np.concatenate([[0.0], np.cumsum(dens * seg)])
     n = min(max_vertices, len(ring))
@@ -216,9 +218,9 @@ def select_paper(ring, max_vertices: int = 20):
     f = 0.05
     while len(idx) > max_vertices:
         v = ring[idx]
-        seg = np.hypot(*(np.roll(v, -1, axis=0) - v).T)
+        seg = np.hypot(*(_roll(v, -1) - v).T)
         # a vertex's segment: the shorter of its two edges
-        lmin = np.minimum(seg, np.roll(seg, 1))
+        lmin = np.minimum(seg, _roll(seg, 1))
         k = np.abs(ring_curvature(v, h=1))
         score = np.minimum(lmin / (f * l_ref), k / (f * k_ref))
         cand = np.flatnonzero(score <= 1.0)
