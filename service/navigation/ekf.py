@@ -500,17 +500,45 @@ class GpsEkf:
             self._coast_to(t)
         self._flush()
         lag = self._t - t          # the fix is this much older than the state
+        st = self._s
         # position, at the fix's time: h(x) = p - v * lag
         H = np.zeros((2, NX))
         H[0, IX] = H[1, IY] = 1.0
         H[0, IVX] = H[1, IVY] = -lag
         R = np.eye(2) * (h_acc * h_acc)
         z = np.asarray(pos, float)
-        st = self._s
         y = z - np.array([st[0] - st[2] * lag, st[1] - st[3] * lag])
         _, ok = self._gate("gps_pos", t, y, H, R)
-        if ok:
+        okv = False
+        if vel is not None and math.isfinite(vel[0]) and math.isfinite(vel[1]) and v_acc > 0:
+            Hv = np.zeros((2, NX))
+            Hv[0, IVX] = Hv[1, IVY] = 1.0
+            Rv = np.eye(2) * (v_acc * v_acc)
+            zv = np.asarray(vel, float)
+            # velocity at the fix's time: h(x) = v - a lag, a from the IMU (an input)
+            ae, an = self._a_enu
+            zv_now = zv + np.array([ae * lag, an * lag])
+            yv = zv_now - np.array([st[2], st[3]])
+            _, okv = self._gate("gps_vel", t, yv, Hv, Rv)
+            if okv:
+                self._vel_reject_since = None
+            elif self._vel_reject_since is None:
+                self._vel_reject_since = t
+            elif t - self._vel_reject_since >= GPS_RESET_AFTER_S:
+                self._reset_velocity(t, zv, v_acc)
+        # one filterpy update for whatever passed its own gate (each update costs
+        # ~45 us, half of it scipy's inv: one call instead of two per fix)
+        if ok and okv:
+            Hj = np.vstack([H, Hv])
+            Rj = np.zeros((4, 4))
+            Rj[:2, :2] = R
+            Rj[2:, 2:] = Rv
+            self._update(np.concatenate([z, zv_now]), Hj, Rj)
+        elif ok:
             self._update(z, H, R)
+        elif okv:
+            self._update(zv_now, Hv, Rv)
+        if ok:
             self._reject_since = None
             self._last_pos_fused_t = t
             if self._dead_reckoning:
@@ -523,23 +551,6 @@ class GpsEkf:
                                     "test_ratio": self.last_test_ratio["gps_pos"]})
             elif t - self._reject_since >= GPS_RESET_AFTER_S:
                 self._reset_position(t, z, h_acc, lag)
-        if vel is not None and math.isfinite(vel[0]) and math.isfinite(vel[1]) and v_acc > 0:
-            Hv = np.zeros((2, NX))
-            Hv[0, IVX] = Hv[1, IVY] = 1.0
-            Rv = np.eye(2) * (v_acc * v_acc)
-            zv = np.asarray(vel, float)
-            # velocity at the fix's time: h(x) = v - a lag, a from the IMU (an input)
-            ae, an = self._a_enu
-            hv = np.array([self._s[2] - ae * lag, self._s[3] - an * lag])
-            yv = zv - hv
-            _, okv = self._gate("gps_vel", t, yv, Hv, Rv)
-            if okv:
-                self._update(zv + np.array([ae * lag, an * lag]), Hv, Rv)
-                self._vel_reject_since = None
-            elif self._vel_reject_since is None:
-                self._vel_reject_since = t
-            elif t - self._vel_reject_since >= GPS_RESET_AFTER_S:
-                self._reset_velocity(t, zv, v_acc)
         self._record()
 
     def _update(self, z, H, R) -> None:
