@@ -16,7 +16,12 @@ Data association (per scan): returns are split into clusters where
 consecutive returns (by bearing from the sensor) jump further than a gap that
 grows with range; a cluster within the gate of a known obstacle joins it (one
 touching two obstacles merges them); any other cluster of enough returns starts
-a new obstacle.
+a new obstacle, reported once ``confirm_scans`` scans have seen it (a stray
+return or a navigation glitch is not an obstacle; unconfirmed tracks are
+forgotten). Bins assume the boundary is star-shaped about the centre (true of
+the convex and mildly concave shapes tested: ellipse, superellipse, bean,
+peanut); a deeply folded boundary would need the batch
+:func:`mapping.fit_splinegon`, which detects folds.
 
 ``bound_m`` (CONTRACT: the true boundary within it of the polyline along
 99 % of its length) combines the claimed 1-sigma of the returns (EKF + laser),
@@ -32,12 +37,11 @@ most of the time.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from mapping.biarc import roll as _roll
-
 from mapping.splinegon import Splinegon
 from mapping.vertices import select_from_ring
 

@@ -15,9 +15,8 @@ from functools import cached_property
 
 import numpy as np
 
-from mapping.biarc import roll as _roll
-
 from mapping import biarc
+from mapping.biarc import roll as _roll
 
 __all__ = ["Splinegon", "Biarc"]
 

@@ -25,9 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapping.biarc import roll as _roll
-
 from mapping import biarc
+from mapping.biarc import roll as _roll
 from mapping.splinegon import Splinegon, _as_points
 
 __all__ = ["boundary_ring", "select_vertices", "select_paper", "select_weighted",

@@ -17,7 +17,7 @@ import numpy as np
 from shapely.geometry import Polygon
 from shapely.ops import unary_union
 
-from sitl_stub.shapes import make_bean, make_ellipse, make_peanut, make_superellipse, raycast
+from sitl_stub.shapes import make_bean, make_ellipse, make_peanut, make_superellipse
 
 __all__ = ["Scan", "orbit_scans", "test_shapes", "shape_by_name", "boundary_errors"]
 
