@@ -43,6 +43,8 @@ __all__ = ["main", "parse_origin", "read_log", "replay", "DecodeReport"]
 TLOG_STAMP_BYTES = 8
 #: refresh the progress display every this many messages
 PROGRESS_EVERY = 4096
+#: reader exceptions in a row at one file position before the rest is given up
+MAX_STUCK_ERRORS = 100
 
 
 @dataclass
@@ -59,12 +61,14 @@ class DecodeReport:
     #: bytes left undecoded at the end of the file (a truncated last packet)
     tail_bytes: int = 0
     reader_errors: int = 0
+    #: the reader kept failing without moving on: the rest of the file was given up
+    stalled: bool = False
     types: dict = field(default_factory=dict)
     wall_s: float = 0.0
 
     @property
     def damaged(self) -> bool:
-        return self.bytes_skipped > 0 or self.bad_data > 0 or self.reader_errors > 0
+        return self.bytes_skipped > 0 or self.bad_data > 0 or self.reader_errors > 0 or self.stalled
 
 
 def parse_origin(text: str | None):
@@ -102,6 +106,7 @@ def read_log(path, sink, progress=None) -> DecodeReport:
     types: Counter = Counter()
     good_bytes = 0
     n = 0
+    stuck_at, stuck = -1, 0
     recv = mlog.recv_msg
     try:
         while True:
@@ -109,6 +114,14 @@ def read_log(path, sink, progress=None) -> DecodeReport:
                 msg = recv()
             except Exception:  # noqa: BLE001 - a damaged packet must not end the replay
                 rep.reader_errors += 1
+                pos = mlog.f.tell()
+                if pos == stuck_at:
+                    stuck += 1
+                    if stuck >= MAX_STUCK_ERRORS:
+                        rep.stalled = True
+                        break
+                else:
+                    stuck_at, stuck = pos, 0
                 continue
             if msg is None:
                 break
@@ -262,10 +275,12 @@ def main(args) -> int:
     progress = None
     bar = None
     if sys.stderr.isatty():
+        from rich.console import Console
         from rich.progress import BarColumn, Progress, TaskProgressColumn, TimeRemainingColumn
 
+        # on stderr, the terminal asked about; the summary goes to stdout
         bar = Progress("replay", BarColumn(), TaskProgressColumn(), TimeRemainingColumn(),
-                       transient=True)
+                       console=Console(stderr=True, force_terminal=True), transient=True)
         task = bar.add_task("replay", total=None)
 
         def progress(done, total):

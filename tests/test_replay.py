@@ -13,6 +13,7 @@ import csv
 import json
 import math
 import random
+import sys
 
 import numpy as np
 import pytest
@@ -209,3 +210,13 @@ def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, logdir):
         assert cli_main(["replay", str(log.path), "--out", str(out), "--origin", bad]) == 2
         assert "--origin" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_progress_on_a_terminal(logdir, tmp_path, capsys, monkeypatch):
+    log = cached("turns_s1", turns_flight(seed=1), logdir)
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    assert cli_main(["replay", str(log.path), "--out", str(tmp_path / "p")]) == 0
+    cap = capsys.readouterr()
+    assert "replay" in cap.err          # rich's bar, on stderr
+    assert "replayed" in cap.out        # the summary, on stdout
+    assert (tmp_path / "p" / "trajectory.csv").is_file()
