@@ -184,6 +184,8 @@ class Autopilot:
         self.nav = None
         self.guided_point = None
         self._last_nav_rtl = False
+        #: (seq, sim t) of every MISSION_ITEM_REACHED sent, for tests and the demo
+        self.reached_log = []
         self.params = self._default_params()
         self.boot_t = 0.0
         self.t = 0.0
@@ -371,6 +373,7 @@ class Autopilot:
         self.broadcast(self._mission_current_msg())
 
     def _reached(self, seq: int):
+        self.reached_log.append((seq, self.t))
         self.broadcast(self.mav.mission_item_reached_encode(seq))
 
     def _update_mission_state(self):

@@ -76,11 +76,14 @@ def test_auto_flies_items_in_order_on_track_within_turn_limits():
             m.wait_heartbeat(timeout=5)
             assert _cmd(m, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
             assert _cmd(m, M.MAV_CMD_DO_SET_MODE, 1, 10) == M.MAV_RESULT_ACCEPTED
-            reached = _reached(m, sim, len(wps))
+            on_wire = _reached(m, sim, len(wps))
         finally:
             m.close()
         truth = np.array(sim.truth)
-    assert [s for s, _ in reached] == list(range(1, len(wps) + 1))
+        # the client reads behind a free-running sim: take the times from the stub's own log
+        reached = sim.call(lambda ap: list(ap.reached_log))[: len(wps)]
+    assert [s for s, _ in on_wire] == list(range(1, len(wps) + 1))
+    assert [s for s, _ in reached] == [s for s, _ in on_wire]
     v = w.vehicle
     for i in range(len(wps) - 1):
         a, b = wps[i], wps[i + 1]
@@ -142,7 +145,8 @@ def test_loiter_turns_and_end_of_mission_loiter():
             _cmd(m, M.MAV_CMD_MISSION_START, 0)
             r = _reached(m, sim, 2)
             assert [s for s, _ in r] == [1, 2]
-            t_start, t_done = r[0][1], r[1][1]
+            log = sim.call(lambda ap: list(ap.reached_log))
+            (_, t_start), (_, t_done) = [e for e in log if e[0] in (1, 2)][-2:]
             # two turns of an 80 m circle at 18 m/s take at least 2 * 2 pi 80 / 18 s
             assert t_done - t_start >= 2 * 2 * math.pi * 80.0 / 18.0
             cur = m.recv_match(type="MISSION_CURRENT", blocking=True, timeout=5)
