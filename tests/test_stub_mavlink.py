@@ -196,3 +196,74 @@ def test_udpin_answers_every_peer_and_udpout_sends():
             finally:
                 for p in peers:
                     p.close()
+
+
+def _serve_upload(m, items, mission_type=0, count=None):
+    """Answer the stub's item requests from ``items`` {seq: (lat, lon)}; returns the MISSION_ACK type."""
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        msg = m.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], blocking=True, timeout=3)
+        assert msg is not None
+        if msg.get_type() == "MISSION_ACK":
+            return msg.type
+        lat, lon = items[msg.seq]
+        m.mav.mission_item_int_send(1, 1, msg.seq, 6, 16, int(msg.seq == 0), 1, 0, 0, 0, 0,
+                                    lat, lon, 90.0, mission_type)
+    raise AssertionError("no MISSION_ACK")
+
+
+def test_partial_write_clear_set_current_and_a_stalled_upload(monkeypatch):
+    import sitl_stub.autopilot as autopilot
+    # a stalled upload is given up after this long (wall s) instead of the default 5 s
+    monkeypatch.setattr(autopilot, "TRANSFER_GIVE_UP_S", 0.6)
+    M = mavutil.mavlink
+    with running(world("calm"), speedup=5) as sim:
+        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        try:
+            m.wait_heartbeat(timeout=5)
+            before = sim.call(lambda ap: list(ap.missions[0]))
+            assert len(before) == 5
+            # partial write of items 2..3
+            m.mav.mission_write_partial_list_send(1, 1, 2, 3, 0)
+            new = {2: (473990000, 85460000), 3: (473991000, 85461000)}
+            assert _serve_upload(m, new) == M.MAV_MISSION_ACCEPTED
+            after = sim.call(lambda ap: list(ap.missions[0]))
+            assert [(a.x, a.y) for a in after[2:4]] == list(new.values())
+            assert after[:2] == before[:2] and after[4:] == before[4:]
+            # a stalled upload: count, then silence -> re-requests, then OPERATION_CANCELLED, old mission kept
+            m.mav.mission_count_send(1, 1, 10, 0)
+            seqs, ack = [], None
+            deadline = time.monotonic() + 5
+            while ack is None and time.monotonic() < deadline:
+                msg = m.recv_match(type=["MISSION_REQUEST_INT", "MISSION_ACK"], blocking=True, timeout=1)
+                if msg is None:
+                    continue
+                if msg.get_type() == "MISSION_ACK":
+                    ack = msg
+                else:
+                    seqs.append(msg.seq)
+            assert ack is not None and ack.type == M.MAV_MISSION_OPERATION_CANCELLED
+            assert len(seqs) >= 2 and set(seqs) == {0}
+            assert sim.call(lambda ap: list(ap.missions[0])) == after
+            # too many items: refused, nothing changed
+            m.mav.mission_count_send(1, 1, 5000, 0)
+            assert m.recv_match(type="MISSION_ACK", blocking=True, timeout=3).type == M.MAV_MISSION_NO_SPACE
+            # set current (both the message and the command), MISSION_CURRENT follows
+            m.mav.mission_set_current_send(1, 1, 3)
+            deadline = time.monotonic() + 3
+            cur = None
+            while time.monotonic() < deadline:
+                cur = m.recv_match(type="MISSION_CURRENT", blocking=True, timeout=1)
+                if cur is not None and cur.seq == 3:
+                    break
+            assert cur is not None and cur.seq == 3 and cur.total == 4
+            # clear the fence only, then everything
+            m.mav.mission_clear_all_send(1, 1, M.MAV_MISSION_TYPE_FENCE)
+            assert m.recv_match(type="MISSION_ACK", blocking=True, timeout=3).type == M.MAV_MISSION_ACCEPTED
+            assert sim.call(lambda ap: len(ap.missions[0])) == 5
+            m.mav.mission_clear_all_send(1, 1, M.MAV_MISSION_TYPE_ALL)
+            assert m.recv_match(type="MISSION_ACK", blocking=True, timeout=3).type == M.MAV_MISSION_ACCEPTED
+            m.mav.mission_request_list_send(1, 1, 0)
+            assert m.recv_match(type="MISSION_COUNT", blocking=True, timeout=3).count == 0
+        finally:
+            m.close()
