@@ -61,15 +61,17 @@ class FastCaster:
         for sh, a, e, emax in self._rings:
             if math.hypot(o[0] - sh.center[0], o[1] - sh.center[1]) - sh.extent > max_range:
                 continue
-            w = a - o                                    # sensor -> edge start
-            dist = np.hypot(w[:, 0], w[:, 1])
-            keep = dist <= max_range + emax
+            w_all = a - o                                # sensor -> each vertex
+            d2 = w_all[:, 0] * w_all[:, 0] + w_all[:, 1] * w_all[:, 1]
+            reach = max_range + emax
+            keep = d2 <= reach * reach
             if not keep.any():
                 continue
-            w, ek = w[keep], e[keep]
-            a0 = np.arctan2(w[:, 1], w[:, 0])
-            wb = w + ek
-            a1 = np.arctan2(wb[:, 1], wb[:, 0])
+            # one arctan2 per vertex: edge i runs from vertex i to vertex i + 1
+            ang_v = np.arctan2(w_all[:, 1], w_all[:, 0])
+            w, ek = w_all[keep], e[keep]
+            a0 = ang_v[keep]
+            a1 = np.roll(ang_v, -1)[keep]
             span = np.mod(a1 - a0 + math.pi, TWO_PI) - math.pi
             lo = np.where(span < 0, a0 + span, a0)
             hi = lo + np.abs(span)
