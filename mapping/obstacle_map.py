@@ -58,6 +58,9 @@ SCATTER_MIN_RETURNS = 5
 SCATTER_MIN_BINS = 0.3
 #: scans between checks of whether an obstacle's bins need re-centring
 RECENTRE_EVERY = 5
+#: returns whose spread across their main line is below this fraction of the
+#: spread along it are "on a line": the bins' centre is moved behind them
+THIN_RATIO = 0.15
 #: pieces each bin's content is split into when the bins are re-centred
 REBIN_SPLIT = 8
 
@@ -155,6 +158,7 @@ class _Track:
         # (reset when the bins move: they describe the current bins only)
         self.mom = np.zeros((6, nb))  # count, su, suu, sr, srr, sur
         self.n_meas = 0
+        self.look = np.zeros(2)      # sum of unit vectors sensor -> return
         self.n_seen = 0              # scans that contributed returns
         self.last_seen = 0           # ObstacleMap.n_scans when it last did
         self.closed = False
@@ -275,16 +279,18 @@ class _Track:
         self.mom[:] = 0.0
         self.n_meas += other.n_meas
         self.n_seen += other.n_seen
+        self.look += other.look
         self.dirty = True
 
     def recentre(self, cfg: MapConfig):
         s = self.samples()
         if len(s) < 3:
             return
-        c = s.mean(axis=0)
+        c = _behind(s, self.look)
         if self.coverage() > 0.5:
             # area centroid of the ring: the mean of the bin points leans
             # towards the side the bins crowd on
+            c = s.mean(axis=0)
             x, y = s[:, 0] - c[0], s[:, 1] - c[1]
             cr = x * _roll(y, -1) - _roll(x, -1) * y
             a = cr.sum() / 2
@@ -364,7 +370,7 @@ class ObstacleMap:
                 if not hits:
                     if len(cp) < cfg.min_new_points:
                         continue
-                    tr = _Track(self._next_id, cp.mean(axis=0), cfg.n_bins)
+                    tr = _Track(self._next_id, _behind(cp, _unit(cp - s).sum(axis=0)), cfg.n_bins)
                     self._next_id += 1
                     self._tracks[tr.id] = tr
                     hits = [tr.id]
@@ -380,6 +386,7 @@ class ObstacleMap:
                         events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
                     touched.discard(other)
                 self._tracks[keep].add(cp, cs * cs)
+                self._tracks[keep].look += _unit(cp - s).sum(axis=0)
                 touched.add(keep)
         for tid in sorted(touched):
             tr = self._tracks[tid]
@@ -497,6 +504,7 @@ class ObstacleMap:
                 "sx": tr.sx.tolist(), "sy": tr.sy.tolist(), "ss": tr.ss.tolist(),
                 "mom": tr.mom.tolist(),
                 "n_meas": tr.n_meas, "closed": tr.closed, "n_seen": tr.n_seen,
+                "look": tr.look.tolist(),
                 "last_seen": tr.last_seen,
             } for tr in self._tracks.values()],
         }
@@ -526,12 +534,38 @@ class ObstacleMap:
                 tr.n_meas = int(td["n_meas"])
                 tr.closed = bool(td["closed"])
                 tr.n_seen = int(td.get("n_seen", cfg.confirm_scans))
+                tr.look = np.asarray(td.get("look", [0.0, 0.0]), float).reshape(2)
                 tr.last_seen = int(td.get("last_seen", om.n_scans))
                 tr.fit(cfg)
                 om._tracks[tr.id] = tr
         except (KeyError, TypeError) as exc:
             raise ValueError(f"obstacle map state is malformed: {exc!r}") from exc
         return om
+
+
+def _unit(v) -> np.ndarray:
+    return v / np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-12)[:, None]
+
+
+def _behind(pts, look) -> np.ndarray:
+    """Reference centre for the angular bins of returns ``pts`` (K, 2).
+
+    Their mean, unless they lie nearly on a line (a wall, or a gently curved
+    face seen from one side): the mean is then on the boundary itself and the
+    bins would see it edge-on, so the centre moves behind the returns, away
+    from the sensor (``look``: summed sensor -> return directions), by half
+    their spread along the line.
+    """
+    c = pts.mean(axis=0)
+    if len(pts) < 3:
+        return c
+    w, v = np.linalg.eigh(np.cov((pts - c).T))
+    if w[1] <= 0 or np.sqrt(max(w[0], 0.0) / w[1]) > THIN_RATIO:
+        return c
+    n = v[:, 0]
+    if np.dot(n, look) < 0:
+        n = -n
+    return c + n * 0.5 * np.sqrt(w[1])
 
 
 def _clusters(pts, sensor, cfg: MapConfig) -> list[np.ndarray]:
