@@ -51,6 +51,8 @@ def fan_raycast(shapes, origin, ang0, increment, sectors, max_range):
     Same answer as ``sitl_stub.shapes.raycast`` (checked in a test), but dense
     rings are intersected only with the rays whose angle an edge straddles,
     which makes generating hundreds of scans fast enough for the test budget.
+    Dense rings only: an edge may straddle at most one ray (true of the
+    4096-point rings of sitl_stub.shapes).
     """
     o = np.asarray(origin, float)
     best = np.full(sectors, np.inf)
