@@ -66,6 +66,7 @@ class Proxy:
         self._yaw = None             # ENU heading (rad) of the last ATTITUDE
         self._next_scan = None
         self._next_truth = None
+        self._have_attitude = False
         self._up_parser = mavlink.MAVLink(None)
         self._up_parser.robust_parsing = True
         self._enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=LASER_COMPONENT)
@@ -157,14 +158,20 @@ class Proxy:
         if t == "GLOBAL_POSITION_INT":
             e, n, _ = pymap3d.geodetic2enu(m.lat / 1e7, m.lon / 1e7, self.alt0, self.lat0, self.lon0, self.alt0)
             self._pos = (float(e), float(n))
-            self._tick(m.time_boot_ms / 1000.0, m.lat / 1e7, m.lon / 1e7)
+            self._truth_tick(m.time_boot_ms / 1000.0, m.lat / 1e7, m.lon / 1e7)
+            if not self._have_attitude:
+                self._scan_tick(m.time_boot_ms / 1000.0)
         elif t == "ATTITUDE":
             self._yaw = math.pi / 2 - m.yaw
-            self._tick(m.time_boot_ms / 1000.0)
+            self._have_attitude = True
+            self._scan_tick(m.time_boot_ms / 1000.0)
 
-    def _tick(self, t: float, lat=None, lon=None) -> None:
+    # Scans run on the clock of the ATTITUDE stream (the freshest heading; GLOBAL_POSITION_INT's
+    # when there is no ATTITUDE): autopilots need not stamp both from one clock (MAVSDK's
+    # server does not).
+    def _scan_tick(self, t: float) -> None:
         if t + 1.0 < self.t:            # the autopilot rebooted: its clock restarted
-            self._next_scan = self._next_truth = None
+            self._next_scan = None
         self.t = t
         if self._pos is None or self._yaw is None:
             return
@@ -174,16 +181,20 @@ class Proxy:
         if t >= self._next_scan:
             self._next_scan = max(self._next_scan + period, t)
             self._scan(t)
-        if lat is not None:
-            if self._next_truth is None or t >= self._next_truth:
-                self._next_truth = t + 1.0 / TRUTH_RATE_HZ
-                row = (t, self._pos[0], self._pos[1], self._yaw, lat, lon)
-                if self.keep_truth:
-                    self.truth.append(row)
-                if self._truth_file is not None:
-                    self._truth_file.write("%.3f,%.3f,%.3f,%.5f,%.8f,%.8f\n" % row)
         if self.duration is not None and t >= self.duration:
             self._stop.set()
+
+    def _truth_tick(self, t: float, lat: float, lon: float) -> None:
+        if self._next_truth is not None and t + 1.0 < self._next_truth - 1.0 / TRUTH_RATE_HZ:
+            self._next_truth = None     # rebooted
+        if self._next_truth is None or t >= self._next_truth:
+            self._next_truth = t + 1.0 / TRUTH_RATE_HZ
+            row = (t, self._pos[0], self._pos[1], self._yaw if self._yaw is not None else float("nan"),
+                   lat, lon)
+            if self.keep_truth:
+                self.truth.append(row)
+            if self._truth_file is not None:
+                self._truth_file.write("%.3f,%.3f,%.3f,%.5f,%.8f,%.8f\n" % row)
 
     def _scan(self, t: float) -> None:
         lp = self.laser.p

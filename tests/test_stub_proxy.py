@@ -101,3 +101,57 @@ def test_proxy_passes_everything_and_adds_the_laser(tmp_path):
     t, x, y = map(float, rows[-1].split(",")[:3])
     tr = min(ap_sim.truth, key=lambda r: abs(r[0] - t))
     assert math.hypot(x - tr[1], y - tr[2]) < 1.0
+
+
+def test_proxy_in_front_of_a_mavsdk_built_autopilot():
+    """Another autopilot implementation: MAVSDK's server components, with their own clocks."""
+    import socket
+    import threading
+
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.telemetry_server import (AngularVelocityBody, EulerAngle, Heading, Position,
+                                                 TelemetryServer, VelocityNed)
+
+    w = _proxy_world()
+    lat0, lon0, alt0 = w.origin
+    # the autopilot sits 100 m south of the circle at (0, -200), heading north (yaw 0)
+    import pymap3d
+    lat, lon, _ = pymap3d.enu2geodetic(0.0, -300.0, 0.0, lat0, lon0, alt0)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    md = Mavsdk(Configuration.create_with_component_type(ComponentType.AUTOPILOT))
+    stop = threading.Event()
+    try:
+        md.add_any_connection(f"tcpin://127.0.0.1:{port}")
+        ts = TelemetryServer(md.server_component())
+
+        def publish():
+            t0 = time.monotonic()
+            while not stop.is_set():
+                us = int((time.monotonic() - t0) * 1e6)
+                ts.publish_position(Position(float(lat), float(lon), alt0 + 80.0, 80.0),
+                                    VelocityNed(18.0, 0.0, 0.0), Heading(0.0))
+                ts.publish_attitude(EulerAngle(0.0, 0.0, 0.0, us), AngularVelocityBody(0.0, 0.0, 0.0))
+                time.sleep(0.02)
+
+        th = threading.Thread(target=publish, daemon=True)
+        th.start()
+        proxy = Proxy(w, f"tcp:127.0.0.1:{port}", endpoints=["tcpin:127.0.0.1:0"]).start()
+        try:
+            m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{proxy.ports[0]}", source_system=255)
+            try:
+                m.mav.heartbeat_send(6, 8, 0, 0, 0)
+                od = m.recv_match(type="OBSTACLE_DISTANCE", blocking=True, timeout=10)
+                assert od is not None and od.get_srcComponent() == LASER_COMPONENT
+                assert m.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5) is not None
+            finally:
+                m.close()
+        finally:
+            proxy.stop()
+    finally:
+        stop.set()
+        md.destroy()
+    # nose (sector 0) points north at the circle of radius 20 centred 100 m ahead
+    assert abs(od.distances[0] / 100.0 - 80.0) < RANGE_TOL
+    assert od.distances[36] == od.max_distance + 1
