@@ -37,7 +37,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl_stub.sensors import Gps, Imu, Laser, ned_yaw
 from sitl_stub.vehicle import FixedWing, l1_line, orbit, wrap_pi
-from sitl_stub.world import World
+from sitl_stub.world import GRAVITY, World
 
 __all__ = ["Autopilot", "Item", "PLANE_MODES", "MissionUpload"]
 
@@ -159,8 +159,10 @@ class Autopilot:
     """
 
     def __init__(self, world: World, rng: np.random.Generator, send, broadcast, now=time.monotonic,
-                 armed: bool = True):
+                 armed: bool = True, plain_requests: bool = False):
         self.w = world
+        #: ask for upload items with plain MISSION_REQUEST, as ArduPilot does
+        self.plain_requests = plain_requests
         self.rng = rng
         self.send = send
         self.broadcast = broadcast
@@ -474,9 +476,27 @@ class Autopilot:
         return self.mav.attitude_encode(self.boot_ms(), s.phi + n[0], 0.0 + n[1],
                                         ned_yaw(s.psi + n[2]), s.phi_dot, 0.0, -s.psi_dot)
 
-    def imu_msg(self):
+    def imu_msgs(self) -> list:
+        """One IMU sample in each of the world's IMU messages (HIGHRES_IMU SI units; the
+        scaled/raw ones in milli-g and milli-rad/s, as ArduPilot sends them)."""
         s = self.vehicle.s
         a, g = self.imu.sample(self.vehicle.accel_enu, s.phi, 0.0, ned_yaw(s.psi), s.phi_dot, -s.psi_dot)
+        out = []
+        for name in self.imu.p.messages:
+            if name == "HIGHRES_IMU":
+                out.append(self._highres(a, g))
+                continue
+            mg = [max(-32768, min(32767, int(round(v / GRAVITY * 1000.0)))) for v in a]
+            mr = [max(-32768, min(32767, int(round(v * 1000.0)))) for v in g]
+            if name == "RAW_IMU":
+                out.append(self.mav.raw_imu_encode(self.boot_us(), *mg, *mr, 200, 0, 400, 0, 2500))
+            else:
+                enc = {"SCALED_IMU": self.mav.scaled_imu_encode, "SCALED_IMU2": self.mav.scaled_imu2_encode,
+                       "SCALED_IMU3": self.mav.scaled_imu3_encode}[name]
+                out.append(enc(self.boot_ms(), *mg, *mr, 200, 0, 400, 2500))
+        return out
+
+    def _highres(self, a, g):
         alt = self.alt0 + self.alt
         # pressure at altitude from the standard atmosphere (hPa)
         press = 1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588
@@ -844,7 +864,7 @@ class Autopilot:
             # the peer resent its count: our first request was lost
             self._request_next(link, old, m.get_srcSystem(), m.get_srcComponent())
             return
-        up = MissionUpload(mtype, m.count, 0, {}, 0, link.prefers_int, now, now, 0)
+        up = MissionUpload(mtype, m.count, 0, {}, 0, link.prefers_int and not self.plain_requests, now, now, 0)
         up.peer = (m.get_srcSystem(), m.get_srcComponent())
         link.uploads[mtype] = up
         self._request_next(link, up, *up.peer)
@@ -864,7 +884,7 @@ class Autopilot:
         link.pending_acks = [p for p in link.pending_acks if p[2] != mtype]
         now = self.now()
         up = MissionUpload(mtype, end - m.start_index + 1, m.start_index, {}, m.start_index,
-                           link.prefers_int, now, now, 0)
+                           link.prefers_int and not self.plain_requests, now, now, 0)
         up.peer = (m.get_srcSystem(), m.get_srcComponent())
         link.uploads[mtype] = up
         self._request_next(link, up, *up.peer)

@@ -29,6 +29,8 @@ def extend_parser(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key (64 hex digits or a passphrase); unsigned writes are refused")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the world's)")
     p.add_argument("--disarmed", action="store_true", help="start disarmed (still airborne, loitering)")
+    p.add_argument("--plain-mission-requests", action="store_true",
+                   help="request upload items with plain MISSION_REQUEST, as ArduPilot does")
     g = p.add_argument_group("faults (override the world's [faults])")
     g.add_argument("--packet-loss", type=float, metavar="PCT", help="drop this %% of messages, each direction")
     g.add_argument("--corruption", type=float, metavar="PCT", help="corrupt this %% of messages, each direction")
@@ -114,7 +116,8 @@ def main(args) -> int:
     else:
         runner = Simulator(world, speedup=args.speedup or 1.0, endpoints=urls, truth_path=args.truth,
                            duration=getattr(args, "duration", None), signing_key=key,
-                           armed=not getattr(args, "disarmed", False), seed=getattr(args, "seed", None))
+                           armed=not getattr(args, "disarmed", False), seed=getattr(args, "seed", None),
+                           plain_mission_requests=getattr(args, "plain_mission_requests", False))
     done = threading.Event()
 
     def _stop(signum, frame):

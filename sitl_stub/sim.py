@@ -79,12 +79,14 @@ class Simulator:
     (ENU m, heading rad ENU, sim s); ``duration``: stop after this many sim s;
     ``signing_key``: 32 bytes to sign with and require on writes;
     ``keep_truth``: keep ``(t, x, y, heading, bank)`` rows in :attr:`truth`;
-    ``armed``: the vehicle starts airborne and armed (default) or disarmed.
+    ``armed``: the vehicle starts airborne and armed (default) or disarmed;
+    ``plain_mission_requests``: ask for upload items with MISSION_REQUEST as ArduPilot does.
     """
 
     def __init__(self, world: World, speedup: float = 1.0, endpoints=None, truth_path=None,
                  duration: float | None = None, signing_key: bytes | None = None,
-                 keep_truth: bool = False, armed: bool = True, seed: int | None = None):
+                 keep_truth: bool = False, armed: bool = True, seed: int | None = None,
+                 plain_mission_requests: bool = False):
         self.world = world
         self.speedup = float(speedup) if speedup and math.isfinite(speedup) and speedup > 0 else math.inf
         self.endpoint_urls = list(endpoints) if endpoints else list(DEFAULT_ENDPOINTS)
@@ -98,7 +100,8 @@ class Simulator:
         self.t = 0.0
         self.truth: list[tuple] = []
         self.faults = FaultState(world.faults)
-        self.ap = Autopilot(world, self.rng, send=None, broadcast=self._broadcast, armed=armed)
+        self.ap = Autopilot(world, self.rng, send=None, broadcast=self._broadcast, armed=armed,
+                            plain_requests=plain_mission_requests)
         if signing_key is not None:
             sg = self.ap.mav.signing
             sg.secret_key = signing_key
@@ -286,7 +289,8 @@ class Simulator:
                 self._faults_tick(t)
                 if self.faults.silent_until is None:
                     out = self._broadcast
-                    out(ap.imu_msg())
+                    for msg in ap.imu_msgs():
+                        out(msg)
                     if k % per["attitude"] == 0:
                         out(ap.attitude_msg(att_noise))
                     if k % per["gps"] == 0:

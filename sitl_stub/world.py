@@ -39,6 +39,8 @@ __all__ = [
 ]
 
 GRAVITY = 9.80665
+#: IMU messages the stub can send (``[sensors.imu] messages``)
+IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
 #: the start must be at least this far from every obstacle (m)
 START_CLEARANCE = 5.0
 
@@ -73,6 +75,8 @@ class ImuParams:
     gyro_noise: float = 0.002      # rad/s, 1-sigma per sample
     accel_bias: float = 0.1        # m/s^2, 1-sigma of the constant bias
     gyro_bias: float = 0.005       # rad/s, 1-sigma of the constant bias
+    #: which IMU messages carry the samples (ArduPilot SITL sends RAW_IMU and SCALED_IMU2/3)
+    messages: tuple = ("HIGHRES_IMU",)
 
 
 @dataclass(frozen=True)
@@ -368,12 +372,18 @@ def parse_world(doc: dict, source: str = "<world>") -> World:
     s = _table(ctx, doc, "sensors", "sensors")
     _check_keys(ctx, s, {"imu", "gps", "laser", "attitude"}, "sensors")
     si = _table(ctx, s, "imu", "sensors.imu")
-    _check_keys(ctx, si, {"rate_hz", "accel_noise", "gyro_noise", "accel_bias", "gyro_bias"}, "sensors.imu")
+    _check_keys(ctx, si, {"rate_hz", "accel_noise", "gyro_noise", "accel_bias", "gyro_bias", "messages"},
+                "sensors.imu")
+    msgs = si.get("messages", ["HIGHRES_IMU"])
+    if (not isinstance(msgs, list) or not msgs
+            or any(not isinstance(x, str) or x not in IMU_MESSAGES for x in msgs)):
+        ctx.fail("sensors.imu.messages", f"must be a non-empty list of {', '.join(IMU_MESSAGES)}, got {msgs!r}")
     imu = ImuParams(_num(ctx, si, "rate_hz", "sensors.imu", 100.0, positive=True, hi=1000.0),
                     _num(ctx, si, "accel_noise", "sensors.imu", 0.05, nonneg=True),
                     _num(ctx, si, "gyro_noise", "sensors.imu", 0.002, nonneg=True),
                     _num(ctx, si, "accel_bias", "sensors.imu", 0.1, nonneg=True),
-                    _num(ctx, si, "gyro_bias", "sensors.imu", 0.005, nonneg=True))
+                    _num(ctx, si, "gyro_bias", "sensors.imu", 0.005, nonneg=True),
+                    tuple(dict.fromkeys(msgs)))
     sg = _table(ctx, s, "gps", "sensors.gps")
     _check_keys(ctx, sg, {"rate_hz", "noise", "vel_noise", "satellites", "correlation_s"}, "sensors.gps")
     gps = GpsParams(_num(ctx, sg, "rate_hz", "sensors.gps", 5.0, positive=True, hi=imu.rate_hz),

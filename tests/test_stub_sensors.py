@@ -126,3 +126,27 @@ def test_wire_imu_and_laser_match_the_truth():
     assert od.frame == mavutil.mavlink.MAV_FRAME_BODY_FRD and od.increment_f == 5.0
     assert od.max_distance == 12000 and len(od.distances) == 72
     assert all(v == od.max_distance + 1 or od.min_distance <= v <= od.max_distance for v in od.distances)
+
+
+def test_ardupilot_imu_message_set_in_milli_units():
+    w = world("calm")
+    w = dataclasses.replace(w, sensors=dataclasses.replace(w.sensors, imu=dataclasses.replace(
+        w.sensors.imu, accel_noise=0.0, accel_bias=0.0, gyro_noise=0.0, gyro_bias=0.0,
+        messages=("RAW_IMU", "SCALED_IMU2"))))
+    with running(w, speedup=5) as sim:
+        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        try:
+            m.wait_heartbeat(timeout=5)
+            raw = m.recv_match(type="RAW_IMU", blocking=True, timeout=3)
+            sc2 = m.recv_match(type="SCALED_IMU2", blocking=True, timeout=3)
+            att = m.recv_match(type="ATTITUDE", blocking=True, timeout=3)
+            assert m.recv_match(type="HIGHRES_IMU", blocking=True, timeout=0.5) is None
+        finally:
+            m.close()
+    for msg in (raw, sc2):
+        # milli-g: about -1000 / cos(bank) on z in the loiter
+        assert msg.zacc == pytest.approx(-1000.0 / math.cos(att.roll), abs=15)
+        assert abs(msg.xacc) <= 2 and abs(msg.yacc) <= 2
+        # milli-rad/s: the turn rate shows on body y and z
+        assert math.hypot(msg.ygyro, msg.zgyro) == pytest.approx(
+            1000 * GRAVITY * math.tan(abs(att.roll)) / 18.0, rel=0.05)
