@@ -93,6 +93,8 @@ GPS_RESET_AFTER_S = 5.0
 GPS_LOST_S = 1.0
 #: fuse the autopilot's yaw at most this often, s
 YAW_FUSE_INTERVAL_S = 0.5
+#: an ATTITUDE this close to the state time may ride along a GPS update, s
+ATTITUDE_FRESH_S = 0.1
 #: GPS course is meaningless below this ground speed, m/s
 MIN_COURSE_SPEED = 1.0
 #: pose history kept for pose_at, s
@@ -110,6 +112,24 @@ def _wrap(a: float) -> float:
 
 def _wrap_residual(a, b):
     return np.array([_wrap(float(a[0]) - float(b[0]))])
+
+
+def _s2(P, ix, iy, c: float):
+    """H P H' for the 2 rows h_x = e_ix[0] + c e_ix[1], h_y = e_iy[0] + c e_iy[1]
+    (a selection, or position minus ``c``-scaled velocity): (Sxx, Sxy, Syy)."""
+    def h(i, j):
+        v = P[i[0]][j[0]]
+        if len(i) > 1:
+            v += c * (P[i[1]][j[0]] + P[i[0]][j[1]]) + c * c * P[i[1]][j[1]]
+        return v
+    return h(ix, ix), h(ix, iy), h(iy, iy)
+
+
+def _wrap_last(a, b):
+    """Residual of a stacked measurement whose last row is an angle."""
+    d = a - b
+    d[-1] = _wrap(float(d[-1]))
+    return d
 
 
 @dataclass(frozen=True)
@@ -219,6 +239,8 @@ class GpsEkf:
         self._acc_unlevelled = 0.0
         #: the newest ENU acceleration (m/s^2), to carry a late GPS velocity to now
         self._a_enu = (0.0, 0.0)
+        #: the newest heading rate (rad/s), to carry ATTITUDE's yaw to the state time
+        self._rate = 0.0
         self._hist_t: list[float] = []
         self._hist: list[tuple] = []
         self._last_gps_t = -math.inf
@@ -241,7 +263,9 @@ class GpsEkf:
             return
         self._att = s
         yaw_sigma = self.cfg.yaw_sigma
-        if (self.initialized and yaw_sigma is not None
+        # with GPS, the yaw rides along in the GPS fix's update (one filterpy call);
+        # dead reckoning, it is fused on its own
+        if (self._dead_reckoning and self.initialized and yaw_sigma is not None
                 and s.t - self._last_yaw_fused_t >= YAW_FUSE_INTERVAL_S
                 and abs(s.t - self._t) <= GPS_MAX_AGE_S):
             self._fuse_yaw(s.t, s.yaw, yaw_sigma)
@@ -305,6 +329,7 @@ class GpsEkf:
         st[4] = psi
         self._t = t
         self._a_enu = (aE, aN)
+        self._rate = rate
         acc = self._acc
         acc[0] += dt
         acc[1] += ux * dt
@@ -431,6 +456,26 @@ class GpsEkf:
         s[4] = _wrap(s[4])
         self._s = s
 
+    def _record_gate(self, sensor: str, t: float, y: list, nis: float) -> bool:
+        """Record an innovation and its NIS; True if it passes the gate."""
+        ratio = nis / GATE_SIGMA ** 2
+        ok = math.isfinite(nis) and ratio < 1.0
+        self.last_innovation[sensor] = y
+        self.last_test_ratio[sensor] = ratio
+        self.innovations.append((t, sensor, nis, ratio, ok))
+        self.counters[sensor + (":fused" if ok else ":rejected")] += 1
+        if ok:
+            self._nis_sum[sensor] += nis
+        return ok
+
+    def _gate2(self, sensor: str, t: float, y, S, r2: float) -> bool:
+        """Gate a 2-D innovation ``y`` with prior covariance ``S`` (a, b, d) plus r2 I."""
+        a, b, d = S[0] + r2, S[1], S[2] + r2
+        det = a * d - b * b
+        y0, y1 = y
+        nis = (d * y0 * y0 - 2.0 * b * y0 * y1 + a * y1 * y1) / det if det > 0 else math.inf
+        return self._record_gate(sensor, t, [y0, y1], nis)
+
     def _gate(self, sensor: str, t: float, y: np.ndarray, H: np.ndarray, R: np.ndarray):
         """NIS and test ratio of an innovation; records them. Returns (nis, ok)."""
         P = self.f.P
@@ -501,43 +546,68 @@ class GpsEkf:
         self._flush()
         lag = self._t - t          # the fix is this much older than the state
         st = self._s
-        # position, at the fix's time: h(x) = p - v * lag
-        H = np.zeros((2, NX))
-        H[0, IX] = H[1, IY] = 1.0
-        H[0, IVX] = H[1, IVY] = -lag
-        R = np.eye(2) * (h_acc * h_acc)
-        z = np.asarray(pos, float)
-        y = z - np.array([st[0] - st[2] * lag, st[1] - st[3] * lag])
-        _, ok = self._gate("gps_pos", t, y, H, R)
+        P = self.f.P.tolist()
+        # position, at the fix's time: h(x) = p - v * lag. Gates in scalars (the
+        # rows of H are selections): numpy costs more than the arithmetic here.
+        r2 = h_acc * h_acc
+        zx, zy = float(pos[0]), float(pos[1])
+        y = (zx - (st[0] - st[2] * lag), zy - (st[1] - st[3] * lag))
+        ok = self._gate2("gps_pos", t, y, _s2(P, (IX, IVX), (IY, IVY), -lag), r2)
         okv = False
         if vel is not None and math.isfinite(vel[0]) and math.isfinite(vel[1]) and v_acc > 0:
-            Hv = np.zeros((2, NX))
-            Hv[0, IVX] = Hv[1, IVY] = 1.0
-            Rv = np.eye(2) * (v_acc * v_acc)
-            zv = np.asarray(vel, float)
+            rv2 = v_acc * v_acc
             # velocity at the fix's time: h(x) = v - a lag, a from the IMU (an input)
             ae, an = self._a_enu
-            zv_now = zv + np.array([ae * lag, an * lag])
-            yv = zv_now - np.array([st[2], st[3]])
-            _, okv = self._gate("gps_vel", t, yv, Hv, Rv)
+            zvx, zvy = float(vel[0]) + ae * lag, float(vel[1]) + an * lag
+            yv = (zvx - st[2], zvy - st[3])
+            okv = self._gate2("gps_vel", t, yv, _s2(P, (IVX,), (IVY,), 0.0), rv2)
             if okv:
                 self._vel_reject_since = None
             elif self._vel_reject_since is None:
                 self._vel_reject_since = t
             elif t - self._vel_reject_since >= GPS_RESET_AFTER_S:
-                self._reset_velocity(t, zv, v_acc)
-        # one filterpy update for whatever passed its own gate (each update costs
-        # ~45 us, half of it scipy's inv: one call instead of two per fix)
-        if ok and okv:
-            Hj = np.vstack([H, Hv])
-            Rj = np.zeros((4, 4))
-            Rj[:2, :2] = R
-            Rj[2:, 2:] = Rv
-            self._update(np.concatenate([z, zv_now]), Hj, Rj)
-        elif ok:
-            self._update(z, H, R)
-        elif okv:
-            self._update(zv_now, Hv, Rv)
+                self._reset_velocity(t, np.asarray(vel, float), v_acc)
+        # the autopilot's yaw, carried to the state time with the IMU's heading rate
+        yaw_z = None
+        att = self._att
+        ys = self.cfg.yaw_sigma
+        if (ys is not None and att is not None and abs(att.t - self._t) <= ATTITUDE_FRESH_S
+                and self._t - self._last_yaw_fused_t >= YAW_FUSE_INTERVAL_S):
+            yaw_z = _wrap(att.yaw + self._rate * (self._t - att.t))
+            yy = _wrap(yaw_z - st[IPSI])
+            nis = yy * yy / (P[IPSI][IPSI] + ys * ys)
+            if not self._record_gate("yaw", att.t, [yy], nis):
+                yaw_z = None
+        # one filterpy update (Joseph form) for whatever passed its own gate: each
+        # call costs ~45 us, half of it scipy's inv, so one instead of three
+        m = 2 * ok + 2 * okv + (yaw_z is not None)
+        if m:
+            Hs = np.zeros((m, NX))
+            zs = []
+            rs = []
+            k = 0
+            if ok:
+                Hs[0, IX] = Hs[1, IY] = 1.0
+                Hs[0, IVX] = Hs[1, IVY] = -lag
+                zs += [zx, zy]
+                rs += [r2, r2]
+                k = 2
+            if okv:
+                Hs[k, IVX] = Hs[k + 1, IVY] = 1.0
+                zs += [zvx, zvy]
+                rs += [rv2, rv2]
+                k += 2
+            if yaw_z is not None:
+                Hs[k, IPSI] = 1.0
+                zs.append(yaw_z)
+                rs.append(ys * ys)
+            self._sync_in()
+            self.f.update(np.array(zs), lambda x: Hs, lambda x: Hs @ x, R=np.diag(rs),
+                          residual=_wrap_last if yaw_z is not None else np.subtract)
+            self._sync_out()
+            if yaw_z is not None:
+                self._last_yaw_fused_t = self._t
+        z = (zx, zy)
         if ok:
             self._reject_since = None
             self._last_pos_fused_t = t
@@ -552,11 +622,6 @@ class GpsEkf:
             elif t - self._reject_since >= GPS_RESET_AFTER_S:
                 self._reset_position(t, z, h_acc, lag)
         self._record()
-
-    def _update(self, z, H, R) -> None:
-        self._sync_in()
-        self.f.update(z, lambda x: H, lambda x: H @ x, R=R)
-        self._sync_out()
 
     def _reset_position(self, t, z, h_acc, lag) -> None:
         """EKF3-style: after a long run of rejections, trust GPS again."""
