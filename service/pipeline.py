@@ -60,14 +60,16 @@ class Pipeline:
     ``origin``: (lat deg, lon deg, alt m AMSL) of the map frame, or None to
     take the first good GPS fix. ``map_config``: a ``mapping.MapConfig`` or
     None for its defaults. ``mapping=False`` runs the navigation only (no
-    obstacle map; scans are counted and dropped).
+    obstacle map; scans are counted and dropped). ``max_innovations`` bounds
+    the EKF's innovation log for a long-running service (None: keep all).
     """
 
     def __init__(self, origin=None, map_config=None, *, ekf_config: EkfConfig | None = None,
                  mapping: bool = True, range_sigma: float = DEFAULT_RANGE_SIGMA_M,
-                 trajectory_interval: float = TRAJECTORY_INTERVAL_S) -> None:
+                 trajectory_interval: float = TRAJECTORY_INTERVAL_S,
+                 max_innovations: int | None = None) -> None:
         self.origin = None if origin is None else tuple(float(v) for v in origin)
-        self.ekf = GpsEkf(ekf_config)
+        self.ekf = GpsEkf(ekf_config, max_innovations=max_innovations)
         self.range_sigma = float(range_sigma)
         self.trajectory_interval = float(trajectory_interval)
         self.map = None

@@ -60,7 +60,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_left
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -211,7 +211,9 @@ class GpsEkf:
     counts per sensor; ``status()`` the estimator_status-like view.
     """
 
-    def __init__(self, config: EkfConfig | None = None) -> None:
+    def __init__(self, config: EkfConfig | None = None, max_innovations: int | None = None) -> None:
+        """``max_innovations``: keep only the newest this many innovation records
+        (a long-running service); None keeps all (replay writes them)."""
         self.cfg = config or EkfConfig()
         c = self.cfg
         self._q_acc = c.accel_noise ** 2
@@ -225,7 +227,7 @@ class GpsEkf:
         self.counters: Counter = Counter()
         self.events: list[dict] = []
         #: (t, sensor, nis, test_ratio, fused) for every gated innovation
-        self.innovations: list[tuple] = []
+        self.innovations = deque(maxlen=max_innovations)
         self._nis_sum: Counter = Counter()
         self.last_innovation: dict[str, list[float]] = {}
         self.last_test_ratio: dict[str, float] = {}
