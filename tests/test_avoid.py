@@ -179,3 +179,35 @@ def test_bad_arguments_are_value_errors():
         plan_safe_path((0, 0, 0), [[0.0, 100.0]], [np.zeros((2, 2))], RADIUS, 10.0)
     with pytest.raises(ValueError, match="radius"):
         plan_safe_path((0, 0, 0), [[0.0, 100.0]], [], 0.0, 10.0)
+
+
+def test_crowded_scenes_never_return_an_unsafe_path():
+    # obstacles packed with gaps from nothing to two margins and a waypoint
+    # in among them: some scenes have no safe path (or none the planner
+    # finds); whatever is returned must still be safe
+    rng = np.random.default_rng(77)
+    returned = raised = 0
+    pose = (0.0, -100.0, math.pi / 2)
+    for _ in range(25):
+        shapes = []
+        while len(shapes) < 8:
+            c = rng.uniform([-300, 50], [300, 650])
+            sh = random_shape(rng, c)
+            if all(np.hypot(*(c - o.center)) > sh.extent + o.extent + rng.uniform(0, 2) * MARGIN for o in shapes) \
+                    and np.hypot(*(c - np.array(pose[:2]))) > sh.extent + MARGIN + 2 * RADIUS:
+                shapes.append(sh)
+        while True:
+            w = rng.uniform([-250, 150], [250, 550])
+            if all(o.distance(w[None])[0] > MARGIN + 2 and not o.contains(w[None])[0] for o in shapes):
+                break
+        wps = np.array([w, [0.0, 900.0]])
+        try:
+            route = plan_safe_path(pose, wps, [resample(s.boundary) for s in shapes], RADIUS, MARGIN)
+        except NoSafePath:
+            raised += 1
+            continue
+        returned += 1
+        assert true_clearance(route, shapes) >= MARGIN + CHECK_STEP / 2
+        assert_flyable(route)
+    print(f"\ncrowded: {returned} planned, {raised} NoSafePath")
+    assert returned >= 5 and raised >= 1

@@ -327,3 +327,24 @@ def test_bad_batch_shapes_are_value_errors():
         path_lengths(np.zeros((3, 2)), np.zeros((3, 2)), 1.0)
     with pytest.raises(ValueError, match="finite"):
         path_lengths([[0, 0, float("nan")]], [[1, 1, 1]], 1.0)
+
+
+from hypothesis import given, settings, strategies as hs  # noqa: E402
+
+_coord = hs.floats(-1e5, 1e5, allow_nan=False, allow_infinity=False)
+_angle = hs.floats(-50.0, 50.0, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=400, deadline=None)
+@given(_coord, _coord, _angle, _coord, _coord, _angle, hs.floats(0.01, 1000.0))
+def test_any_finite_input_lands_on_the_goal(x0, y0, t0, x1, y1, t1, r):
+    # arbitrary magnitudes: the path flown in closed form reaches the goal
+    # to rounding of the coordinates, and batch and scalar agree
+    p = shortest_path((x0, y0, t0), (x1, y1, t1), r)
+    x, y, th = p.end_pose()
+    scale = max(1.0, p.length, abs(x0), abs(y0), abs(x1), abs(y1))
+    assert math.hypot(x - x1, y - y1) <= 1e-9 * scale + 1e-6 * r
+    assert abs(math.remainder(th - t1, TWO_PI)) <= 1e-6
+    assert p.length >= math.hypot(x1 - x0, y1 - y0) * (1 - 1e-12)
+    b = path_lengths(np.array([[x0, y0, t0]]), np.array([[x1, y1, t1]]), r)[0]
+    assert abs(b - p.length) <= 1e-9 * scale

@@ -376,7 +376,7 @@ def _m_inplace(x):
     np.floor(y, out=y)
     y *= -TWO_PI
     x += y
-    x -= TWO_PI * (x > _LIM)
+    np.subtract(x, TWO_PI, out=x, where=x > _LIM)
     return x
 
 
@@ -395,25 +395,26 @@ def _lengths_chunk(st, gl, r):
     smd = sa - sb
     best = None
     y = cb - ca
-    for x, y, sgn in ((d + smd, y, 1.0), (d - smd, -y, -1.0)):  # LSL, RSR
+    for x, y, left in ((d + smd, y, True), (d - smd, -y, False)):  # LSL, RSR
         p = np.sqrt(x * x + y * y)
         th = np.arctan2(y, x)
         one = p < CENTRE_TOL
         if one.any():
             th[one] = a[one]
-        L = _m_inplace(sgn * (th - a))
-        L += _m_inplace(sgn * (b - th))
+        L = _m_inplace(th - a) if left else _m_inplace(a - th)
+        L += _m_inplace(b - th) if left else _m_inplace(th - b)
         L += p
         best = L if best is None else np.minimum(best, L, out=best)
     sps = sa + sb
     cpc = ca + cb
-    for x, y, two, sgn in ((d - sps, cpc, 2.0, -1.0), (d + sps, -cpc, -2.0, 1.0)):  # RSL, LSR
+    for x, y, two, left in ((d - sps, cpc, 2.0, False), (d + sps, -cpc, -2.0, True)):  # RSL, LSR
         dc = np.sqrt(x * x + y * y)
         p2 = (dc - 2.0) * (dc + 2.0)
         p = np.sqrt(np.maximum(p2, 0.0))
-        th = np.arctan2(y, x) - np.arctan2(two, p)
-        L = _m_inplace(sgn * (th - a))
-        L += _m_inplace(sgn * (th - b))
+        th = np.arctan2(y, x)
+        th -= np.arctan2(two, p)
+        L = _m_inplace(th - a) if left else _m_inplace(a - th)
+        L += _m_inplace(th - b) if left else _m_inplace(b - th)
         L += p
         L[p2 < -RADICAND_TOL] = np.inf
         np.minimum(best, L, out=best)
@@ -439,8 +440,9 @@ def _lengths_chunk(st, gl, r):
             L[~ok] = np.inf
             np.minimum(sub, L, out=sub)
         best[near] = np.minimum(best[near], sub)
-    same = (d < COINCIDENT_TOL) & (np.abs(wrap_angle(a - b)) < COINCIDENT_TOL)
-    if same.any():
+    close = np.flatnonzero(d < COINCIDENT_TOL)
+    if len(close):
+        same = close[np.abs(wrap_angle(a[close] - b[close])) < COINCIDENT_TOL]
         best[same] = d[same]
     return best
 

@@ -231,7 +231,7 @@ def _latlon_pair(p, where):
 
 
 def parse_plan(doc, where: str = "plan") -> Plan:
-    """A Plan from a decoded ``.plan`` document; ValueError naming the problem."""
+    """A Plan from a decoded ``.plan`` document (lat/lon degrees, altitudes m); ValueError naming the problem."""
     if not isinstance(doc, dict):
         raise ValueError(f"{where}: top level must be a JSON object")
     if doc.get("fileType") != "Plan":
@@ -310,7 +310,7 @@ def parse_plan(doc, where: str = "plan") -> Plan:
 
 
 def read_plan(path) -> Plan:
-    """Read a QGroundControl ``.plan`` file.
+    """Read a QGroundControl ``.plan`` file into a Plan (MAVLink items, lat/lon degrees, m).
 
     Raises ValueError naming the file and the problem for anything
     malformed (not JSON, wrong fileType or version, a bad item, fence or

@@ -97,7 +97,7 @@ class Route:
 
 
 def route_from_segments(segments, meta=None) -> Route:
-    """A Route made of already-chained Segments (orbits, hand-built paths)."""
+    """A Route made of already-chained Segments (ENU m, rad): orbits, hand-built paths."""
     segs = list(segments)
     poses = np.array([segs[0].start, segs[-1].end], float)
     return Route(paths=segs, poses=poses, meta=dict(meta or {}))
