@@ -222,7 +222,8 @@ class Simulator:
     def _thread_main(self):
         try:
             asyncio.run(self._main())
-        except BaseException as exc:       # surfaced to start()
+        except BaseException as exc:       # surfaced to start() / is_running()
+            log.exception("SITL stub stopped on an error")
             self._error = exc
             self._ready.set()
 

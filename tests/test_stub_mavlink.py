@@ -45,14 +45,6 @@ def test_mavsdk_telemetry_mission_and_fence_roundtrip():
             items = mission_items(sim, N_ITEMS)
             mr.upload_mission(items)
             assert same_items(items, mr.download_mission()) == []
-        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=254)
-        try:
-            m.wait_heartbeat(timeout=5)
-            m.mav.mission_count_send(1, 1, 2, 0)
-            req = m.recv_match(type=["MISSION_REQUEST", "MISSION_REQUEST_INT"], blocking=True, timeout=3)
-            assert req.get_type() == "MISSION_REQUEST" and req.seq == 0
-        finally:
-            m.close()
             fence = mission_items(sim, 40, mission_type=1)
             mr.upload_geofence(fence)
             assert same_items(fence, mr.download_geofence()) == []
@@ -286,3 +278,11 @@ def test_plain_mission_requests_as_ardupilot_still_serve_mavsdk():
             items = mission_items(sim, N_ITEMS)
             mr.upload_mission(items)
             assert same_items(items, mr.download_mission()) == []
+        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=254)
+        try:
+            m.wait_heartbeat(timeout=5)
+            m.mav.mission_count_send(1, 1, 2, 0)
+            req = m.recv_match(type=["MISSION_REQUEST", "MISSION_REQUEST_INT"], blocking=True, timeout=3)
+            assert req.get_type() == "MISSION_REQUEST" and req.seq == 0
+        finally:
+            m.close()

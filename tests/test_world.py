@@ -86,6 +86,7 @@ def test_headings_and_wind_follow_the_contract_conventions():
     ({"faults": {"packet_loss": 120}}, "faults.packet_loss", "<= 100"),
     ({"origin": {"lat": 95, "lon": 0, "alt": 0}}, "origin.lat", "<= 89"),
     ({"speed": 3}, "speed", "unknown key"),
+    ({"sensors": {"imu": {"messages": ["IMU9000"]}}}, "sensors.imu.messages", "non-empty list"),
 ])
 def test_bad_worlds_name_the_field(over, field, words):
     with pytest.raises(WorldError) as ei:
