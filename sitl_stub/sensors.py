@@ -57,18 +57,28 @@ def body_rates_frd(roll: float, pitch: float, roll_dot: float, pitch_dot: float,
 class Imu:
     """Accelerometer + gyro with constant biases drawn at start and white noise."""
 
+    #: noise is drawn this many samples at a time (one numpy call instead of two per sample)
+    BLOCK = 1024
+
     def __init__(self, params: ImuParams, rng: np.random.Generator):
         self.p = params
         self.rng = rng
-        self.accel_bias = rng.normal(0.0, params.accel_bias, 3)
-        self.gyro_bias = rng.normal(0.0, params.gyro_bias, 3)
+        self.accel_bias = tuple(float(v) for v in rng.normal(0.0, params.accel_bias, 3))
+        self.gyro_bias = tuple(float(v) for v in rng.normal(0.0, params.gyro_bias, 3))
+        self._noise = []
+
+    def _next_noise(self):
+        if not self._noise:
+            sd = np.array([self.p.accel_noise] * 3 + [self.p.gyro_noise] * 3)
+            self._noise = (self.rng.standard_normal((self.BLOCK, 6)) * sd).tolist()[::-1]
+        n = self._noise.pop()
+        return n[:3], n[3:]
 
     def sample(self, accel_enu, roll, pitch, yaw_ned, roll_dot, yaw_dot_ned):
         """Measured (accel_frd m/s^2, gyro_frd rad/s), each a tuple of 3 floats."""
         f = specific_force_frd(accel_enu, roll, pitch, yaw_ned)
         w = body_rates_frd(roll, pitch, roll_dot, 0.0, yaw_dot_ned)
-        na = self.rng.normal(0.0, self.p.accel_noise, 3) if self.p.accel_noise > 0 else (0, 0, 0)
-        ng = self.rng.normal(0.0, self.p.gyro_noise, 3) if self.p.gyro_noise > 0 else (0, 0, 0)
+        na, ng = self._next_noise()
         ab, gb = self.accel_bias, self.gyro_bias
         return ((f[0] + ab[0] + na[0], f[1] + ab[1] + na[1], f[2] + ab[2] + na[2]),
                 (w[0] + gb[0] + ng[0], w[1] + gb[1] + ng[1], w[2] + gb[2] + ng[2]))
