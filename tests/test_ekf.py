@@ -249,3 +249,17 @@ def test_bad_and_out_of_order_samples_are_counted_not_fused():
     assert c["gps:late"] == 1 and c["gps:bad"] == 1 and c["gps:no_fix"] == 1
     assert c["gps_pos:fused"] == 1
     assert ekf.state_vector()[0] == pytest.approx(10.0, abs=0.2)
+
+
+def test_without_imu_it_coasts_on_gps_alone():
+    """IMU lost (or never sent): the filter still follows GPS, at constant velocity."""
+    ekf = GpsEkf()
+    rng = np.random.default_rng(0)
+    for k in range(51):
+        t = 0.2 * k
+        ekf.gps(t, (10.0 * t + rng.normal(0, 1.5), rng.normal(0, 1.5)), (10.0, 0.0), 1.5, 0.15)
+    p = ekf.pose()
+    assert p.t == pytest.approx(10.0)
+    assert math.hypot(p.x - 100.0, p.y) < 3.0
+    assert ekf.counters["imu:coast"] == 50 and ekf.counters["gps_pos:fused"] == 50
+    assert math.hypot(p.x - 100.0, p.y) <= p.bound_m

@@ -81,7 +81,7 @@ GATE_SIGMA = 5.0
 COV_STEPS = 10
 #: an IMU step longer than this is a gap (counted), s
 IMU_GAP_S = 0.1
-#: without IMU for this long, GPS times propagate the state at constant velocity, s
+#: no IMU sample this long before a GPS fix: the state coasts to it at constant velocity, s
 IMU_STALE_S = 0.25
 #: ATTITUDE older than this is not used to level the IMU, s
 ATTITUDE_STALE_S = 1.0
@@ -543,7 +543,7 @@ class GpsEkf:
             self.counters["gps:late"] += 1
             return
         self._last_gps_t = t
-        if t > max(self._imu_t, self._t) + IMU_STALE_S:
+        if t > self._t and self._imu_t < t - IMU_STALE_S:
             self._coast_to(t)
         self._flush()
         lag = self._t - t          # the fix is this much older than the state
