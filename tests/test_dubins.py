@@ -19,6 +19,7 @@ the given poses and never turn tighter than the radius.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -331,11 +332,13 @@ def test_bad_batch_shapes_are_value_errors():
 
 from hypothesis import given, settings, strategies as hs  # noqa: E402
 
+#: examples per hypothesis run
+HYPOTHESIS_EXAMPLES = int(os.environ.get("SPLINEGON_HYPOTHESIS_EXAMPLES", "400"))
 _coord = hs.floats(-1e5, 1e5, allow_nan=False, allow_infinity=False)
 _angle = hs.floats(-50.0, 50.0, allow_nan=False, allow_infinity=False)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=HYPOTHESIS_EXAMPLES, deadline=None)
 @given(_coord, _coord, _angle, _coord, _coord, _angle, hs.floats(0.01, 1000.0))
 def test_any_finite_input_lands_on_the_goal(x0, y0, t0, x1, y1, t1, r):
     # arbitrary magnitudes: the path flown in closed form reaches the goal

@@ -50,8 +50,11 @@ WORDS = ("LSL", "RSR", "RSL", "LSR", "RLR", "LRL")
 RADICAND_TOL = 1e-7
 #: acos argument accepted (and clamped) this far outside [-1, 1]
 ACOS_TOL = 1e-9
-#: arc angles (rad) this close below 2 pi are snapped to 0
-ANGLE_SNAP = 5e-7
+#: arc angles (rad) this close below 2 pi are snapped to 0. OMPL uses 5e-7;
+#: a snapped angle leaves the line's heading off by up to this much, so the
+#: end misses the goal by up to ANGLE_SNAP times the distance: 1e-9 keeps
+#: that within 1e-9 relative and still absorbs rounding noise (~1e-15)
+ANGLE_SNAP = 1e-9
 #: start and goal circles closer than this (radii) are one circle (LSL, RSR)
 CENTRE_TOL = 1e-9
 #: distance (in radii) and heading difference (rad) under which poses coincide
