@@ -105,6 +105,9 @@ class FlightSpec:
     laser_min_range: float = 0.2
     laser_noise: float = 0.1
     boot_offset: float = 30.0             # s of boot time before the flight starts
+    #: flight time at which the autopilot's boot clock starts again at ``reboot_boot_s``
+    reboot_at: float | None = None
+    reboot_boot_s: float = 0.5
     seed: int = 1
     system_id: int = 1
 
@@ -296,7 +299,10 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
         phi += roll_rate * dt
         t += dt
         tlog_t = TLOG_EPOCH_US + int(t * 1e6)
-        boot_us = int(round((t + spec.boot_offset) * 1e6))
+        if spec.reboot_at is not None and t >= spec.reboot_at:
+            boot_us = int(round((t - spec.reboot_at + spec.reboot_boot_s) * 1e6))
+        else:
+            boot_us = int(round((t + spec.boot_offset) * 1e6))
         boot_ms = boot_us // 1000
         vgx = va * math.cos(psi) + wind[0]
         vgy = va * math.sin(psi) + wind[1]

@@ -220,3 +220,27 @@ def test_progress_on_a_terminal(logdir, tmp_path, capsys, monkeypatch):
     assert "replay" in cap.err          # rich's bar, on stderr
     assert "replayed" in cap.out        # the summary, on stdout
     assert (tmp_path / "p" / "trajectory.csv").is_file()
+
+
+def test_autopilot_reboot_mid_flight_keeps_one_timeline(logdir, tmp_path):
+    """time_boot_ms / time_usec start again near zero: the replay's clock must not."""
+    log = cached("reboot", turns_flight(seed=1, reboot_at=60.0), logdir)
+    out = tmp_path / "r"
+    assert cli_main(["replay", str(log.path), "--out", str(out), "--origin",
+                     ",".join(map(str, log.spec.origin))]) == 0
+    rep = json.loads((out / "estimator.json").read_text())
+    assert rep["telemetry"]["reboots"] == 1
+    assert [e["kind"] for e in rep["events"]].count("autopilot_reboot") == 1
+    with open(out / "trajectory.csv") as f:
+        a = np.array(list(csv.reader(f))[1:], float)
+    assert np.all(np.diff(a[:, 0]) > 0)
+    assert a[-1, 0] - a[0, 0] == pytest.approx(log.t[-1] - log.t[0], abs=0.2)
+    # the log's own times are the truth's up to the reboot; after it the timeline
+    # continues REBOOT_GAP_S after the last sample instead of one IMU step after it
+    from service.telemetry import REBOOT_GAP_S
+
+    t_reboot = log.spec.reboot_at + log.spec.boot_offset
+    shift = 1.0 / log.spec.imu_rate - REBOOT_GAP_S
+    t_true = a[:, 0] + np.where(a[:, 0] >= t_reboot - shift, shift, 0.0)
+    err = np.hypot(*(a[:, 3:5] - log.truth_at(t_true)).T)
+    assert np.percentile(err, 99) < 1.5
