@@ -162,3 +162,39 @@ def test_loiter_turns_and_end_of_mission_loiter():
     d = np.hypot(late[:, 1] - 300.0, late[:, 2])
     # loitering about the last waypoint at WP_LOITER_RAD once the mission is done
     assert np.all(np.abs(d - w.vehicle.loiter_radius) < LOITER_TOL)
+
+
+def test_loiter_unlimited_holds_and_rtl_orbits_home():
+    w = world("calm")
+    with running(w, speedup=0, keep_truth=True) as sim:
+        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        try:
+            m.wait_heartbeat(timeout=5)
+            pts = [(0.0, -300.0, 16, 0, 0), (300.0, 0.0, 17, 0, -70.0)]     # CCW, radius 70
+            assert _upload(m, sim, pts) == M.MAV_MISSION_ACCEPTED
+            _cmd(m, M.MAV_CMD_MISSION_START, 0)
+            t0 = sim.t
+        finally:
+            m.close()
+        assert sim.wait_sim_time(t0 + 300.0)
+        assert [s for s, _ in sim.call(lambda ap: list(ap.reached_log))] == []    # never "reached"
+        t1 = sim.t
+        # a fresh link: the old one would first have to chew through 300 s of telemetry
+        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        try:
+            m.wait_heartbeat(timeout=5)
+            assert _cmd(m, M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
+        finally:
+            m.close()
+        assert sim.wait_sim_time(t1 + SETTLE_S + 90.0)
+        t2 = sim.t
+        truth = np.array(sim.truth)
+    lo = truth[(truth[:, 0] > t0 + 150.0) & (truth[:, 0] < t1)]
+    d = np.hypot(lo[:, 1] - 300.0, lo[:, 2])
+    assert np.all(np.abs(d - 70.0) < LOITER_TOL)
+    # counter-clockwise: the heading rate is positive (ENU)
+    assert np.median(np.diff(np.unwrap(lo[:, 3]))) > 0
+    home = w.vehicle.start
+    rt = truth[truth[:, 0] > t2 - 60.0]
+    d = np.hypot(rt[:, 1] - home[0], rt[:, 2] - home[1])
+    assert np.all(np.abs(d - w.vehicle.loiter_radius) < LOITER_TOL)
