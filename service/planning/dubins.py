@@ -46,8 +46,10 @@ __all__ = [
 
 #: the six words, in OMPL's order (ties are broken by this order)
 WORDS = ("LSL", "RSR", "RSL", "LSR", "RLR", "LRL")
-#: radicand (normalised p^2) accepted as 0 when it is this little below 0
-RADICAND_TOL = 1e-7
+#: radicand (normalised p^2 = (D - 2)(D + 2)) accepted as 0 when it is this
+#: little below 0: rounding leaves ~1e-15; OMPL accepts 1e-7, which lets
+#: circles that overlap by 2.5e-8 radii pass as touching
+RADICAND_TOL = 1e-10
 #: acos argument accepted (and clamped) this far outside [-1, 1]
 ACOS_TOL = 1e-9
 #: arc angles (rad) this close below 2 pi are snapped to 0. OMPL uses 5e-7;
