@@ -21,11 +21,12 @@ How:
 3. Every candidate is verified before it is returned: the route is sampled
    every ``check_step`` m and each sample must lie outside every obstacle
    and at least ``margin + check_step / 2 + CHECK_CUSHION`` from its ring
-   (so the path between samples keeps >= margin + CHECK_CUSHION). Distances go first against a
-   Douglas-Peucker simplification of the ring (within SIMPLIFY_TOL of it,
-   so a sample SIMPLIFY_TOL further out is certainly clear), and only the
-   doubtful samples against the full ring. Nothing unverified is returned:
-   when no candidate verifies, NoSafePath is raised.
+   (so the path between samples keeps >= margin + CHECK_CUSHION).
+   Distances go first against a Douglas-Peucker simplification of the ring
+   (within SIMPLIFY_TOL of it, so a sample SIMPLIFY_TOL further out is
+   certainly clear), and only the doubtful samples against the full ring.
+   Nothing unverified is returned: when no candidate verifies, NoSafePath
+   is raised.
 """
 
 from __future__ import annotations
@@ -56,6 +57,8 @@ PADS = (0.15, 0.4, 0.8, 1.5)
 #: refinement sweeps of the route's free headings (route.py uses 3 off-line;
 #: online one sweep after the joint grid gives nearly the same length)
 AVOID_SWEEPS = 1
+#: spacing (m) of the probe along the straight legs before the direct route
+LEG_PROBE_STEP = 2.0
 #: samples this far (m) beyond the margin of an obstacle's bounding box are
 #: measured too, so the reported clearance is the route's, up to this band
 REPORT_BAND = 50.0
@@ -320,6 +323,16 @@ def _bypass_points(start_xy, wp_xy, prep, offset):
     return legs
 
 
+def _densify(poly, step):
+    """Points every <= step m along a polyline (K, 2), ends included."""
+    out = [poly[:1]]
+    for a, b in zip(poly[:-1], poly[1:]):
+        n = max(1, int(math.ceil(math.dist(a, b) / step)))
+        t = np.linspace(0.0, 1.0, n + 1)[1:, None]
+        out.append(a + t * (b - a))
+    return np.vstack(out)
+
+
 def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float = CHECK_STEP,
                    pads=PADS, drop_blocked_waypoints: bool = False) -> Route:
     """A flyable route from ``pose`` through ``waypoints`` keeping ``margin`` from every obstacle.
@@ -383,13 +396,19 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
     else:
         dropped = []
     attempts = 0
-    direct = plan_route(s, wp, r, sweeps=AVOID_SWEEPS)
-    attempts += 1
-    ok, clr, _ = check_route(direct, prep, m, check_step) if prep else (True, math.inf, -1)
-    if ok:
-        direct.meta.update(clearance_m=clr, bypass_points=0, pad_m=0.0, attempts=attempts, dropped=dropped)
-        return direct
-    last = (clr, None)
+    last = (math.nan, None)
+    # the direct route is worth planning only if the straight legs keep the
+    # margin: when they do not, the Dubins route through the same points
+    # (which hugs them) almost never does
+    legs_xy = np.vstack([start_xy[None], wp[:, :2]])
+    if not prep or _check_points(_densify(legs_xy, LEG_PROBE_STEP), prep, m)[0]:
+        direct = plan_route(s, wp, r, sweeps=AVOID_SWEEPS)
+        attempts += 1
+        ok, clr, _ = check_route(direct, prep, m, check_step) if prep else (True, math.inf, -1)
+        if ok:
+            direct.meta.update(clearance_m=clr, bypass_points=0, pad_m=0.0, attempts=attempts, dropped=dropped)
+            return direct
+        last = (clr, None)
     for pad in pads:
         offset = m + pad * r
         legs = _bypass_points(start_xy, wp[:, :2], prep, offset)
