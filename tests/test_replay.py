@@ -168,7 +168,7 @@ def test_replay_with_explicit_origin(logdir, tmp_path):
         a = np.array(list(csv.reader(f))[1:], float)
     err = np.hypot(*(a[:, 3:5] - log.truth_at(a[:, 0])).T)
     assert np.median(err) < 1.0       # the generator's own origin: truth frame
-    assert not (out / "map.json").exists() or read_map_json(out / "map.json")["obstacles"] == []
+    assert read_map_json(out / "map.json")["obstacles"] == []    # no laser in this log
 
 
 def test_corrupt_and_truncated_log_is_read_past_the_damage(logdir, tmp_path, capsys):
