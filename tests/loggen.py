@@ -89,6 +89,8 @@ class FlightSpec:
     gyro_noise: float = 0.003             # rad/s per sample
     att_noise: float = 0.004              # rad, roll and pitch
     yaw_noise: float = 0.015              # rad
+    #: a constant error of the autopilot's yaw (NED sense, rad): a magnetometer's
+    yaw_offset: float = 0.0
     gps_noise: float = 1.5                # m per axis
     gps_vel_noise: float = 0.15           # m/s per axis
     #: GPS_RAW_INT leaves this long after its fix time (time_usec), s: receiver latency
@@ -338,7 +340,7 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
             emit(mav.system_time_encode(tlog_t, boot_ms))
         if t >= next_att:
             next_att += 1.0 / spec.att_rate
-            yaw_m = _wrap(math.pi / 2 - psi + rng.normal(0.0, spec.yaw_noise))
+            yaw_m = _wrap(math.pi / 2 - psi + spec.yaw_offset + rng.normal(0.0, spec.yaw_noise))
             emit(mav.attitude_encode(boot_ms, phi + rng.normal(0.0, sigma_att),
                                      theta + rng.normal(0.0, sigma_att), yaw_m,
                                      p_r, q_r, r_r))

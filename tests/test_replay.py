@@ -244,3 +244,31 @@ def test_autopilot_reboot_mid_flight_keeps_one_timeline(logdir, tmp_path):
     t_true = a[:, 0] + np.where(a[:, 0] >= t_reboot - shift, shift, 0.0)
     err = np.hypot(*(a[:, 3:5] - log.truth_at(t_true)).T)
     assert np.percentile(err, 99) < 1.5
+
+
+def test_replay_map_stays_honest_with_a_biased_autopilot_yaw(logdir, tmp_path):
+    """A 3.4 deg error in ATTITUDE's yaw (a magnetometer's): the EKF learns the offset
+    from GPS and IMU in the turns; without that state the bean's bound covered 76 %."""
+    offset_ned = 0.06
+    log = cached("map3_yawoff", mapping_flight(seed=7, yaw_offset=offset_ned), logdir)
+    from service.pipeline import Pipeline
+    from service.replay import read_log
+    from service.telemetry import TelemetryDecoder
+
+    dec = TelemetryDecoder()
+    pipe = Pipeline(origin=log.spec.origin)
+
+    def sink(msg):
+        s = dec.convert(msg)
+        if s is not None:
+            pipe.feed(s)
+
+    read_log(log.path, sink)
+    # NED yaw + offset -> ENU yaw - offset
+    assert pipe.ekf.status()["yaw_offset"] == pytest.approx(-offset_ned, abs=0.01)
+    shapes = three_shapes()
+    assert len(pipe.map.obstacles) == 3
+    for o in pipe.map.obstacles:
+        sh = min(shapes.values(), key=lambda s: np.hypot(*(s.center - np.asarray(o.center))))
+        e = _distances(o.splinegon.polyline(0.5), sh.boundary)
+        assert np.mean(e <= o.bound_m) >= BOUND_COVERAGE_MIN, (sh.kind, o.bound_m, e.max())

@@ -7,6 +7,8 @@ State (ENU, SI units), index in brackets::
     [4] psi             heading, rad counter-clockwise from east
     [5] bgy, [6] bgz    gyro biases, body FRD y and z, rad/s
     [7] bax, [8] bay, [9] baz   accelerometer biases, body FRD, m/s^2
+    [10] bpsi           offset of the autopilot's yaw (ATTITUDE) from the true
+                        heading, rad: a magnetometer's error, slowly varying
 
 The biases live in the body frame, where the sensor has them: levelled in a
 bank, the z accelerometer bias leaks into the horizontal and the y gyro bias
@@ -70,8 +72,8 @@ from service.navigation.samples import AttitudeSample, ImuSample
 
 __all__ = ["EkfConfig", "GpsEkf", "Pose", "CHI2_2DOF_99", "GATE_SIGMA"]
 
-NX = 10
-IX, IY, IVX, IVY, IPSI, IBGY, IBGZ, IBAX, IBAY, IBAZ = range(NX)
+NX = 11
+IX, IY, IVX, IVY, IPSI, IBGY, IBGZ, IBAX, IBAY, IBAZ, IBPSI = range(NX)
 #: chi-square quantile, 2 degrees of freedom, p = 0.99
 CHI2_2DOF_99 = 9.21034037197618
 #: innovation gate in standard deviations (NIS < GATE_SIGMA^2)
@@ -155,8 +157,13 @@ class EkfConfig:
     #: initial bias uncertainty: gyro rad/s, accel m/s^2
     gyro_bias_init: float = 0.01
     accel_bias_init: float = 0.2
-    #: yaw of ATTITUDE as a measurement, rad (None: never fuse it)
+    #: yaw of ATTITUDE as a measurement: white noise, rad (None: never fuse it) ...
     yaw_sigma: float | None = 0.03
+    #: ... plus an offset (state IBPSI): initial 1-sigma rad and random walk rad/sqrt(s).
+    #: Without it a 3.4 deg magnetometer error rotated the map about the vehicle and
+    #: the bean's bound covered 76 % of its boundary (bench, loggen yaw_offset=0.06)
+    yaw_offset_init: float = 0.05
+    yaw_offset_walk: float = 1e-3
     #: heading uncertainty when initialised from GPS course, rad
     course_init_sigma: float = 0.3
     #: accel noise density when no ATTITUDE levels the IMU, m/s^2/sqrt(Hz)
@@ -220,6 +227,7 @@ class GpsEkf:
         self._q_gyro = c.gyro_noise ** 2
         self._q_bg = c.gyro_bias_walk ** 2
         self._q_ba = c.accel_bias_walk ** 2
+        self._q_bpsi = c.yaw_offset_walk ** 2
         self._q_level_per_g2 = c.level_error ** 2 * c.level_error_tau
         self.f = _Filter(dim_x=NX, dim_z=2)
         self.f.x = np.zeros(NX)
@@ -419,6 +427,7 @@ class GpsEkf:
         Q[4, 4] = self._q_gyro * dt
         Q[5, 5] = Q[6, 6] = self._q_bg * dt
         Q[7, 7] = Q[8, 8] = Q[9, 9] = self._q_ba * dt
+        Q[10, 10] = self._q_bpsi * dt
         f = self.f
         f.F = F
         f.Q = Q
@@ -503,14 +512,14 @@ class GpsEkf:
     def _fuse_yaw(self, t: float, yaw: float, sigma: float) -> None:
         self._flush()
         H = np.zeros((1, NX))
-        H[0, IPSI] = 1.0
+        H[0, IPSI] = H[0, IBPSI] = 1.0          # ATTITUDE yaw = psi + offset + noise
         R = np.array([[sigma * sigma]])
-        y = np.array([_wrap(yaw - self._s[IPSI])])
+        y = np.array([_wrap(yaw - self._s[IPSI] - self._s[IBPSI])])
         _, ok = self._gate("yaw", t, y, H, R)
         if not ok:
             return
         self._sync_in()
-        self.f.update(np.array([yaw]), lambda x: H, lambda x: x[IPSI:IPSI + 1], R=R,
+        self.f.update(np.array([yaw]), lambda x: H, lambda x: H @ x, R=R,
                       residual=_wrap_residual)
         self._sync_out()
         self._last_yaw_fused_t = t
@@ -576,8 +585,8 @@ class GpsEkf:
         if (ys is not None and att is not None and abs(att.t - self._t) <= ATTITUDE_FRESH_S
                 and self._t - self._last_yaw_fused_t >= YAW_FUSE_INTERVAL_S):
             yaw_z = _wrap(att.yaw + self._rate * (self._t - att.t))
-            yy = _wrap(yaw_z - st[IPSI])
-            nis = yy * yy / (P[IPSI][IPSI] + ys * ys)
+            yy = _wrap(yaw_z - st[IPSI] - st[IBPSI])
+            nis = yy * yy / (P[IPSI][IPSI] + 2.0 * P[IPSI][IBPSI] + P[IBPSI][IBPSI] + ys * ys)
             if not self._record_gate("yaw", att.t, [yy], nis):
                 yaw_z = None
         # one filterpy update (Joseph form) for whatever passed its own gate: each
@@ -600,7 +609,7 @@ class GpsEkf:
                 rs += [rv2, rv2]
                 k += 2
             if yaw_z is not None:
-                Hs[k, IPSI] = 1.0
+                Hs[k, IPSI] = Hs[k, IBPSI] = 1.0
                 zs.append(yaw_z)
                 rs.append(ys * ys)
             self._sync_in()
@@ -665,8 +674,10 @@ class GpsEkf:
             P[2, 2] = P[3, 3] = 100.0
         a = self._att
         if a is not None and abs(a.t - t) < ATTITUDE_STALE_S and c.yaw_sigma is not None:
+            # psi = yaw - offset: the offset's prior uncertainty is the heading's too
             st[4] = a.yaw
-            P[4, 4] = c.yaw_sigma ** 2
+            P[4, 4] = c.yaw_sigma ** 2 + c.yaw_offset_init ** 2
+            P[4, IBPSI] = P[IBPSI, 4] = -c.yaw_offset_init ** 2
         elif vel is not None and math.hypot(vel[0], vel[1]) > MIN_COURSE_SPEED:
             st[4] = math.atan2(vel[1], vel[0])
             P[4, 4] = c.course_init_sigma ** 2
@@ -674,6 +685,7 @@ class GpsEkf:
             P[4, 4] = math.pi ** 2
         P[5, 5] = P[6, 6] = c.gyro_bias_init ** 2
         P[7, 7] = P[8, 8] = P[9, 9] = c.accel_bias_init ** 2
+        P[IBPSI, IBPSI] = c.yaw_offset_init ** 2
         self._s = st
         self.f.x = np.array(st)
         self.f.P = P
@@ -778,6 +790,7 @@ class GpsEkf:
             "bound_m": self.bound_m if self.initialized else None,
             "gyro_bias_frd": [None, st[IBGY], st[IBGZ]],
             "accel_bias_frd": [st[IBAX], st[IBAY], st[IBAZ]],
+            "yaw_offset": st[IBPSI],
             "sensors": fused,
             "counters": dict(self.counters),
         }
