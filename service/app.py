@@ -47,12 +47,39 @@ PATH_CHECK_PERIOD_S = 1.0
 #: sim s the vehicle flies between planning and the autopilot taking the new
 #: mission; the plan starts that far ahead on the current heading
 PLAN_LEAD_S = 1.5
+#: and never more than this: a longer projection is a guess, not a plan
+PLAN_LEAD_MAX_S = 15.0
 #: messages handled per loop turn before zenoh and the planner get their turn
 DRAIN_BATCH = 4000
 #: items from the end of an orbit mission at which the next lap is planned
 ORBIT_REPLAN_ITEMS = 3
 #: laps around one obstacle before the service gives up closing it
 MAX_LAPS = 3
+#: the orbit circle's radius is at least this many planning turn radii
+ORBIT_MIN_RADIUS_FACTOR = 1.5
+#: extra orbit radius (m) while none of an obstacle has been seen; shrinks
+#: linearly to 0 as its coverage grows to 1 (the unseen side may reach further)
+ORBIT_UNSEEN_PAD_M = 40.0
+#: sim s between two checks of the orbit circle against the growing map, and
+#: the change (m) of centre or radius that makes it worth a new upload
+ORBIT_CHECK_PERIOD_S = 3.0
+ORBIT_CHANGE_M = 10.0
+MAV_CMD_NAV_LOITER_UNLIM = 17
+#: vertices per exclusion polygon (each one fence-protocol item)
+FENCE_MAX_VERTICES = 12
+#: m added to the margin when planning: the autopilot flies chords between the
+#: sampled points and overshoots their corners (measured: 0.6 m inside a 20 m
+#: margin on the default world without it)
+TRACKING_ALLOWANCE_M = 15.0
+#: wall s between transfers of different mission types: the stub (as a lossy
+#: link's peer should) repeats its final MISSION_ACK about 0.04 s and 0.12 s
+#: after an upload, and MAVSDK takes a late ACK of the previous transfer for
+#: a protocol error of the next one
+ACK_SETTLE_S = 0.15
+#: sim s the vehicle keeps orbiting an obstacle after its boundary closed
+ORBIT_AFTER_CLOSE_S = 15.0
+#: sim s before a plan that found no safe path is tried again
+NO_PATH_RETRY_S = 3.0
 #: STATUSTEXT severities (MAV_SEVERITY)
 SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
 STATE_SCHEMA = "splinegon.state/1"
@@ -187,7 +214,17 @@ class Service:
         self._state_path: Path | None = None
         self._replan = None  # asyncio.Event, made inside the running loop
         self._laps: dict = {}
-        self._orbit_again_for = -1
+        self._orbit = None  # (centre, radius, sim t of the first orbit upload)
+        self._last_orbit_check = -math.inf
+        self._retry_at = None
+        self._leave_orbit_at = None
+        self._plan_time = 0.0
+        self._upload_time = 0.0
+        self._pool = None
+        self._ring_cache: dict = {}
+        self._fences_wanted = None
+        self._urgent = None
+        self._planning = False
         self._pending_events: list = []
         self._map_dirty = False
         self._map_pending_rx: float | None = None
@@ -197,7 +234,6 @@ class Service:
         self._last_persist = 0.0
         self._last_state_t = -math.inf
         self._last_path_check = -math.inf
-        self._home = None
 
     # -- inputs ---------------------------------------------------------------
 
@@ -264,6 +300,8 @@ class Service:
 
         loop = asyncio.get_running_loop()
         self._replan = asyncio.Event()
+        self._transfer = asyncio.Lock()
+        self._urgent = asyncio.Event()  # an obstacle was found: orbit before anything else
         self._link_events: asyncio.Queue = asyncio.Queue(maxsize=100)
 
         def on_link_event(kind, info):
@@ -278,6 +316,13 @@ class Service:
                 pass
 
         self.bus = Bus(self.cfg.vehicle, self._zenoh_cfg)
+        # planning is pure CPU: a worker process gives it the other core instead
+        # of a thread fighting the telemetry loop for the GIL
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        self._pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        warm = loop.run_in_executor(self._pool, _warm_up)
         self.link = MavLink(self.cfg.mavlink, heartbeat_timeout=self.cfg.link_timeout,
                             queue_size=self.cfg.queue_size, on_event=on_link_event)
         try:
@@ -294,21 +339,28 @@ class Service:
             if self.restored:
                 self._publish_map(force=True)
             await self._initial_route()
-            planner = asyncio.create_task(self._planner())
+            self._fences_wanted = asyncio.Event()
+            # one transfer at a time on the link: autopilots (and the stub) run one
+            # mission-protocol transfer per link, a second one breaks the first
+            tasks = [asyncio.create_task(self._planner()), asyncio.create_task(self._fencer())]
             try:
                 await self._loop()
             finally:
-                planner.cancel()
-                try:
-                    await planner
-                except (asyncio.CancelledError, Exception):  # noqa: BLE001
-                    pass
+                for task in tasks:
+                    task.cancel()
+                    try:
+                        await task
+                    except (asyncio.CancelledError, Exception):  # noqa: BLE001
+                        pass
             self._persist(force=True)
         finally:
             if self.link is not None:
                 await self.link.close()
             if self.bus is not None:
                 self.bus.close()
+            if not warm.done():
+                warm.cancel()
+            self._pool.shutdown(wait=False, cancel_futures=True)
         return 0
 
     async def _initial_route(self) -> None:
@@ -389,6 +441,8 @@ class Service:
         kind = ev.get("kind")
         oid = ev.get("obstacle_id", ev.get("id"))
         if kind == "obstacle_found":
+            if self._urgent is not None:
+                self._urgent.set()
             self.counts["obstacles_found"] += 1
             self._event(ev, f"splinegon: obstacle {oid} found", SEV_NOTICE)
             self._persist_now = True
@@ -397,7 +451,12 @@ class Service:
             self.counts["boundaries_closed"] += 1
             self._event(ev, f"splinegon: obstacle {oid} boundary closed", SEV_NOTICE)
             self._persist_now = True
-            self._replan.set()
+            if self.mode == "orbit" and self.orbit_id == oid:
+                # a fit right at closing can still be off where the boundary was
+                # seen last: fly on around it for a while before leaving it
+                self._leave_orbit_at = self.t + ORBIT_AFTER_CLOSE_S
+            else:
+                self._replan.set()
         elif kind == "obstacle_updated":
             pass  # the map publication carries it
         else:
@@ -437,24 +496,71 @@ class Service:
             self.done = True
             self._event({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)
             self._persist_now = True
-        # an orbit mission nearly flown without closing the boundary: plan one more lap
-        if self.mode == "orbit" and self.link.mission_current is not None and self.last_items:
-            if self.link.mission_current >= len(self.last_items) - ORBIT_REPLAN_ITEMS:
-                if self._orbit_again_for != self.counts["uploads"]:
-                    self._orbit_again_for = self.counts["uploads"]  # once per uploaded lap
-                    self.plan_reason = "orbit_again"
-                    laps = self._laps[self.orbit_id] = self._laps.get(self.orbit_id, 0) + 1
-                    if laps >= MAX_LAPS:
-                        # give up on closing it; it stays mapped and avoided
-                        self.orbit_done_ids.add(self.orbit_id)
-                        self._event({"kind": "orbit_abandoned", "obstacle_id": self.orbit_id},
-                                    f"splinegon: obstacle {self.orbit_id} not closed", SEV_WARNING)
-                    self._replan.set()
+        if self.mode == "orbit" and self.orbit_id is not None:
+            self._check_orbit()
+        if self._leave_orbit_at is not None and self.t >= self._leave_orbit_at:
+            self._leave_orbit_at = None
+            self.plan_reason = "boundary_closed"
+            self._replan.set()
+        if self._retry_at is not None and self.t >= self._retry_at:
+            self._retry_at = None
+            self.plan_reason = "retry"
+            self._replan.set()
         if self.mode == "route" and self.t - self._last_path_check >= PATH_CHECK_PERIOD_S:
             self._last_path_check = self.t
             if self.last_points is not None and self._path_conflicts(pose):
                 self.plan_reason = "map_changed"
                 self._replan.set()
+
+    def _obstacle(self, oid):
+        return next((o for o in self.est.map.obstacles if o.id == oid), None)
+
+    def orbit_circle(self, o, pose) -> tuple[np.ndarray, float, bool]:
+        """(centre ENU m, radius m, clockwise) of the circle to orbit obstacle ``o`` on.
+
+        Centre: the mapper's centre of the obstacle; radius: its farthest
+        mapped point plus the standoff, plus a pad for the side not yet seen,
+        never tighter than ORBIT_MIN_RADIUS_FACTOR turn radii; the sense is the
+        one the vehicle is already turning in about that centre.
+        """
+        c = np.asarray(o.center, float)
+        ring = np.asarray(o.ring(1.0), float).reshape(-1, 2)
+        rmax = float(np.max(np.hypot(ring[:, 0] - c[0], ring[:, 1] - c[1]))) if len(ring) else 0.0
+        pad = ORBIT_UNSEEN_PAD_M * (1.0 - float(np.clip(o.coverage, 0.0, 1.0)))
+        r = max(ORBIT_MIN_RADIUS_FACTOR * self.cfg.turn_radius, rmax + self.cfg.standoff + pad)
+        hx, hy = math.cos(pose[2]), math.sin(pose[2])
+        dx, dy = c[0] - pose[0], c[1] - pose[1]
+        clockwise = (hx * dy - hy * dx) < 0  # centre on the right of the heading
+        return c, r, clockwise
+
+    def _check_orbit(self) -> None:
+        if self.t - self._last_orbit_check < ORBIT_CHECK_PERIOD_S:
+            return
+        self._last_orbit_check = self.t
+        o = self._obstacle(self.orbit_id)
+        pose = self._pose()
+        if o is None or o.closed or pose is None or self._orbit is None:
+            return
+        c, r, _cw = self.orbit_circle(o, pose)
+        c0, r0, t0 = self._orbit
+        lap = 2 * math.pi * r / max(1.0, self._speed())
+        if self.t - t0 > MAX_LAPS * lap:
+            # give up closing it; it stays mapped and avoided
+            self.orbit_done_ids.add(self.orbit_id)
+            self._event({"kind": "orbit_abandoned", "obstacle_id": self.orbit_id},
+                        f"splinegon: obstacle {self.orbit_id} not closed", SEV_WARNING)
+            self.plan_reason = "orbit_abandoned"
+            self._replan.set()
+        elif float(np.hypot(*(c - c0))) > ORBIT_CHANGE_M or abs(r - r0) > ORBIT_CHANGE_M:
+            self.plan_reason = "orbit_grew"
+            self._replan.set()
+
+    def _speed(self) -> float:
+        try:
+            st = self.est.state()
+            return float(math.hypot(st.get("vx") or 0.0, st.get("vy") or 0.0))
+        except Exception:  # noqa: BLE001
+            return 0.0
 
     def _pose(self):
         try:
@@ -468,11 +574,20 @@ class Service:
     def _rings(self, closed_only: bool = False) -> list:
         """(N, 2) ENU rings of the mapped obstacles (the mapper's best estimate)."""
         out = []
+        cache = {}
         for o in self.est.map.obstacles:
-            sg = getattr(o, "splinegon", None)
-            if sg is None or (closed_only and not o.closed):
+            if closed_only and (not o.closed or o.splinegon is None):
                 continue
-            out.append((o, np.asarray(sg.polyline(0.5), float)))
+            key = (o.id, id(o.splinegon)) if o.splinegon is not None else None
+            ring = self._ring_cache.get(key) if key is not None else None
+            if ring is None:
+                ring = np.asarray(o.ring(0.5), float).reshape(-1, 2)
+            if key is not None:
+                cache[key] = ring
+            if len(ring) >= 3:
+                out.append((o, ring))
+        if not closed_only:
+            self._ring_cache = cache
         return out
 
     def _path_conflicts(self, pose) -> bool:
@@ -511,21 +626,32 @@ class Service:
                 self._replan.set()
                 continue
             try:
+                self._planning = True
                 await self._plan_and_upload()
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # noqa: BLE001 - a failed plan keeps the old mission
                 self._error(f"planning/upload failed: {type(exc).__name__}: {exc}")
-                await asyncio.sleep(0.2)
+                log.debug("planner failure", exc_info=True)
+                await asyncio.sleep(0.5)
+                self._replan.set()
+            finally:
+                self._planning = False
 
     def _choose_mode(self):
         """Orbit the nearest obstacle that is found but not closed, else follow the route."""
         pose = self._pose()
+        cur = self._obstacle(self.orbit_id) if self.mode == "orbit" else None
+        if cur is not None and cur.id not in self.orbit_done_ids and (
+                not cur.closed or self._leave_orbit_at is not None):
+            return "orbit", cur, None
         best = None
         for o in self.est.map.obstacles:
-            if o.closed or getattr(o, "splinegon", None) is None or o.id in self.orbit_done_ids:
+            if o.closed or o.id in self.orbit_done_ids:
                 continue
-            ring = np.asarray(o.splinegon.polyline(0.5), float)
+            ring = np.asarray(o.ring(1.0), float).reshape(-1, 2)
+            if len(ring) == 0:
+                continue
             d = float(np.min(np.hypot(ring[:, 0] - pose[0], ring[:, 1] - pose[1])))
             if best is None or d < best[0]:
                 best = (d, o, ring)
@@ -540,66 +666,156 @@ class Service:
         x, y, heading = float(pose[0]), float(pose[1]), float(pose[2])
         st = self.est.state()
         vx, vy = float(st.get("vx") or 0.0), float(st.get("vy") or 0.0)
-        start = (x + vx * PLAN_LEAD_S, y + vy * PLAN_LEAD_S, heading)
-        mode, target, ring = self._choose_mode()
-        if self.mode == "orbit" and mode == "route" and self.orbit_id is not None:
-            self._event({"kind": "rejoin_route", "obstacle_id": self.orbit_id})
-        obstacles = [r for _o, r in self._rings()]
+        start = self._projected_start(x, y, heading, vx, vy)
+        mode, target, _ring = self._choose_mode()
         cfg = self.cfg
-        waypoints = self.route[self.next_wp:]
-        if mode == "route" and len(waypoints) == 0:
-            self.mode = "route"
-            return
         reason = self.plan_reason
         self.plan_reason = "map_changed"
+        if mode == "orbit":
+            await self._upload_orbit(target, pose, reason)
+            return
+        left = self.orbit_id if self.mode in ("orbit", "hold") else None
+        rings = self._rings()
+        obstacles = [r for _o, r in rings]
+        # the margin is for the true track: add the map's own bound and what the
+        # autopilot's tracking of the sampled path may cut off
+        bounds = [float(o.bound_m) for o, _r in rings if math.isfinite(o.bound_m) and o.closed]
+        plan_margin = cfg.margin + TRACKING_ALLOWANCE_M + (max(bounds) if bounds else 0.0)
+        waypoints = self.route[self.next_wp:]
+        if len(waypoints) == 0:
+            self.mode, self.orbit_id = "route", None
+            return
 
-        def plan():
-            if mode == "orbit":
-                if hasattr(PLANNING, "orbit"):
-                    route = planning.orbit(start, ring, cfg.turn_radius, cfg.standoff, cfg.laser_range)
-                else:
-                    return None, orbit_points(start, ring, cfg.standoff, cfg.turn_radius, cfg.sagitta)
-            else:
-                route = planning.plan_safe_path(start, waypoints, obstacles, cfg.turn_radius, cfg.margin,
-                                                drop_blocked_waypoints=True)
-            sampled = planning.sample_route(route, sagitta_tol=cfg.sagitta)
-            return route, np.asarray(sampled.points, float)
-
+        t_plan = self.t
+        self._urgent.clear()
+        fut = asyncio.get_running_loop().run_in_executor(
+            self._pool, plan_route_job, start, np.asarray(waypoints, float), obstacles,
+            cfg.turn_radius, plan_margin, cfg.sagitta)
+        urgent = asyncio.ensure_future(self._urgent.wait())
+        await asyncio.wait([fut, urgent], return_when=asyncio.FIRST_COMPLETED)
+        urgent.cancel()
+        if not fut.done():
+            # a new obstacle while planning: it is orbited first, this plan is moot
+            fut.add_done_callback(lambda f: f.exception() if not f.cancelled() else None)
+            return
         try:
-            route, points = await asyncio.to_thread(plan)
+            route, points = fut.result()
         except planning.NoSafePath as exc:
             self.counts["no_safe_path"] += 1
-            self._event({"kind": "no_safe_path", "reason": str(exc)}, "splinegon: no safe path", SEV_WARNING)
+            self._event({"kind": "no_safe_path", "reason": str(exc),
+                         "details": {k: v for k, v in (getattr(exc, "details", None) or {}).items()
+                                     if isinstance(v, (int, float, str))}},
+                        "splinegon: no safe path", SEV_WARNING)
+            # circle the nearest obstacle clear of it (a loiter keeps the standoff
+            # whatever the planner thinks) and try again a little later
+            self._retry_at = self.t + NO_PATH_RETRY_S
+            near = self._nearest_obstacle(pose)
+            if near is not None and not (self.mode == "hold" and self.orbit_id == near.id):
+                await self._upload_orbit(near, pose, "no_safe_path", mode="hold")
             return
-        self.mode = mode
-        self.orbit_id = target.id if target is not None else None
+        self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, self.t - t_plan)
+        if not self._first_leg_clear(points, obstacles, cfg.margin):
+            # the vehicle moved on while we planned: from where it is now the
+            # first leg would cut an obstacle; plan again from here
+            self.counts["stale_plans"] = self.counts.get("stale_plans", 0) + 1
+            self.plan_reason = "stale"
+            self._replan.set()
+            return
+        self.mode, self.orbit_id, self._orbit = "route", None, None
+        if left is not None:
+            self._event({"kind": "rejoin_route", "obstacle_id": left})
         self.counts["replans"] += 1
-        await self._upload(points, route, reason)
-        await self._upload_fences()
+        dropped = (getattr(route, "meta", None) or {}).get("dropped") or []
+        for i in dropped:
+            self._event({"kind": "waypoint_dropped", "index": int(self.next_wp + i)})
+        items = PLANNING.mission_items(points[1:], self.est.origin, self.route_alt,
+                                       acceptance_radius=cfg.acceptance, home=self._home())
+        if await self._upload(items, points, route, reason,
+                              check=lambda: self._first_leg_clear(points, obstacles, cfg.margin)):
+            self._fences_wanted.set()
 
-    def _home_latlon(self):
-        origin = self.est.origin
-        return (origin[0], origin[1], origin[2])
+    def _projected_start(self, x, y, heading, vx, vy):
+        """Where the vehicle will be when the plan reaches the autopilot (ENU m, rad).
 
-    async def _upload(self, points: np.ndarray, route, reason: str) -> None:
-        planning = PLANNING
+        Lead time: PLAN_LEAD_S, or 1.2x the recent planning plus upload time
+        (sim s; at 25x real time a 30-item upload takes ~8 sim s). On a
+        loiter circle the projection follows the circle, else the velocity.
+        """
+        lead = min(PLAN_LEAD_MAX_S, max(PLAN_LEAD_S, 1.2 * (self._plan_time + self._upload_time)))
+        v = math.hypot(vx, vy)
+        if self.mode in ("orbit", "hold") and self._orbit is not None and v > 1.0:
+            (cx, cy), r, _t0 = self._orbit
+            ang = math.atan2(y - cy, x - cx)
+            # the sense of the circle from the heading: tangent CCW is ang + pi/2
+            ccw = math.cos(heading - (ang + math.pi / 2)) > 0
+            d = (v * lead / max(r, 1.0)) * (1 if ccw else -1)
+            a2 = ang + d
+            return (cx + r * math.cos(a2), cy + r * math.sin(a2), a2 + (math.pi / 2 if ccw else -math.pi / 2))
+        return (x + vx * lead, y + vy * lead, heading)
 
-        origin = self.est.origin
-        home = self._home_latlon() if self.client.home_item else None
-        # row 0 is where the plan starts (just ahead of the vehicle): not uploaded,
-        # so the vehicle flies on to the next point instead of turning back
-        items = planning.mission_items(points[1:], origin, self.route_alt, acceptance_radius=self.cfg.acceptance,
-                                       home=home)
+    def _first_leg_clear(self, points, rings, margin) -> bool:
+        """Whether the straight legs from the vehicle's position now to the first
+        two mission points keep ``margin`` from every mapped obstacle."""
+        from shapely.geometry import LineString, Polygon
+
+        pose = self._pose()
+        if pose is None or len(points) < 2:
+            return True
+        legs = LineString(np.vstack([[pose[0], pose[1]], points[1:3]]))
+        return all(len(r) < 3 or legs.distance(Polygon(r)) >= margin for r in rings)
+
+    def _home(self):
+        """Item 0 for ArduPilot (home: the map origin), None for PX4."""
+        o = self.est.origin
+        return (o[0], o[1], o[2]) if self.client.home_item else None
+
+    def _nearest_obstacle(self, pose):
+        best = None
+        for o, ring in self._rings():
+            d = float(np.min(np.hypot(ring[:, 0] - pose[0], ring[:, 1] - pose[1])))
+            if best is None or d < best[0]:
+                best = (d, o)
+        return best[1] if best is not None else None
+
+    async def _upload_orbit(self, o, pose, reason: str, mode: str = "orbit") -> None:
+        """Circle obstacle ``o`` with a LOITER_UNLIM until its boundary closes
+        (``mode="orbit"``) or until a safe route is found (``mode="hold"``)."""
+        import dataclasses as dc
+
+        c, r, clockwise = self.orbit_circle(o, pose)
+        items = PLANNING.mission_items(c[None, :], self.est.origin, self.route_alt,
+                                       acceptance_radius=self.cfg.acceptance, home=self._home())
+        # MAV_CMD_NAV_LOITER_UNLIM: param3 radius m, positive clockwise (ArduPilot and PX4)
+        items[-1] = dc.replace(items[-1], command=MAV_CMD_NAV_LOITER_UNLIM, param2=0.0,
+                               param3=float(r if clockwise else -r))
+        ang = np.linspace(0.0, 2 * math.pi, 73)
+        circle = np.column_stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang)])
+        first_orbit = self.mode != mode or self.orbit_id != o.id
+        self.mode, self.orbit_id = mode, o.id
+        self.counts["replans"] += 1
+        ok = await self._upload(items, np.vstack([[pose[0], pose[1]], circle]), None, reason)
+        if ok:
+            self._orbit = (c, r, self.t if first_orbit or self._orbit is None else self._orbit[2])
+
+    async def _upload(self, items, points: np.ndarray, route, reason: str, check=None) -> bool:
         first = 1 if self.client.home_item else 0
-        current = first
         try:
-            await self.client.upload(items)
-            await self.client.set_current(current)
+            async with self._transfer:
+                if check is not None and not check():
+                    # the link was busy and the vehicle flew on: this plan is stale
+                    self.counts["stale_plans"] = self.counts.get("stale_plans", 0) + 1
+                    self.plan_reason = "stale"
+                    self._replan.set()
+                    return False
+                t_up = self.t
+                await self.client.upload(items)
+                await self.client.set_current(first)
+                self._upload_time = 0.5 * self._upload_time + 0.5 * max(0.0, self.t - t_up)
         except Exception as exc:  # noqa: BLE001
             self.counts["upload_errors"] += 1
             self._error(f"mission upload failed: {exc}")
             self._replan.set()
-            return
+            return False
         self.counts["uploads"] += 1
         self.link.mission_current = None  # the old mission's index means nothing now
         self.last_items = items
@@ -612,6 +828,7 @@ class Service:
         self._event({"kind": kind, "reason": reason, "items": len(items), "obstacle_id": self.orbit_id},
                     text, SEV_INFO)
         self.bus.publish_mission(self._mission_doc(items, points, route))
+        return True
 
     def _mission_doc(self, items, points, route) -> dict:
         ll = enu_to_latlon(points, self.est.origin) if len(points) else np.zeros((0, 2))
@@ -634,23 +851,39 @@ class Service:
 
         out = []
         for _o, ring in self._rings(closed_only=True):
-            poly = Polygon(ring).buffer(self.cfg.margin, quad_segs=4).simplify(1.0)
-            out.append(np.asarray(poly.exterior.coords)[:-1])
+            out.append(fence_polygon(ring, self.cfg.margin))
         return out
+
+    async def _fencer(self) -> None:
+        """Fence uploads in their own task: a slow fence never holds up a mission."""
+        while True:
+            await self._fences_wanted.wait()
+            self._fences_wanted.clear()
+            # missions first: a fence transfer holds the link for a while, so it
+            # waits until no plan is pending and no mapped obstacle is still open
+            while (self._replan.is_set() or self._planning or self.mode != "route"
+                   or any(not o.closed for o in self.est.map.obstacles)):
+                await asyncio.sleep(0.05)
+            if self.link.connected and self.est.origin is not None:
+                await self._upload_fences()
 
     async def _upload_fences(self) -> None:
         rings = self.fence_rings_enu()
         key = tuple((len(r), round(float(r[:, 0].sum()), 0), round(float(r[:, 1].sum()), 0)) for r in rings)
-        if key == self.last_fence_key:
+        if key == self.last_fence_key or (not rings and self.last_fence_key is None):
             return
         polys = [enu_to_latlon(r, self.est.origin).tolist() for r in rings]
         try:
-            await self.client.upload_fences(polys)
+            async with self._transfer:
+                await asyncio.sleep(ACK_SETTLE_S)
+                await self.client.upload_fences(polys)
+                await asyncio.sleep(ACK_SETTLE_S)
         except Exception as exc:  # noqa: BLE001
             self.counts["fence_errors"] += 1
             self._error(f"geofence upload failed: {exc}")
             return
         self.counts["fence_uploads"] += 1
+        self.counts["fence_polygons"] = len(rings)
         self.last_fence_key = key
         self.last_fences = rings
 
@@ -686,7 +919,8 @@ class Service:
         if not self.last_items:
             return
         try:
-            theirs = await self.client.download()
+            async with self._transfer:
+                theirs = await self.client.download()
         except Exception as exc:  # noqa: BLE001
             self._error(f"mission re-check failed: {exc}")
             self._replan.set()
@@ -766,6 +1000,45 @@ class Service:
 # ----------------------------------------------------------------------------
 # helpers that adapt to the other parts
 # ----------------------------------------------------------------------------
+
+def fence_polygon(ring, margin: float, max_vertices: int = FENCE_MAX_VERTICES) -> np.ndarray:
+    """An exclusion polygon (K, 2) ENU m, K = ``max_vertices``, containing every
+    point within ``margin`` of ``ring`` (an obstacle boundary, ENU m).
+
+    Each fence vertex is one item of the fence transfer and a transfer holds
+    the link, so the fence is a K-gon: the half-planes of the ring's support
+    function in K evenly spaced directions, each pushed out by ``margin``
+    (a K-gon circumscribing the convex hull of the inflated obstacle).
+    """
+    pts = np.asarray(ring, float).reshape(-1, 2)
+    k = int(max_vertices)
+    ang = np.arange(k) * (2 * math.pi / k)
+    u = np.column_stack([np.cos(ang), np.sin(ang)])
+    h = (pts @ u.T).max(axis=0) + float(margin)     # support function + margin
+    out = np.empty((k, 2))
+    for i in range(k):
+        j = (i + 1) % k
+        a = np.array([u[i], u[j]])
+        out[i] = np.linalg.solve(a, [h[i], h[j]])    # corner of half-planes i and i+1
+    return out
+
+
+def _warm_up() -> bool:
+    """Import the planner in the worker process before it is needed."""
+    _ = PLANNING.plan_safe_path, PLANNING.sample_route
+    return True
+
+
+def plan_route_job(start, waypoints, obstacles, radius, margin, sagitta):
+    """Worker-process job: a safe route and its sampled points (ENU m).
+
+    Returns (route, points (M, 2)); raises NoSafePath like plan_safe_path.
+    """
+    route = PLANNING.plan_safe_path(start, waypoints, obstacles, radius, margin,
+                                    drop_blocked_waypoints=True)
+    sampled = PLANNING.sample_route(route, sagitta_tol=sagitta)
+    return route, np.asarray(sampled.points, float)
+
 
 _PLANNING_API = ("plan_safe_path", "sample_route", "mission_items", "NoSafePath")
 

@@ -54,6 +54,8 @@ def extend_parser(p) -> None:
     p.add_argument("--standoff", type=float, default=50.0, help="orbit standoff from a boundary, m")
     p.add_argument("--vehicle", default="uav1", help="vehicle name in zenoh keys")
     p.add_argument("--no-live", action="store_true", help="plain progress lines instead of a live display")
+    p.add_argument("--stub-thread", action="store_true",
+                   help="run the stub in a thread of this process instead of a child process")
     p.add_argument("--link-cut", type=float, nargs=2, metavar=("START", "DURATION"), default=None,
                    help="cut the MAVLink link for DURATION sim seconds at sim time START")
 
@@ -73,6 +75,116 @@ def _load_world(path):
         return load_world(path or default_world_path())
     except WorldError as exc:
         raise CliError(str(exc)) from None
+
+
+class StubProcess:
+    """The SITL stub (``sitl_stub.sim.Simulator``, its Python API) in a child process.
+
+    Why not a thread of this process: stub, service and router in one
+    process share one GIL, and on this 2-core machine the demo then sustains
+    about 10x before MAVSDK's mission transfers start timing out (measured:
+    all checks pass at 10x in-thread, uploads time out and the vehicle
+    reacts late at 25x). A child process gives the stub its own core.
+    Exposes what the demo reads of a Simulator: ``t``, ``ports``, ``stats``,
+    ``truth`` (rows t, x, y, heading from truth.csv), ``stop()``, ``is_running()``.
+    """
+
+    def __init__(self, world_path: str, speedup: float, endpoints, truth_path: str, link_cut=None):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._t = ctx.Value("d", 0.0)
+        self._parent, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_stub_child, name="sitl-stub",
+                                 args=(world_path, speedup, list(endpoints), truth_path, link_cut, child, self._t),
+                                 daemon=True)
+        self.truth_path = truth_path
+        self.stats: dict = {}
+        self.ports: list[int] = []
+        self.truth: list = []
+
+    def start(self, timeout: float = 60.0) -> "StubProcess":
+        self._proc.start()
+        if not self._parent.poll(timeout):
+            raise RuntimeError("SITL stub process did not start")
+        kind, val = self._parent.recv()
+        if kind == "error":
+            raise CliError(f"cannot start the SITL stub: {val}")
+        self.ports = list(val)
+        return self
+
+    @property
+    def t(self) -> float:
+        return float(self._t.value)
+
+    def is_running(self) -> bool:
+        return self._proc.is_alive()
+
+    def stop(self, timeout: float = 20.0) -> None:
+        if self._proc.is_alive():
+            try:
+                self._parent.send("stop")
+                if self._parent.poll(timeout):
+                    kind, val = self._parent.recv()
+                    if kind == "stats":
+                        self.stats = val
+            except (OSError, EOFError):
+                pass
+            self._proc.join(timeout)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(5)
+        self.truth = _read_truth(self.truth_path)
+
+
+def _read_truth(path) -> list:
+    rows = []
+    try:
+        with open(path) as f:
+            next(f, None)
+            for line in f:
+                p = line.split(",")
+                if len(p) >= 4:
+                    rows.append((float(p[0]), float(p[1]), float(p[2]), float(p[3])))
+    except OSError:
+        pass
+    return rows
+
+
+def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval):  # pragma: no cover - child
+    import threading
+
+    from sitl_stub.sim import Simulator
+
+    try:
+        world = _load_world(world_path)
+        if link_cut:
+            world = _with_link_cut(world, *link_cut)
+        sim = Simulator(world, speedup=speedup, endpoints=endpoints, truth_path=truth_path).start()
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent
+        conn.send(("error", str(exc)))
+        return
+    conn.send(("ports", sim.ports))
+    done = threading.Event()
+
+    def tick():
+        while not done.is_set():
+            tval.value = sim.t
+            done.wait(0.05)
+
+    threading.Thread(target=tick, daemon=True).start()
+    try:
+        conn.recv()
+    except (EOFError, OSError):
+        pass
+    sim.stop()
+    done.set()
+    tval.value = sim.t
+    stats = {k: v for k, v in sim.stats.items() if isinstance(v, (int, float, str, bool))}
+    try:
+        conn.send(("stats", stats))
+    except (OSError, BrokenPipeError):
+        pass
 
 
 def _service_config(world, args, port, router_ep, state_dir, speedup):
@@ -113,11 +225,18 @@ async def run_demo(args) -> dict:
     wall0 = time.monotonic()
     sim = None
     try:
-        try:
-            sim = Simulator(world, speedup=speedup, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"],
-                            truth_path=str(out / "truth.csv"), keep_truth=True).start()
-        except OSError as exc:
-            raise CliError(f"cannot start the SITL stub: {exc}") from None
+        endpoints = ["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"]
+        if args.stub_thread:
+            try:
+                sim = Simulator(world, speedup=speedup, endpoints=endpoints,
+                                truth_path=str(out / "truth.csv"), keep_truth=True).start()
+            except OSError as exc:
+                raise CliError(f"cannot start the SITL stub: {exc}") from None
+        else:
+            from sitl_stub.world import default_world_path
+
+            sim = StubProcess(str(args.world or default_world_path()), speedup, endpoints,
+                              str(out / "truth.csv"), link_cut=args.link_cut).start()
         cfg = _service_config(world, args, sim.ports[0], _connect_ep(args.zenoh_listen), state_dir, speedup)
         progress = _Progress(world, sim, live=not args.no_live)
         svc = Service(cfg)
@@ -326,6 +445,8 @@ def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> di
     atomic_write_text(out / "trajectory.csv", "\n".join(lines) + "\n")
     _write_plan(out / "mission.plan", svc)
     truth_xy = np.asarray([(r[1], r[2]) for r in sim.truth], float).reshape(-1, 2)
+    if getattr(sim, "truth_path", None) is None and (out / "truth.csv").exists() and not len(truth_xy):
+        truth_xy = np.asarray([(r[1], r[2]) for r in _read_truth(out / "truth.csv")], float).reshape(-1, 2)
     sc = score(world, doc, truth_xy, svc.cfg.margin)
     _plot(out / "map.png", doc, rows, world, truth_xy)
     started = next((e["t"] for e in svc.events_log if e.get("kind") == "mission_started"), None)
@@ -343,6 +464,7 @@ def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> di
         "service": {"counts": svc.counts, "errors": svc.errors[:50], "link": svc.link.stats.as_dict()
                     if svc.link is not None else None, "pipeline": _jsonable(svc.est.stats)},
         "stub": _jsonable({k: v for k, v in sim.stats.items()}),
+        "events": [e for e in svc.events_log if e.get("kind") != "waypoint_reached"][:500],
     }
     from service.bus import dumps
 

@@ -1,0 +1,149 @@
+"""``splinegon serve`` as an operator runs it, against ``splinegon sitl``, each in
+its own process, on loopback:
+
+- a MAVSDK client on the stub's second endpoint sees the service's mission
+  and its exclusion geofence;
+- a 10 s (sim) link cut is reported on zenoh (link_lost, link_back) and the
+  service carries on;
+- SIGKILL of the service mid-flight and a restart on the same --state-dir:
+  the map comes back with no obstacle lost or duplicated and mapping carries on;
+- the route is finished.
+
+One flight covers all four to keep the suite's time budget.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from service.bus import make_config, open_session
+
+from conftest import free_port
+
+WORLD = Path(__file__).with_name("e2e_worlds") / "small_circle_bean.toml"
+#: sim/wall: fast, yet slow enough that a 10 s cut lasts 1 s wall (> the link timeout)
+SPEEDUP = 10.0
+LINK_CUT = (130.0, 10.0)   # sim s: start, duration
+#: wall s allowed for the whole flight (about 40 s here)
+FLIGHT_WALL_S = 150.0
+
+
+def _state(d: Path):
+    try:
+        return json.loads((d / "state.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _ids(state) -> list:
+    """Obstacle ids in a saved state (the ObstacleMap's persisted tracks)."""
+    m = state["map"]
+    return sorted(t["id"] for t in m.get("tracks", m.get("obstacles", [])))
+
+
+def _wait(pred, timeout, what):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+async def _mavsdk_view(port):
+    """Mission and geofence as an independent MAVSDK ground station sees them."""
+    from mavsdk.asyncio import Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.geofence import GeofenceAsync
+    from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+
+    gcs = Mavsdk(Configuration.create_manual(250, 190, True))
+    try:
+        await gcs.add_any_connection(f"tcpout://127.0.0.1:{port}")
+        system = await gcs.first_autopilot(timeout_s=20.0)
+        assert system is not None
+        items = await MissionRawAsync(system).download_mission()
+        fence = await GeofenceAsync(system).download_geofence()
+        return items, fence
+    finally:
+        gcs.destroy()
+
+
+def test_serve_against_sitl_cut_kill_restart(tmp_path):
+    p1, p2, zp = free_port(), free_port(), free_port()
+    zep = f"tcp/127.0.0.1:{zp}"
+    state = tmp_path / "state"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    sitl = subprocess.Popen(
+        [sys.executable, "-m", "service", "sitl", "--world", str(WORLD), "--speedup", str(SPEEDUP),
+         "--mavlink", f"tcpin:127.0.0.1:{p1}", "--mavlink", f"tcpin:127.0.0.1:{p2}",
+         "--link-cut", f"{LINK_CUT[0]},{LINK_CUT[1]}", "--truth", str(tmp_path / "truth.csv")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    serve_cmd = [sys.executable, "-m", "service", "serve", "--mavlink", f"tcp:127.0.0.1:{p1}",
+                 "--zenoh-listen", zep, "--state-dir", str(state), "--vehicle", "uave2e",
+                 "--start", "--link-timeout", "0.5", "--turn-radius", "61"]
+    serve = None
+    watcher = None
+    try:
+        time.sleep(1.0)  # the stub binds its ports
+        serve = subprocess.Popen(serve_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+        # our own zenoh session, connected to the service's listener
+        watcher = open_session(make_config(connect=[zep]))
+        events = watcher.declare_subscriber("splinegon/uave2e/events", zenoh.handlers.RingChannel(4096))
+        seen = []
+
+        def drain():
+            while (s := events.try_recv()) is not None:
+                seen.append(json.loads(s.payload.to_bytes()))
+            return seen
+
+        # 1. an obstacle closed and fenced: the second endpoint shows mission and fence
+        st = _wait(lambda: (s := _state(state)) and s["counts"].get("fence_polygons", 0) >= 1 and s,
+                   FLIGHT_WALL_S, "a closed obstacle with its fence")
+        items, fence = asyncio.run(_mavsdk_view(p2))
+        assert len(items) >= 2 and items[0].seq == 0
+        assert len(fence.polygons) >= 1 and all(len(p.points) >= 3 for p in fence.polygons)
+        # 2. the link cut is reported and survived
+        _wait(lambda: any(e["kind"] == "link_back" for e in drain()), FLIGHT_WALL_S, "link_back event")
+        kinds = [e["kind"] for e in seen]
+        assert kinds.index("link_lost") < kinds.index("link_back")
+        # 3. SIGKILL mid-flight, after the cut
+        before = _wait(lambda: (s := _state(state)) and s["t"] > LINK_CUT[0] + LINK_CUT[1] + 5 and s,
+                       FLIGHT_WALL_S, "flight past the link cut")
+        ids_before = _ids(before)
+        os.kill(serve.pid, signal.SIGKILL)
+        serve.wait(10)
+        saved = _state(state)
+        serve = subprocess.Popen(serve_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+        after = _wait(lambda: (s := _state(state)) and s["t"] > saved["t"] + 20 and s,
+                      FLIGHT_WALL_S, "the restarted service carrying on")
+        ids_saved, ids_after = _ids(saved), _ids(after)
+        assert ids_saved and set(ids_before) <= set(ids_saved) <= set(ids_after)   # nothing lost
+        assert len(ids_after) == len(set(ids_after))        # nothing duplicated
+        assert len(ids_after) <= 2                          # the world has two obstacles
+        assert after["next_wp"] >= saved["next_wp"]
+        assert after["counts"]["obstacles_found"] >= saved["counts"]["obstacles_found"]
+        # 4. the route is finished
+        done = _wait(lambda: (s := _state(state)) and s["next_wp"] >= len(s["route_ll"]) and s,
+                     FLIGHT_WALL_S, "the route complete")
+        assert set(ids_after) <= set(_ids(done)) and len(_ids(done)) <= 2
+    finally:
+        if watcher is not None:
+            watcher.close()
+        for proc in (serve, sitl):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(5)
