@@ -41,6 +41,9 @@ log = logging.getLogger(__name__)
 DEFAULT_ENDPOINTS = ("tcpin:127.0.0.1:5760", "tcpin:127.0.0.1:5762")
 #: one sim loop batch runs at most this long (wall s) before the loop serves the sockets
 MAX_BATCH_WALL_S = 0.02
+#: a paced clock that falls further behind than this (wall s) drops the backlog instead of
+#: catching up in a burst (a burst would flood the clients with old-timestamped data)
+MAX_LAG_WALL_S = 0.5
 #: truth rows per sim second
 TRUTH_RATE_HZ = 10.0
 #: message rates (Hz, sim time) not set by the world file
@@ -109,7 +112,7 @@ class Simulator:
             sg.link_id = 0
             sg.timestamp = int((time.time() - SIGNING_EPOCH) * 1e5)
         self.endpoints = []
-        self.counters = {"bad_frames": 0, "rejected_unsigned": 0, "reboots": 0}
+        self.counters = {"bad_frames": 0, "rejected_unsigned": 0, "reboots": 0, "clock_slips": 0}
         self.wall_elapsed = 0.0
         self._loop = None
         self._thread = None
@@ -274,12 +277,19 @@ class Simulator:
         att_noise = math.radians(self.world.sensors.attitude.noise_deg)
         ap = self.ap
         k = 0
-        wall0 = time.monotonic()
+        wall0 = wall_start = time.monotonic()
         poll_next = 0.0
         self._write_truth()
         while not self._stop.is_set():
             now = time.monotonic()
-            target = math.inf if self.speedup == math.inf else (now - wall0) * self.speedup
+            if self.speedup == math.inf:
+                target = math.inf
+            else:
+                lag = (now - wall0) - self.t / self.speedup
+                if lag > MAX_LAG_WALL_S:
+                    wall0 += lag - MAX_LAG_WALL_S
+                    self.counters["clock_slips"] = self.counters.get("clock_slips", 0) + 1
+                target = (now - wall0) * self.speedup
             batch_end = now + MAX_BATCH_WALL_S
             stepped = 0
             while self.t + dt <= target + 1e-12:
@@ -323,7 +333,7 @@ class Simulator:
                     lk.request_reboot = False
                     self._begin_reboot(self.t, 3.0)
                 lk.flush()
-            self.wall_elapsed = time.monotonic() - wall0
+            self.wall_elapsed = time.monotonic() - wall_start
             now = time.monotonic()
             if now >= poll_next:
                 poll_next = now + 0.01
@@ -336,7 +346,7 @@ class Simulator:
             else:
                 next_wall = wall0 + (self.t + dt) / self.speedup
                 await asyncio.sleep(max(0.0, next_wall - time.monotonic()))
-        self.wall_elapsed = time.monotonic() - wall0
+        self.wall_elapsed = time.monotonic() - wall_start
 
     def _faults_tick(self, t):
         fs = self.faults
