@@ -114,3 +114,29 @@ def test_bad_arguments():
         orbit((0.0, 0.0, 0.0), np.zeros((2, 2)), RADIUS, 30.0, LASER)
     with pytest.raises(ValueError, match="laser_range"):
         orbit((0.0, 0.0, 0.0), SHAPES["circle"].boundary, RADIUS, 30.0, 0.0)
+
+
+def test_random_shapes_and_radii_all_orbit_safely():
+    # the five shape kinds, radii up to 1.5x the smaller shapes' curvature
+    # radius: every orbit must be found, flyable, and keep the margin
+    from sitl_stub.shapes import make_superellipse
+
+    rng = np.random.default_rng(3)
+    for _ in range(16):
+        k = rng.integers(5)
+        size = rng.uniform(30, 90)
+        rot = rng.uniform(0, math.pi)
+        sh = [lambda: make_circle((0, 0), size),
+              lambda: make_ellipse((0, 0), (size, size * rng.uniform(0.4, 0.9)), rot),
+              lambda: make_superellipse((0, 0), (size, size * rng.uniform(0.5, 1)), rng.uniform(2.5, 5), rot),
+              lambda: make_bean((0, 0), size, rotation=rot),
+              lambda: make_peanut((0, 0), size * 0.6, size * 0.7, rot)][k]()
+        ang = rng.uniform(-math.pi, math.pi)
+        dist = sh.extent + rng.uniform(60, 150)
+        pose = (dist * math.cos(ang), dist * math.sin(ang), rng.uniform(-math.pi, math.pi))
+        r = rng.uniform(40, 60)
+        o = orbit(pose, sh.boundary[::4], r, rng.uniform(30, 50), LASER, margin=MARGIN)
+        assert o.max_curvature() <= 1 / r + 1e-15
+        pts = o.sample(CHECK_STEP)[:, :2]
+        assert not sh.contains(pts).any()
+        assert sh.distance(pts).min() >= MARGIN + CHECK_STEP / 2

@@ -38,8 +38,8 @@ QUAD_SEGS = 32
 #: at most this many entry candidates are checked for clearance, shortest first
 ENTRY_CANDIDATES = 60
 #: heading candidates along the lap: the curve's tangent +/- LAP_SPREAD rad
-LAP_CANDIDATES = 17
-LAP_SPREAD = math.radians(6.0)
+LAP_CANDIDATES = 31
+LAP_SPREAD = math.radians(15.0)
 #: legs between curve poses may be at most this much longer than their chord
 LEG_STRETCH = 1.05
 
@@ -203,60 +203,56 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
                          coverage_m=cover, laser_range_m=lr, standoff_m=used)
     prep = prepare_obstacles([ring] + [np.asarray(o, float) for o in obstacles])
     tried = []
-    laps = {}
+    chains = {}
     dirs = (1, -1) if direction is None else (int(direction),)
     for dr in dirs:
         c = curve if dr == 1 else curve[::-1]
         est = _curve_poses(c)
         k = len(est)
-        # one closed lap from point 0 back to point 0, headings near the
-        # curve's tangents chosen jointly (route.py): the tangents estimated
-        # from the points alone can disagree with the chords enough to force
-        # a loop at radius r, and so would a coarse heading grid
-        # first an open chain over 1.5 laps from point 0: by the second pass
-        # its heading at point 0 no longer depends on the (estimated) first one
-        ring_idx = np.concatenate([np.arange(1, k), np.arange(0, k // 2 + 1)])
-        warm = plan_route(tuple(est[0]), est[ring_idx, :2], r, candidates=LAP_CANDIDATES,
-                          guess=est[ring_idx, 2], spread=LAP_SPREAD)
-        h0 = float(warm.poses[k, 2])  # pose k of the chain is point 0 again
-        wps = np.vstack([est[1:, :2], est[:1, :2]])
-        wps = np.column_stack([wps, np.full(k, np.nan)])
-        wps[-1, 2] = h0
-        lap = plan_route((est[0, 0], est[0, 1], h0), wps, r, candidates=LAP_CANDIDATES,
-                         guess=np.concatenate([est[1:, 2], [h0]]), spread=LAP_SPREAD)
         chords = np.hypot(*(np.roll(est[:, :2], -1, axis=0) - est[:, :2]).T)
-        stretch = np.array([p.length for p in lap.paths]) / chords
-        if np.any(stretch > LEG_STRETCH):
-            bad = int(np.argmax(stretch))
-            raise NoSafePath("orbit curve too tight for the turning radius here",
-                             at=est[bad, :2].tolist(), stretch=float(stretch[bad]))
-        poses = lap.poses[:k].copy()  # point i with its lap heading
-        laps[dr] = (poses, lap.paths)
-        lens = path_lengths(np.tile(np.array(s), (k, 1)), poses, r)
+        lap_est = float(chords.sum())
+        want = max(2 * lap_est / k, 0.1 * lap_est) if overlap is None else float(overlap)
+        n_over = int(np.searchsorted(np.cumsum(np.tile(chords, 10)), want - 1e-9)) + 1 if want > 0 else 0
+        # one open chain over three laps (plus the overlap) from point 0, its
+        # headings near the curve's tangents chosen jointly (route.py): the
+        # tangents estimated from the points alone can disagree with the
+        # chords enough to force a loop at radius r, and so would a coarse
+        # grid. From the second lap on, its headings no longer depend on the
+        # first (estimated) one; a lap entered at point j is the chain's legs
+        # k + j .. 2k + j, so no heading has to close on itself.
+        n_legs = 3 * k + n_over
+        idx = (1 + np.arange(n_legs)) % k
+        chain = plan_route(tuple(est[0]), est[idx, :2], r, candidates=LAP_CANDIDATES,
+                           guess=est[idx, 2], spread=LAP_SPREAD)
+        lens_legs = np.array([p.length for p in chain.paths])
+        stretch = lens_legs / chords[np.arange(n_legs) % k]
+        chains[dr] = (chain, k, n_over, stretch)
+        entries = chain.poses[k:2 * k]  # point j (j = 0..k-1) with its second-lap heading
+        lens = path_lengths(np.tile(np.array(s), (k, 1)), entries, r)
         for jj in np.argsort(lens)[:ENTRY_CANDIDATES]:
             tried.append((float(lens[jj]), dr, int(jj)))
     tried.sort(key=lambda t: t[0])
     result = None
+    too_tight = None
     for _, dr, jj in tried:
-        poses, lap_paths = laps[dr]
-        entry = shortest_path(s, poses[jj], r)
-        probe = Route(paths=[entry], poses=np.array([s, poses[jj]]))
+        chain, k, n_over, stretch = chains[dr]
+        sel = slice(k + jj, 2 * k + jj + n_over)
+        if np.any(stretch[sel] > LEG_STRETCH):
+            bad = k + jj + int(np.argmax(stretch[sel]))
+            too_tight = (chain.poses[bad, :2].tolist(), float(stretch[bad]))
+            continue
+        pose_j = chain.poses[k + jj]
+        entry = shortest_path(s, pose_j, r)
+        probe = Route(paths=[entry], poses=np.array([s, pose_j]))
         ok, _, _ = _check_points(probe.sample(1.0)[:, :2], prep, m + 0.5)
         if ok:
-            k = len(poses)
-            order = [(jj + i) % k for i in range(k)]
-            legs = [lap_paths[i] for i in order]
-            lap_len = float(sum(p.length for p in legs))
-            want = max(2 * lap_len / k, 0.1 * lap_len) if overlap is None else float(overlap)
-            extra = 0.0
-            i = 0
-            while extra < want - 1e-9 and i < 10 * k:
-                p = lap_paths[order[i % k]]
-                legs.append(p)
-                extra += p.length
-                i += 1
+            legs = list(chain.paths[sel])
+            poses = chain.poses[k:2 * k]
             result = (dr, jj, entry, legs, poses)
             break
+    if result is None and too_tight is not None:
+        raise NoSafePath("orbit curve too tight for the turning radius here", at=too_tight[0],
+                         stretch=too_tight[1])
     if result is None:
         raise NoSafePath("no safe entry into the orbit", standoff_m=used, margin_m=m)
     dr, j, entry, legs, poses = result
