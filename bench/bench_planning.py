@@ -19,22 +19,19 @@ from service.planning import (NoSafePath, orbit, path_lengths, plan_route, plan_
 AREA = "planning"
 
 
-def _ompl_per_pair(st, gl, r):
+def _ompl_per_pair(st, gl, r, from_numpy=False):
+    """Seconds per OMPL distance call in a Python loop; poses from lists (tightest) or numpy rows."""
     from ompl import base as ob
 
     space = ob.DubinsStateSpace(r)
     a, b = space.allocState(), space.allocState()
-    sl, gll = st.tolist(), gl.tolist()
+    sl, gll = (st, gl) if from_numpy else (st.tolist(), gl.tolist())
     t0 = time.perf_counter()
     for s, g in zip(sl, gll):
         a.setX(s[0]); a.setY(s[1]); a.setYaw(s[2])
         b.setX(g[0]); b.setY(g[1]); b.setYaw(g[2])
         space.distance(a, b)
     return (time.perf_counter() - t0) / len(sl)
-
-
-def _best_of(fn, repeats):
-    return min(fn() for _ in range(repeats))
 
 
 def dubins_rows(quick):
@@ -57,29 +54,40 @@ def dubins_rows(quick):
             shortest_path(s, g, r)
         return (time.perf_counter() - t0) / n_loop
 
-    reps = 2 if quick else 3
+    reps = 3 if quick else 7
+    # interleaved, best of each: the machine is shared, and a slow moment
+    # should not fall on one side of the comparison only
+    t_ompl = t_ompl_np = t_batch = t_scalar = math.inf
+    for _ in range(reps):
+        t_batch = min(t_batch, batch())
+        try:
+            t_ompl = min(t_ompl, _ompl_per_pair(st[:n_loop], gl[:n_loop], r))
+            t_ompl_np = min(t_ompl_np, _ompl_per_pair(st[:n_loop], gl[:n_loop], r, from_numpy=True))
+        except ImportError:
+            t_ompl = t_ompl_np = math.nan
+        t_scalar = min(t_scalar, scalar())
     rows = []
-    try:
-        t_ompl = _best_of(lambda: _ompl_per_pair(st[:n_loop], gl[:n_loop], r), reps)
-    except ImportError:
-        t_ompl = math.nan
-    t_batch = _best_of(batch, reps)
-    t_scalar = _best_of(scalar, reps)
     # near pairs (all within 4 r) exercise the CCC words too
     stn = st.copy()
     gln = np.column_stack([st[:, :2] + rng.uniform(-2 * r, 2 * r, (n, 2)), gl[:, 2]])
-    t0 = time.perf_counter()
-    path_lengths(stn, gln, r)
-    t_near = (time.perf_counter() - t0) / n
-    note = f"{n} random pairs in a 1 km square, r = {r:g} m; best of {reps}"
+    t_near = math.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        path_lengths(stn, gln, r)
+        t_near = min(t_near, (time.perf_counter() - t0) / n)
+    note = f"{n} random pairs in a 1 km square, r = {r:g} m; best of {reps}, interleaved with OMPL"
     rows.append(dict(area=AREA, what="path_lengths (numpy batch) per pair", value=t_batch * 1e6, unit="us",
                      goal="", note=note))
     rows.append(dict(area=AREA, what="path_lengths per pair, pairs within 2 r", value=t_near * 1e6, unit="us",
                      goal="", note="CCC words feasible for most"))
-    rows.append(dict(area=AREA, what="OMPL DubinsStateSpace.distance per pair (Python loop)", value=t_ompl * 1e6,
-                     unit="us", goal="", note=f"{n_loop} pairs, state setters + distance"))
-    rows.append(dict(area=AREA, what="batch speed-up over OMPL loop", value=t_ompl / t_batch, unit="x",
-                     goal=">= 5", note=""))
+    rows.append(dict(area=AREA, what="OMPL DubinsStateSpace.distance per pair, Python loop over lists",
+                     value=t_ompl * 1e6, unit="us", goal="", note=f"{n_loop} pairs, state setters + distance"))
+    rows.append(dict(area=AREA, what="OMPL per pair, Python loop over numpy rows", value=t_ompl_np * 1e6,
+                     unit="us", goal="", note="the same loop indexing (N, 3) arrays"))
+    rows.append(dict(area=AREA, what="batch speed-up over OMPL loop (lists)", value=t_ompl / t_batch, unit="x",
+                     goal=">= 5", note="the strictest comparison"))
+    rows.append(dict(area=AREA, what="batch speed-up over OMPL loop (numpy rows)", value=t_ompl_np / t_batch,
+                     unit="x", goal=">= 5", note=""))
     rows.append(dict(area=AREA, what="shortest_path (scalar, full DubinsPath) per call", value=t_scalar * 1e6,
                      unit="us", goal="", note=f"{n_loop} calls"))
     rows.append(dict(area=AREA, what="scalar shortest_path time / OMPL loop time", value=t_scalar / t_ompl,
