@@ -46,6 +46,11 @@ RANGE_QUANT_SIGMA_M = 0.01 / math.sqrt(12.0)
 ORIGIN_MAX_H_ACC_M = 10.0
 #: returns are not mapped while the position is this uncertain (1-sigma, m)
 MAX_SCAN_POS_SIGMA_M = 20.0
+#: returns less certain than this are not mapped (1-sigma, m). The map's bins
+#: average returns unweighted, so a few returns taken before the heading was
+#: observable (sigma ~4 m at 80 m range) pulled the first obstacle's boundary
+#: and its bound: seed 7, ellipse mean error 0.20 -> 0.10 m, bound 5.6 -> 1.7 m
+MAX_RETURN_SIGMA_M = 2.0
 #: shared empty result of the hot path (never mutated)
 _NO_EVENTS: list = []
 #: one trajectory row per this much time, s
@@ -168,6 +173,10 @@ class Pipeline:
             return []
         self._last_scan_t[s.source] = s.t
         pts, sigma = self.returns(pose, s)
+        keep = sigma <= MAX_RETURN_SIGMA_M
+        if not keep.all():
+            self.counters["returns:too_uncertain"] += int(len(keep) - keep.sum())
+            pts, sigma = pts[keep], sigma[keep]
         if len(pts) == 0:
             self.counters["scan:empty"] += 1
             return []

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from mapping import ObstacleMap
-from service.navigation.ekf import Pose
+from service.navigation.ekf import EkfConfig, Pose
 from service.navigation.samples import AttitudeSample, GpsSample, ImuSample, ScanSample
 from service.pipeline import RANGE_QUANT_SIGMA_M, Pipeline
 
@@ -100,8 +100,12 @@ def test_state_trajectory_and_events_have_contract_shape():
 
 
 def test_scans_map_at_the_pose_of_their_own_time():
-    """A wall north of the track: every return must land on it, whatever the scan's lag."""
-    p = Pipeline(origin=ORIGIN, map_config=None)
+    """A wall north of the track: every return must land on it, whatever the scan's lag.
+
+    The autopilot's yaw is trusted here (no offset to learn): straight and level,
+    nothing else makes the heading observable.
+    """
+    p = Pipeline(origin=ORIGIN, map_config=None, ekf_config=EkfConfig(yaw_offset_init=0.002))
     assert isinstance(p.map, ObstacleMap)
     _fly(p, 3.0)
     wall_y = 40.0
@@ -118,6 +122,19 @@ def test_scans_map_at_the_pose_of_their_own_time():
         np.testing.assert_allclose(pts[:, 1], wall_y, atol=0.5)
     p.feed(ScanSample(2.0, b, r, 120.0, 0.2))      # older than the last scan of this source
     assert p.stats["scan:late"] == 1
+
+
+def test_returns_too_uncertain_to_map_are_held_back():
+    """Default model: the yaw's offset (3 deg prior) is unobservable in straight flight,
+    so returns 50 m out are ~2.5 m uncertain across the ray: not mapped, counted."""
+    p = Pipeline(origin=ORIGIN)
+    _fly(p, 3.0)
+    calls = []
+    p.map.add_scan = lambda *a: calls.append(a) or []
+    b = np.radians(np.arange(40.0, 141.0, 5.0))
+    events = p.feed(ScanSample(2.9, b, 50.0 / np.sin(b), 120.0, 0.2))
+    assert events == [] and calls == []
+    assert p.stats["returns:too_uncertain"] == len(b)
 
 
 def test_feed_rejects_what_is_not_a_sample():
