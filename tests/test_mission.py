@@ -41,10 +41,11 @@ def _routes(seed, n=20):
         yield plan_route((0.0, 0.0, rng.uniform(-3, 3)), wp, r), r
 
 
+@pytest.mark.parametrize("merge", [False, True])
 @pytest.mark.parametrize("tol", [0.5, 2.0, 5.0])
-def test_deviation_bound_holds_on_every_route(tol):
+def test_deviation_bound_holds_on_every_route(tol, merge):
     for route, r in _routes(int(tol * 10)):
-        m = sample_route(route, tol)
+        m = sample_route(route, tol, merge=merge)
         measured = polyline_deviation(route, m.points, HAUSDORFF_STEP)
         slack = (HAUSDORFF_STEP / 2) ** 2 / (2 * r) + 1e-9
         assert m.max_deviation <= tol + 1e-12
@@ -60,7 +61,7 @@ def test_deviation_bound_holds_on_every_route(tol):
 
 def test_item_count_is_the_fewest_per_arc():
     for route, r in _routes(7):
-        m = sample_route(route, 2.0)
+        m = sample_route(route, 2.0, merge=False)
         expected = 0
         for sg in route.segments():
             if sg.length < 1e-6:
@@ -76,6 +77,22 @@ def test_item_count_is_the_fewest_per_arc():
                 assert sg.radius * (1 - math.cos(ang / (2 * (n - 1)))) > 2.0
         # collinear and coincident items are merged, never added
         assert m.n_items <= expected
+        # chords across pieces need no more items than chords within them
+        assert sample_route(route, 2.0).n_items <= m.n_items
+
+
+def test_orbits_need_few_items():
+    from sitl_stub.shapes import make_bean
+
+    from service.planning import orbit
+
+    o = orbit((0.0, 0.0, math.pi / 2), make_bean((0.0, 320.0), 75.0).boundary, 40.0, 30.0, 120.0, margin=20.0)
+    per_piece = sample_route(o, 2.0, merge=False)
+    merged = sample_route(o, 2.0)
+    assert polyline_deviation(o, merged.points, HAUSDORFF_STEP) <= 2.0 + 1e-3
+    # a lap of many short legs: chords of ~2 sqrt(2 r s) = 25-35 m, not one per piece
+    assert merged.n_items * 4 < per_piece.n_items
+    assert merged.n_items <= o.length / 20.0
 
 
 def test_straight_route_is_one_item():

@@ -8,8 +8,9 @@ degree integers (through pymap3d) and altitudes in metres relative to home
 Sampling: a straight piece is flown between its end points, so it costs
 one item; an arc of radius r and angle phi is cut into n equal chords, the
 fewest for which every chord's sagitta r (1 - cos(phi / 2n)) stays under
-the tolerance. Items sit on the path itself, so the deviation between the
-item polyline and the path is exactly the largest sagitta.
+the tolerance. Items sit on the path itself. By default chords may also
+span several pieces (a greedy farthest-reach pass over the sampled path),
+which matters for routes of many short legs such as orbits.
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ DEFAULT_ACCEPTANCE_RADIUS = 10.0
 MIN_PIECE = 1e-6
 #: sine of the angle under which three items are collinear (middle one dropped)
 COLLINEAR_TOL = 1e-9
+#: path sampling (m) for merging chords across pieces
+MERGE_STEP = 0.5
 #: consecutive items closer than this (m) are merged
 MERGE_TOL = 1e-6
 
@@ -88,17 +91,25 @@ def _arc_chords(angle: float, radius: float, tol: float) -> int:
     return max(1, int(math.ceil(angle / max_step - 1e-12)))
 
 
-def sample_route(route, sagitta_tol: float = DEFAULT_SAGITTA_TOL) -> SampledMission:
-    """Cut a Route (or anything with ``segments()``) into waypoints.
+def sample_route(route, sagitta_tol: float = DEFAULT_SAGITTA_TOL, merge: bool = True) -> SampledMission:
+    """Cut a Route (or anything with ``segments()``, ``poses``, ``sample()``) into waypoints.
 
-    ``sagitta_tol`` m (> 0): the largest allowed distance between an arc
-    and the chord replacing it. Lines cost one item (their end), arcs the
-    fewest chords that keep the sagitta under the tolerance.
+    ``sagitta_tol`` m (> 0): the largest allowed distance between the path
+    and the polyline through the items. Without ``merge``: lines cost one
+    item (their end), arcs the fewest equal chords that keep the sagitta
+    under the tolerance. With ``merge`` (default) chords may also span
+    several pieces: from each item the next is the farthest point of the
+    path (sampled every MERGE_STEP m, junctions included) whose chord keeps
+    every path sample in between within the tolerance, less the most the
+    path can stray between two samples (MERGE_STEP^2 / 8 r). Routes made of
+    many short legs (orbits) need several times fewer items that way.
     """
     tol = float(sagitta_tol)
     if not (tol > 0 and math.isfinite(tol)):
         raise ValueError(f"sagitta_tol must be > 0 m, got {sagitta_tol!r}")
     segs = route.segments()
+    if merge and segs:
+        return _sample_merged(route, segs, tol)
     start = np.array(route.poses[0][:2], float)
     pts = [start]
     dev = 0.0
@@ -131,6 +142,61 @@ def sample_route(route, sagitta_tol: float = DEFAULT_SAGITTA_TOL) -> SampledMiss
             last = i
     arr = arr[keep]
     return SampledMission(points=arr, max_deviation=float(dev), n_items=len(arr) - 1,
+                          route_length=float(route.length), sagitta_tol=tol)
+
+
+def _chord_error(pts, i, j):
+    """Largest distance (m) from pts[i+1:j] to the segment pts[i] -> pts[j]."""
+    if j <= i + 1:
+        return 0.0
+    a, b = pts[i], pts[j]
+    q = pts[i + 1:j]
+    e = b - a
+    ee = float(e @ e)
+    if ee <= 0.0:
+        return float(np.max(np.hypot(*(q - a).T)))
+    t = np.clip((q - a) @ e / ee, 0.0, 1.0)
+    d = q - a - t[:, None] * e
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
+
+
+def _sample_merged(route, segs, tol):
+    r_min = min((sg.radius for sg in segs if sg.kind != "S"), default=math.inf)
+    slack = MERGE_STEP ** 2 / (8.0 * r_min) if math.isfinite(r_min) else 0.0
+    budget = tol - slack
+    pts = route.sample(MERGE_STEP)[:, :2]
+    m = len(pts)
+    keep = [0]
+    worst = 0.0
+    i = 0
+    while i < m - 1:
+        # farthest feasible end: doubling, then bisection between the last
+        # feasible and the first infeasible end (every accepted end is checked)
+        good, step = i + 1, 1
+        bad = None
+        while good + step <= m - 1:
+            if _chord_error(pts, i, good + step) <= budget:
+                good += step
+                step *= 2
+            else:
+                bad = good + step
+                break
+        if bad is None and good < m - 1:
+            bad = m
+        if bad is not None:
+            lo, hi = good, bad
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if _chord_error(pts, i, mid) <= budget:
+                    lo = mid
+                else:
+                    hi = mid
+            good = lo
+        worst = max(worst, _chord_error(pts, i, good))
+        keep.append(good)
+        i = good
+    arr = pts[keep]
+    return SampledMission(points=arr, max_deviation=float(worst + slack), n_items=len(arr) - 1,
                           route_length=float(route.length), sagitta_tol=tol)
 
 
