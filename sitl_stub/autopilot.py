@@ -154,17 +154,17 @@ class NavTarget:
 class Autopilot:
     """The simulated autopilot: owns the vehicle, sensors, mission store and protocol state.
 
-    ``send(link, msg)`` and ``broadcast(msg)`` are supplied by the shell
-    (sim.py); ``now()`` gives the wall clock for protocol timeouts.
+    ``broadcast(msg)`` (to every link) is supplied by the shell (sim.py);
+    replies go to ``link.send(msg)``; ``now()`` gives the wall clock for
+    protocol timeouts.
     """
 
-    def __init__(self, world: World, rng: np.random.Generator, send, broadcast, now=time.monotonic,
+    def __init__(self, world: World, rng: np.random.Generator, broadcast, now=time.monotonic,
                  armed: bool = True, plain_requests: bool = False):
         self.w = world
         #: ask for upload items with plain MISSION_REQUEST, as ArduPilot does
         self.plain_requests = plain_requests
         self.rng = rng
-        self.send = send
         self.broadcast = broadcast
         self.now = now
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -450,12 +450,15 @@ class Autopilot:
 
     # -- telemetry ---------------------------------------------------------
     def boot_ms(self) -> int:
+        """Sim time since the autopilot's boot (ms), MAVLink ``time_boot_ms``."""
         return int(round((self.t - self.boot_t) * 1000))
 
     def boot_us(self) -> int:
+        """Sim time since the autopilot's boot (us), MAVLink ``time_usec``."""
         return int(round((self.t - self.boot_t) * 1e6))
 
     def heartbeat_msg(self):
+        """HEARTBEAT: fixed wing, ArduPilot, ArduPlane custom mode, armed flag."""
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
         if self.mode not in (0, 4, 3):
             base |= M.MAV_MODE_FLAG_GUIDED_ENABLED if self.mode in (10, 11, 12, 15, 1) else 0
@@ -465,12 +468,14 @@ class Autopilot:
                                          self.mode, M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY)
 
     def sys_status_msg(self, gps_ok: bool):
+        """SYS_STATUS; GPS health off during an outage; errors_comm = bad frames received."""
         health = SYS_SENSORS if gps_ok else SYS_SENSORS & ~M.MAV_SYS_STATUS_SENSOR_GPS
         errs = min(self.stats["bad_frames"], UINT16_MAX)
         return self.mav.sys_status_encode(SYS_SENSORS, SYS_SENSORS, health, 250, 12600, 800, 80, 0,
                                           errs, 0, 0, 0, 0)
 
     def attitude_msg(self, noise_rad: float):
+        """ATTITUDE (rad, rad/s; NED/FRD): roll = bank, pitch 0, yaw clockwise from north, plus noise."""
         s = self.vehicle.s
         n = self.rng.normal(0.0, noise_rad, 3) if noise_rad > 0 else (0.0, 0.0, 0.0)
         return self.mav.attitude_encode(self.boot_ms(), s.phi + n[0], 0.0 + n[1],
@@ -505,6 +510,7 @@ class Autopilot:
                                            alt, 25.0, 0x1FFF, 0)
 
     def gps_msg(self, dt: float, glitch, outage: bool):
+        """GPS_RAW_INT (1e7 deg, mm, cm/s, cdeg): truth + error (+ glitch offset ENU m), or no fix."""
         s = self.vehicle.s
         gp = self.gps.p
         if outage:
@@ -528,6 +534,7 @@ class Autopilot:
             int(max(gp.vel_noise, 0.05) * 1000), 0, 0)
 
     def global_position_msg(self):
+        """GLOBAL_POSITION_INT: the true position (the autopilot's perfect estimate), NED velocity cm/s."""
         s = self.vehicle.s
         lat, lon, alt = self.to_geo(s.x, s.y, self.alt)
         vx, vy = self.vehicle.velocity
@@ -537,6 +544,7 @@ class Autopilot:
                                                    int(round(vy * 100)), int(round(vx * 100)), 0, hdg)
 
     def vfr_hud_msg(self):
+        """VFR_HUD: airspeed, ground speed (m/s), heading (compass deg), altitude AMSL (m)."""
         s = self.vehicle.s
         vx, vy = self.vehicle.velocity
         hdg = int(round(math.degrees(ned_yaw(s.psi)) % 360.0)) % 360
@@ -544,12 +552,14 @@ class Autopilot:
                                        self.alt0 + self.alt, 0.0)
 
     def home_msg(self):
+        """HOME_POSITION (1e7 deg, mm AMSL; local x north, y east, m)."""
         lat, lon, alt = self.home_geo
         return self.mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
                                              self.home[1], self.home[0], 0.0, [1.0, 0.0, 0.0, 0.0],
                                              0.0, 0.0, 0.0, self.boot_us())
 
     def laser_msg(self):
+        """OBSTACLE_DISTANCE: one scan from the true pose (cm, body FRD, clockwise sectors)."""
         s = self.vehicle.s
         lp = self.laser.p
         d = self.laser.scan_cm(s.x, s.y, s.psi)
@@ -559,16 +569,20 @@ class Autopilot:
                                                  lp.angle_offset_deg, M.MAV_FRAME_BODY_FRD)
 
     def system_time_msg(self, unix_epoch: float):
+        """SYSTEM_TIME: unix time = ``unix_epoch`` (s) + sim time; boot time in ms."""
         return self.mav.system_time_encode(int((unix_epoch + self.t) * 1e6), self.boot_ms())
 
     def autopilot_version_msg(self):
+        """AUTOPILOT_VERSION with the capabilities the stub really has (MISSION_INT, MAVLINK2, ...)."""
         return self.mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0,
                                                  [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5741, 0x5350_4C4E_4731)
 
     def extended_sys_state_msg(self):
+        """EXTENDED_SYS_STATE: always in the air."""
         return self.mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, M.MAV_LANDED_STATE_IN_AIR)
 
     def statustext(self, text: str, severity: int = M.MAV_SEVERITY_INFO):
+        """Broadcast a STATUSTEXT (at most 50 characters)."""
         self.broadcast(self.mav.statustext_encode(severity, text.encode()[:50]))
 
     # -- reboot --------------------------------------------------------------

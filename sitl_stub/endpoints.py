@@ -191,9 +191,11 @@ class Endpoint:
 
     @property
     def bound_url(self) -> str:
+        """The URL with the port actually bound."""
         return f"{self.kind}:{self.host}:{self.port}"
 
     async def open(self) -> None:
+        """Bind (tcpin, udpin) or connect (tcp, udpout)."""
         loop = asyncio.get_running_loop()
         if self.kind == "tcpin":
             self._server = await asyncio.start_server(self._on_client, self.host, self.port)
@@ -243,9 +245,11 @@ class Endpoint:
                 pass
 
     def all_links(self):
+        """The endpoint's live links."""
         return list(self.links.values())
 
     def close(self) -> None:
+        """Stop serving and mark every link closed."""
         if self._server is not None:
             self._server.close()
             if hasattr(self._server, "close_clients"):

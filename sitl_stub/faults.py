@@ -27,10 +27,12 @@ class FaultState:
         return g.offset if g is not None and g.active(t) else None
 
     def gps_outage(self, t: float) -> bool:
+        """True while the GPS has no fix at sim time ``t`` (s)."""
         g = self.faults.gps_outage
         return g is not None and g.active(t)
 
     def link_cut(self, t: float) -> bool:
+        """True while every link is silent at sim time ``t`` (s)."""
         g = self.faults.link_cut
         return g is not None and g.active(t)
 

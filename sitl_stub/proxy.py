@@ -88,18 +88,23 @@ class Proxy:
         """Signed frames pass unchanged; the autopilot checks them."""
 
     def link_faults(self, url):
+        """(packet loss %, corruption %) for client links of ``url``."""
         return self.world.faults.for_endpoint(url)
 
     def pack(self, msg) -> bytes:
+        """Encode a frame of the proxy's own (the laser component)."""
         return msg.pack(self._enc)
 
     def link_up(self) -> bool:
+        """False during a link cut (on the autopilot's clock)."""
         return not self.faults.link_cut(self.t)
 
     def accepting(self) -> bool:
+        """Always: the proxy does not reboot."""
         return True
 
     def count(self, name):
+        """Bump a counter in :attr:`stats`."""
         self.counters[name] = self.counters.get(name, 0) + 1
 
     def handle(self, link, m) -> None:
@@ -109,19 +114,23 @@ class Proxy:
             self._up_write(bytes(m.get_msgbuf()))
 
     def flush_all(self) -> None:
+        """Write every client link's queued frames."""
         for lk in self.links:
             lk.flush()
 
     @property
     def links(self):
+        """Every live client link."""
         return [lk for ep in self.endpoints for lk in ep.all_links()]
 
     @property
     def ports(self):
+        """Bound port of each client endpoint."""
         return [ep.port for ep in self.endpoints]
 
     @property
     def stats(self):
+        """Frames each way, scans, bad frames; ``sim_time`` is the autopilot's clock (s)."""
         d = dict(self.counters)
         d["sim_time"] = self.t
         d["wall_time"] = self.wall_elapsed
@@ -245,6 +254,7 @@ class Proxy:
 
     # -- lifecycle (as Simulator) --
     def start(self, timeout: float = 15.0) -> "Proxy":
+        """Connect upstream, open the endpoints, serve in a background thread."""
         self._thread = threading.Thread(target=self._thread_main, name="sitl-proxy", daemon=True)
         self._thread.start()
         if not self._ready.wait(timeout):
@@ -254,9 +264,11 @@ class Proxy:
         return self
 
     def is_running(self) -> bool:
+        """True while the proxy thread is alive."""
         return self._thread is not None and self._thread.is_alive()
 
     def stop(self, timeout: float = 10.0) -> None:
+        """Stop and (unless ``timeout`` is 0) wait for the thread."""
         if self._loop is not None and self._stop is not None:
             try:
                 self._loop.call_soon_threadsafe(self._stop.set)

@@ -103,7 +103,7 @@ class Simulator:
         self.t = 0.0
         self.truth: list[tuple] = []
         self.faults = FaultState(world.faults)
-        self.ap = Autopilot(world, self.rng, send=None, broadcast=self._broadcast, armed=armed,
+        self.ap = Autopilot(world, self.rng, broadcast=self._broadcast, armed=armed,
                             plain_requests=plain_mission_requests)
         if signing_key is not None:
             sg = self.ap.mav.signing
@@ -124,6 +124,7 @@ class Simulator:
 
     # -- the hub interface the links use ------------------------------------
     def setup_parser_signing(self, parser) -> None:
+        """Give a link's parser the key; unsigned writes are refused (WRITE_MESSAGES)."""
         if self.signing_key is None:
             return
         sg = parser.signing
@@ -132,32 +133,40 @@ class Simulator:
         sg.allow_unsigned_callback = _allow_unsigned
 
     def link_faults(self, url: str) -> tuple[float, float]:
+        """(packet loss %, corruption %) for links of endpoint ``url``."""
         return self.world.faults.for_endpoint(url)
 
     def pack(self, msg) -> bytes:
+        """Encode with the autopilot's sequence numbers (and signature)."""
         return msg.pack(self.ap.mav)
 
     def link_up(self) -> bool:
+        """False during a link cut."""
         return not self.faults.link_cut(self.t)
 
     def accepting(self) -> bool:
+        """False while the autopilot reboots."""
         return self.faults.silent_until is None
 
     def count(self, name: str) -> None:
+        """Bump a counter in :attr:`stats`."""
         self.counters[name] = self.counters.get(name, 0) + 1
         if name in self.ap.stats:
             self.ap.stats[name] += 1
 
     def handle(self, link, m) -> None:
+        """One good message from ``link``: to the autopilot."""
         self.ap.handle(link, m)
 
     def flush_all(self) -> None:
+        """Write every link's queued frames."""
         for lk in self.links:
             lk.flush()
 
     # -- public --------------------------------------------------------------
     @property
     def links(self):
+        """Every live link of every endpoint."""
         return [lk for ep in self.endpoints for lk in ep.all_links()]
 
     @property

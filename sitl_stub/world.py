@@ -70,6 +70,7 @@ class VehicleParams:
 
 @dataclass(frozen=True)
 class ImuParams:
+    """IMU: rate (Hz), white noise per sample and constant-bias 1-sigma (m/s^2, rad/s), messages."""
     rate_hz: float = 100.0
     accel_noise: float = 0.05      # m/s^2, 1-sigma per sample
     gyro_noise: float = 0.002      # rad/s, 1-sigma per sample
@@ -81,6 +82,7 @@ class ImuParams:
 
 @dataclass(frozen=True)
 class GpsParams:
+    """GPS: rate (Hz), horizontal 1-sigma (m), velocity 1-sigma (m/s), satellites, correlation (s)."""
     rate_hz: float = 5.0
     noise: float = 1.5             # m, 1-sigma horizontal
     vel_noise: float = 0.1         # m/s, 1-sigma per axis
@@ -90,6 +92,7 @@ class GpsParams:
 
 @dataclass(frozen=True)
 class LaserParams:
+    """2D laser: rate (Hz), sectors, increment and offset (deg, FRD clockwise), ranges (m), noise (m)."""
     rate_hz: float = 10.0
     sectors: int = 72
     increment_deg: float = 5.0
@@ -102,12 +105,14 @@ class LaserParams:
 
 @dataclass(frozen=True)
 class AttitudeParams:
+    """ATTITUDE stream: rate (Hz) and 1-sigma noise (deg) on roll, pitch, yaw."""
     rate_hz: float = 25.0
     noise_deg: float = 0.1
 
 
 @dataclass(frozen=True)
 class Sensors:
+    """All sensor parameters of a world."""
     imu: ImuParams = field(default_factory=ImuParams)
     gps: GpsParams = field(default_factory=GpsParams)
     laser: LaserParams = field(default_factory=LaserParams)
@@ -123,6 +128,7 @@ class Window:
     offset: tuple[float, float] = (0.0, 0.0)   # ENU m (GPS glitch only)
 
     def active(self, t: float) -> bool:
+        """True at sim time ``t`` (s) inside the window."""
         return self.start <= t < self.start + self.duration
 
 
