@@ -286,3 +286,49 @@ def test_plain_mission_requests_as_ardupilot_still_serve_mavsdk():
             assert req.get_type() == "MISSION_REQUEST" and req.seq == 0
         finally:
             m.close()
+
+
+def _next_request(m, seq, timeout=3.0):
+    """Wait for the stub to request ``seq`` (its re-requests of earlier items are skipped)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        r = m.recv_match(type="MISSION_REQUEST_INT", blocking=True, timeout=0.5)
+        if r is not None and r.seq == seq:
+            return True
+    return False
+
+
+def test_clients_are_served_independently():
+    """An upload in progress on one link does not disturb another link's download, and a
+    client on a second endpoint can upload at the same time."""
+    M = mavutil.mavlink
+    with running(world("calm"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"]) as sim:
+        a = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=250)
+        b = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[1]}", source_system=251)
+        c = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=252)
+        try:
+            for m in (a, b, c):
+                m.wait_heartbeat(timeout=5)
+            # a: start an upload of 3 items, answer only item 0
+            a.mav.mission_count_send(1, 1, 3, 0)
+            req = a.recv_match(type="MISSION_REQUEST_INT", blocking=True, timeout=3)
+            assert req.seq == 0 and req.target_system == 250
+            a.mav.mission_item_int_send(1, 1, 0, 6, 16, 1, 1, 0, 0, 0, 0, 473977000, 85456000, 80.0, 0)
+            assert _next_request(a, 1)
+            # b (other endpoint) downloads meanwhile: the old mission, whole
+            assert len(_download(b)) == 5
+            # c (same endpoint as a, another client) uploads 2 items to completion
+            c.mav.mission_count_send(1, 1, 2, 0)
+            assert _serve_upload(c, {0: (473977000, 85456000), 1: (473980000, 85456000)}) == M.MAV_MISSION_ACCEPTED
+            assert len(_download(b)) == 2
+            # a finishes its own upload, untouched by c's
+            a.mav.mission_item_int_send(1, 1, 1, 6, 16, 0, 1, 0, 0, 0, 0, 473990000, 85456000, 80.0, 0)
+            assert _next_request(a, 2)
+            a.mav.mission_item_int_send(1, 1, 2, 6, 16, 0, 1, 0, 0, 0, 0, 473991000, 85456000, 80.0, 0)
+            ack = a.recv_match(type="MISSION_ACK", blocking=True, timeout=3)
+            assert ack.type == M.MAV_MISSION_ACCEPTED and ack.target_system == 250
+            got = _download(b)
+            assert [g.x for g in got[1:]] == [473990000, 473991000]
+        finally:
+            for m in (a, b, c):
+                m.close()
