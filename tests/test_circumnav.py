@@ -140,3 +140,25 @@ def test_random_shapes_and_radii_all_orbit_safely():
         pts = o.sample(CHECK_STEP)[:, :2]
         assert not sh.contains(pts).any()
         assert sh.distance(pts).min() >= MARGIN + CHECK_STEP / 2
+
+
+def test_lap_too_close_to_another_obstacle_is_refused():
+    target = SHAPES["circle"]
+    # a second obstacle 10 m outside the lap: within the margin of it
+    other = make_circle((0.0, 300.0 + 60.0 + STANDOFF + 10.0 + 15.0), 15.0)
+    with pytest.raises(NoSafePath, match="lap"):
+        orbit((0.0, 0.0, math.pi / 2), target.boundary, RADIUS, STANDOFF, LASER, margin=MARGIN,
+              obstacles=[other.boundary])
+    # with it far away, the same orbit is fine and clears both
+    far = make_circle((400.0, 300.0), 15.0)
+    o = orbit((0.0, 0.0, math.pi / 2), target.boundary, RADIUS, STANDOFF, LASER, margin=MARGIN,
+              obstacles=[far.boundary])
+    pts = o.sample(CHECK_STEP)[:, :2]
+    assert min(target.distance(pts).min(), far.distance(pts).min()) >= MARGIN + CHECK_STEP / 2
+
+
+def test_standoff_equal_to_margin_still_orbits():
+    sh = SHAPES["ellipse"]
+    o = orbit((0.0, 0.0, math.pi / 2), sh.boundary, RADIUS, MARGIN, LASER)
+    pts = o.sample(CHECK_STEP)[:, :2]
+    assert sh.distance(pts).min() >= MARGIN + CHECK_STEP / 2

@@ -40,6 +40,11 @@ ENTRY_CANDIDATES = 60
 #: heading candidates along the lap: the curve's tangent +/- LAP_SPREAD rad
 LAP_CANDIDATES = 31
 LAP_SPREAD = math.radians(15.0)
+#: the curve is shaped at least this far (m) beyond the margin
+ORBIT_PAD = 1.0
+#: verification of entry and lap: sample spacing (m) and extra clearance (m)
+VERIFY_STEP = 0.5
+VERIFY_CUSHION = 0.1
 #: legs between curve poses may be at most this much longer than their chord
 LEG_STRETCH = 1.05
 
@@ -176,12 +181,13 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
         against ``obstacles`` plus this one); if that fails the orbit is
         returned without it and ``meta["rejoin"]`` says why.
     obstacles : sequence of (K, 2)
-        Other known obstacles (rings) the entry must also clear.
+        Other known obstacles (rings) the entry and the lap must also clear.
 
     Raises
     ------
     NoSafePath
-        No safe entry, or the boundary cannot be kept within laser range.
+        No safe entry, a lap that would pass within the margin of another
+        obstacle, or a boundary that cannot be kept within laser range.
     """
     s = _check_pose(pose, "pose")
     r = _check_radius(radius)
@@ -192,7 +198,11 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
     m = float(standoff if margin is None else margin)
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"laser_range must be > 0 m, got {laser_range!r}")
-    curve, used = orbit_curve(ring, r, standoff, m, spacing)
+    if not (m >= 0 and float(standoff) >= m and math.isfinite(float(standoff))):
+        raise ValueError(f"standoff must be >= margin >= 0 (m), got standoff={standoff!r}, margin={margin!r}")
+    # the legs between curve points cut inside the curve by centimetres:
+    # keep the curve a little further out than the margin demands
+    curve, used = orbit_curve(ring, r, max(float(standoff), m + ORBIT_PAD), m, spacing)
     from shapely import LineString, LinearRing, distance, points as spoints
 
     ring_line = LinearRing(ring)
@@ -233,8 +243,13 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
             tried.append((float(lens[jj]), dr, int(jj)))
     tried.sort(key=lambda t: t[0])
     result = None
-    too_tight = None
+    too_tight = lap_fail = None
+    # every sample of entry and lap must keep margin + VERIFY_STEP / 2 + VERIFY_CUSHION
+    need = m + 0.5 * VERIFY_STEP + VERIFY_CUSHION
+    failed_dirs = set()
     for _, dr, jj in tried:
+        if dr in failed_dirs:
+            continue
         chain, k, n_over, stretch = chains[dr]
         sel = slice(k + jj, 2 * k + jj + n_over)
         if np.any(stretch[sel] > LEG_STRETCH):
@@ -244,15 +259,24 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
         pose_j = chain.poses[k + jj]
         entry = shortest_path(s, pose_j, r)
         probe = Route(paths=[entry], poses=np.array([s, pose_j]))
-        ok, _, _ = _check_points(probe.sample(1.0)[:, :2], prep, m + 0.5)
+        ok, _, _ = _check_points(probe.sample(VERIFY_STEP)[:, :2], prep, need)
         if ok:
             legs = list(chain.paths[sel])
+            lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
+            ok_lap, clr, who = _check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
+            if not ok_lap:
+                lap_fail = (clr, who)
+                failed_dirs.add(dr)  # the same lap whatever the entry
+                continue
             poses = chain.poses[k:2 * k]
             result = (dr, jj, entry, legs, poses)
             break
     if result is None and too_tight is not None:
         raise NoSafePath("orbit curve too tight for the turning radius here", at=too_tight[0],
                          stretch=too_tight[1])
+    if result is None and lap_fail is not None:
+        raise NoSafePath("the lap passes within the margin of an obstacle", clearance_m=lap_fail[0],
+                         obstacle=lap_fail[1], margin_m=m)
     if result is None:
         raise NoSafePath("no safe entry into the orbit", standoff_m=used, margin_m=m)
     dr, j, entry, legs, poses = result
