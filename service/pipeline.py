@@ -47,10 +47,13 @@ ORIGIN_MAX_H_ACC_M = 10.0
 #: returns are not mapped while the position is this uncertain (1-sigma, m)
 MAX_SCAN_POS_SIGMA_M = 20.0
 #: returns less certain than this are not mapped (1-sigma, m). The map's bins
-#: average returns unweighted, so a few returns taken before the heading was
-#: observable (sigma ~4 m at 80 m range) pulled the first obstacle's boundary
-#: and its bound: seed 7, ellipse mean error 0.20 -> 0.10 m, bound 5.6 -> 1.7 m
-MAX_RETURN_SIGMA_M = 2.0
+#: average returns unweighted, so returns taken before the heading was
+#: observable (the yaw offset's prior: ~3.5 m across the ray at 100 m) pulled the
+#: first obstacle's boundary and bound. Measured (mapping_flight seed 7, ellipse
+#: first, after 20 s of straight flight): no limit: mean error 0.16 m, bound
+#: 4.3 m, found at 41.3 s; 3 m: 0.15 m, 3.5 m, 43.5 s; 2 m: 0.11 m, 2.0 m, 45.9 s.
+#: 3 m keeps the first sighting early (avoidance needs it).
+MAX_RETURN_SIGMA_M = 3.0
 #: shared empty result of the hot path (never mutated)
 _NO_EVENTS: list = []
 #: one trajectory row per this much time, s

@@ -125,14 +125,14 @@ def test_scans_map_at_the_pose_of_their_own_time():
 
 
 def test_returns_too_uncertain_to_map_are_held_back():
-    """Default model: the yaw's offset (3 deg prior) is unobservable in straight flight,
-    so returns 50 m out are ~2.5 m uncertain across the ray: not mapped, counted."""
+    """Default model: the yaw's offset (2 deg prior) is unobservable in straight flight,
+    so returns 100 m out are ~3.5 m uncertain across the ray: not mapped, counted."""
     p = Pipeline(origin=ORIGIN)
     _fly(p, 3.0)
     calls = []
     p.map.add_scan = lambda *a: calls.append(a) or []
     b = np.radians(np.arange(40.0, 141.0, 5.0))
-    events = p.feed(ScanSample(2.9, b, 50.0 / np.sin(b), 120.0, 0.2))
+    events = p.feed(ScanSample(2.9, b, 100.0 / np.sin(b), 150.0, 0.2))
     assert events == [] and calls == []
     assert p.stats["returns:too_uncertain"] == len(b)
 

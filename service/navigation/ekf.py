@@ -159,10 +159,11 @@ class EkfConfig:
     accel_bias_init: float = 0.2
     #: yaw of ATTITUDE as a measurement: white noise, rad (None: never fuse it) ...
     yaw_sigma: float | None = 0.03
-    #: ... plus an offset (state IBPSI): initial 1-sigma rad and random walk rad/sqrt(s).
-    #: Without it a 3.4 deg magnetometer error rotated the map about the vehicle and
-    #: the bean's bound covered 76 % of its boundary (bench, loggen yaw_offset=0.06)
-    yaw_offset_init: float = 0.05
+    #: ... plus an offset (state IBPSI): initial 1-sigma rad (2 deg, a calibrated
+    #: compass) and random walk rad/sqrt(s). Without it a 3.4 deg magnetometer error
+    #: rotated the map about the vehicle and the bean's bound covered 76 % of its
+    #: boundary (loggen yaw_offset=0.06; with it: 100 %, offset learnt to 0.003 rad)
+    yaw_offset_init: float = 0.035
     yaw_offset_walk: float = 1e-3
     #: heading uncertainty when initialised from GPS course, rad
     course_init_sigma: float = 0.3
