@@ -22,6 +22,8 @@ LOSS_PCT = 20.0
 #: a ground station's whole-upload retries (each MAVSDK attempt fails with p ~ 0.35 at 20% loss)
 UPLOAD_ATTEMPTS = 8
 M = mavutil.mavlink
+#: sim s; at speedup 5 this leaves the MAVSDK upload before it over a second of wall time
+REBOOT_AT = 8.0
 
 
 def _connect(port, **kw):
@@ -98,15 +100,15 @@ def test_corruption_is_counted_and_the_stub_keeps_serving():
 
 
 def test_gps_glitch_and_outage_show_in_gps_raw_int():
-    glitch = Window(1.0, 2.0, (200.0, 0.0))
-    outage = Window(4.0, 2.0)
+    glitch = Window(4.0, 2.0, (200.0, 0.0))
+    outage = Window(8.0, 2.0)
     w = world("calm", gps_glitch=glitch, gps_outage=outage)
     with running(w, speedup=10, keep_truth=True) as sim:
         m = _connect(sim.ports[0])
         try:
             seen = {"glitch": 0, "outage": 0, "normal": 0}
             deadline = time.monotonic() + 20
-            while sim.t < 7.0 and time.monotonic() < deadline:
+            while sim.t < 11.0 and time.monotonic() < deadline:
                 g = m.recv_match(type="GPS_RAW_INT", blocking=True, timeout=1)
                 if g is None:
                     continue
@@ -131,13 +133,13 @@ def test_gps_glitch_and_outage_show_in_gps_raw_int():
 
 
 def test_link_cut_silences_then_resumes():
-    cut = Window(3.0, 2.0)
+    cut = Window(5.0, 2.0)
     with running(world("calm", link_cut=cut), speedup=5) as sim:
         m = _connect(sim.ports[0])
         try:
             times = []
             deadline = time.monotonic() + 15
-            while sim.t < 6.0 and time.monotonic() < deadline:
+            while sim.t < 8.0 and time.monotonic() < deadline:
                 a = m.recv_match(type="ATTITUDE", blocking=True, timeout=1)
                 if a is not None:
                     times.append(a.time_boot_ms / 1000)
@@ -149,18 +151,18 @@ def test_link_cut_silences_then_resumes():
 
 def test_reboot_restarts_clocks_and_keeps_the_mission():
     w = world("calm")
-    w = type(w)(**{**w.__dict__, "faults": type(w.faults)(reboot_at=2.0, reboot_duration=1.0)})
+    w = type(w)(**{**w.__dict__, "faults": type(w.faults)(reboot_at=REBOOT_AT, reboot_duration=1.0)})
     with running(w, speedup=5) as sim:
         with mavsdk_gcs(f"tcpout://127.0.0.1:{sim.ports[0]}") as (_, system):
             from mavsdk.plugins.mission_raw import MissionRaw
             items = mission_items(sim, 20)
             MissionRaw(system).upload_mission(items)
-        assert sim.wait_sim_time(4.5, timeout=20)
+        assert sim.wait_sim_time(REBOOT_AT + 2.5, timeout=20)
         m = _connect(sim.ports[0])
         try:
             a = m.recv_match(type="ATTITUDE", blocking=True, timeout=5)
-            # boot time restarted at the end of the reboot (sim t = 3 s)
-            assert a.time_boot_ms / 1000 < sim.t - 2.0
+            # boot time restarted at the end of the reboot (sim t = REBOOT_AT + 1 s)
+            assert a.time_boot_ms / 1000 < sim.t - REBOOT_AT
             m.mav.mission_request_list_send(1, 1, 0)
             assert m.recv_match(type="MISSION_COUNT", blocking=True, timeout=5).count == 20
         finally:
