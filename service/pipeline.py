@@ -101,6 +101,10 @@ class Pipeline:
             GlobalPositionSample: self._global_position,
         }
 
+    def set_map(self, om) -> None:
+        """Replace the obstacle map (e.g. one restored with ``ObstacleMap.from_dict``)."""
+        self.map = om
+
     # -- input ------------------------------------------------------------
     def feed(self, sample) -> list[dict]:
         """Take one sample; return the events it caused (dicts ``{t, kind, ...}``)."""
