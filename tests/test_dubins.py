@@ -351,3 +351,54 @@ def test_any_finite_input_lands_on_the_goal(x0, y0, t0, x1, y1, t1, r):
     assert p.length >= math.hypot(x1 - x0, y1 - y0) * (1 - 1e-12)
     b = path_lengths(np.array([[x0, y0, t0]]), np.array([[x1, y1, t1]]), r)[0]
     assert abs(b - p.length) <= 1e-9 * scale
+
+
+def _naive_lengths(starts, goals, r):
+    """All six textbook closed forms with strict p^2 >= 0 checks and a plain mod 2 pi (the trap)."""
+    dx, dy = goals[:, 0] - starts[:, 0], goals[:, 1] - starts[:, 1]
+    d = np.hypot(dx, dy) / r
+    phi = np.arctan2(dy, dx)
+    a, b = np.mod(starts[:, 2] - phi, TWO_PI), np.mod(goals[:, 2] - phi, TWO_PI)
+    ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
+    cab = ca * cb + sa * sb
+    out = []
+    with np.errstate(invalid="ignore"):
+        p2 = 2 + d * d - 2 * cab + 2 * d * (sa - sb)
+        th = np.arctan2(cb - ca, d + sa - sb)
+        out.append(np.where(p2 >= 0, np.mod(th - a, TWO_PI) + np.sqrt(p2) + np.mod(b - th, TWO_PI), np.inf))
+        p2 = 2 + d * d - 2 * cab + 2 * d * (sb - sa)
+        th = np.arctan2(ca - cb, d - sa + sb)
+        out.append(np.where(p2 >= 0, np.mod(a - th, TWO_PI) + np.sqrt(p2) + np.mod(th - b, TWO_PI), np.inf))
+        p2 = d * d - 2 + 2 * cab - 2 * d * (sa + sb)  # RSL
+        p = np.sqrt(p2)
+        th = np.arctan2(ca + cb, d - sa - sb) - np.arctan2(2, p)
+        out.append(np.where(p2 >= 0, np.mod(a - th, TWO_PI) + p + np.mod(b - th, TWO_PI), np.inf))
+        p2 = d * d - 2 + 2 * cab + 2 * d * (sa + sb)  # LSR
+        p = np.sqrt(p2)
+        th = np.arctan2(-ca - cb, d + sa + sb) - np.arctan2(-2, p)
+        out.append(np.where(p2 >= 0, np.mod(th - a, TWO_PI) + p + np.mod(th - b, TWO_PI), np.inf))
+        for sgn, c, th in ((-1, (6 - d * d + 2 * cab + 2 * d * (sa - sb)) / 8, np.arctan2(ca - cb, d - sa + sb)),
+                           (1, (6 - d * d + 2 * cab - 2 * d * (sa - sb)) / 8, np.arctan2(cb - ca, d + sa - sb))):
+            p = TWO_PI - np.arccos(c)
+            t = np.mod(sgn * (th - a) + p / 2, TWO_PI)
+            q = np.mod(sgn * (b - a) - t + p, TWO_PI)
+            out.append(np.where(np.abs(c) <= 1, t + p + q, np.inf))
+    return np.min(out, axis=0) * r
+
+
+def test_the_on_circle_trap_is_real_and_avoided():
+    # the family has teeth: a naive implementation adds a spurious loop on a
+    # large share of these queries; ours matches the exact arc on all of them
+    rng = _rng(21)
+    st = _random_starts(rng, N_FAMILY)
+    s = rng.choice([-1, 1], N_FAMILY)
+    ang = rng.uniform(0, math.pi, N_FAMILY)  # up to a half turn: the arc is then the shortest path
+    gl = _on_circle(st, s, ang, RADIUS)
+    exact = ang * RADIUS
+    naive = _naive_lengths(st, gl, RADIUS)
+    loops = np.mean(naive > exact + math.pi * RADIUS)
+    ours = path_lengths(st, gl, RADIUS)
+    print(f"\nnaive: spurious loop on {100 * loops:.1f}% of goal-on-circle queries; ours: "
+          f"max error {np.max(np.abs(ours - exact)):.2e} m")
+    assert loops > 0.05
+    assert np.allclose(ours, exact, rtol=REL_TOL, atol=ABS_TOL)
