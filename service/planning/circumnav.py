@@ -203,7 +203,7 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
     # the legs between curve points cut inside the curve by centimetres:
     # keep the curve a little further out than the margin demands
     curve, used = orbit_curve(ring, r, max(float(standoff), m + ORBIT_PAD), m, spacing)
-    from shapely import LineString, LinearRing, distance, points as spoints
+    from shapely import LinearRing, distance, points as spoints
 
     ring_line = LinearRing(ring)
     d_curve = distance(ring_line, spoints(curve))

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .dubins import DubinsPath, _check_pose, _check_radius, path_lengths, shortest_path
+from .dubins import _check_pose, _check_radius, path_lengths, shortest_path
 from .segments import Segment, sample_chain, wrap_angle
 
 __all__ = ["Route", "plan_route", "route_from_segments", "HEADING_CANDIDATES"]
