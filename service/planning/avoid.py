@@ -193,11 +193,22 @@ def check_route(route: Route, prep, margin: float, step: float = CHECK_STEP):
 
 # ------------------------------------------------------------ bypass graph
 
-def _kgon(ring: np.ndarray, offset: float, k: int = POLYGON_SIDES):
-    """Convex k-gon containing ring (+) disc(offset): (normals (k, 2), h (k,), vertices (k, 2))."""
-    th = np.arange(k) * (2 * math.pi / k)
-    u = np.column_stack([np.cos(th), np.sin(th)])
-    h = (ring @ u.T).max(axis=0) + offset
+_KGON_U = np.column_stack([np.cos(np.arange(POLYGON_SIDES) * (2 * math.pi / POLYGON_SIDES)),
+                           np.sin(np.arange(POLYGON_SIDES) * (2 * math.pi / POLYGON_SIDES))])
+
+
+def _support(ring: np.ndarray) -> np.ndarray:
+    """(K,) support function of a ring (m) in the K-gon's directions."""
+    return (ring @ _KGON_U.T).max(axis=0)
+
+
+def _kgon(support: np.ndarray, offset: float):
+    """Convex K-gon containing ring (+) disc(offset): (normals (K, 2), h (K,), vertices (K, 2)).
+
+    ``support``: the ring's support function (_support), m; ``offset`` m.
+    """
+    u = _KGON_U
+    h = support + offset
     u2 = np.roll(u, -1, axis=0)
     h2 = np.roll(h, -1)
     det = u[:, 0] * u2[:, 1] - u[:, 1] * u2[:, 0]
@@ -305,12 +316,12 @@ class _Graph:
         return path[::-1]
 
 
-def _bypass_points(start_xy, wp_xy, prep, offset):
-    polys = [_kgon(ob.ring, offset) for ob in prep]
+def _bypass_points(start_xy, wp_xy, prep, offset, supports):
     # the graph's nodes sit just outside their own polygon
     polys_nodes = []
-    for ob, (u, h, _) in zip(prep, polys):
-        _, _, v = _kgon(ob.ring, offset + NODE_EPS)
+    for h0 in supports:
+        u, h, _ = _kgon(h0, offset)
+        _, _, v = _kgon(h0, offset + NODE_EPS)
         polys_nodes.append((u, h, v))
     graph = _Graph(polys_nodes)
     pts = [np.asarray(start_xy, float)] + [w for w in wp_xy]
@@ -409,9 +420,10 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
             direct.meta.update(clearance_m=clr, bypass_points=0, pad_m=0.0, attempts=attempts, dropped=dropped)
             return direct
         last = (clr, None)
+    supports = [_support(ob.ring) for ob in prep]
     for pad in pads:
         offset = m + pad * r
-        legs = _bypass_points(start_xy, wp[:, :2], prep, offset)
+        legs = _bypass_points(start_xy, wp[:, :2], prep, offset, supports)
         if legs is None:
             continue
         rows = []
