@@ -60,10 +60,14 @@ ORBIT_MIN_RADIUS_FACTOR = 1.5
 #: extra orbit radius (m) while none of an obstacle has been seen; shrinks
 #: linearly to 0 as its coverage grows to 1 (the unseen side may reach further)
 ORBIT_UNSEEN_PAD_M = 40.0
+#: below this coverage an obstacle counts as seen from one side only
+FIRST_CONTACT_COVERAGE = 0.5
 #: sim s between two checks of the orbit circle against the growing map, and
 #: the change (m) of centre or radius that makes it worth a new upload
 ORBIT_CHECK_PERIOD_S = 3.0
 ORBIT_CHANGE_M = 10.0
+#: re-plan the orbit when the mapped boundary comes within this fraction of the standoff
+ORBIT_MIN_GAP = 0.8
 MAV_CMD_NAV_LOITER_UNLIM = 17
 #: vertices per exclusion polygon (each one fence-protocol item)
 FENCE_MAX_VERTICES = 12
@@ -71,10 +75,11 @@ FENCE_MAX_VERTICES = 12
 #: sampled points and overshoots their corners (measured: 0.6 m inside a 20 m
 #: margin on the default world without it)
 TRACKING_ALLOWANCE_M = 15.0
-#: wall s between transfers of different mission types: the stub (as a lossy
-#: link's peer should) repeats its final MISSION_ACK about 0.04 s and 0.12 s
-#: after an upload, and MAVSDK takes a late ACK of the previous transfer for
-#: a protocol error of the next one
+#: wall s between the end of one transfer and the start of the next: the stub
+#: (as a peer on a lossy link may) repeats its final MISSION_ACK about 0.04 s
+#: and 0.12 s after an upload, and MAVSDK takes a late ACK of the previous
+#: transfer arriving during the next one for a protocol error (seen: uploads
+#: 0.1 s apart failed with PROTOCOL_ERROR and held the link for seconds)
 ACK_SETTLE_S = 0.15
 #: sim s the vehicle keeps orbiting an obstacle after its boundary closed
 ORBIT_AFTER_CLOSE_S = 15.0
@@ -220,6 +225,7 @@ class Service:
         self._leave_orbit_at = None
         self._plan_time = 0.0
         self._upload_time = 0.0
+        self._last_transfer_end = -math.inf
         self._pool = None
         self._ring_cache: dict = {}
         self._fences_wanted = None
@@ -515,7 +521,7 @@ class Service:
     def _obstacle(self, oid):
         return next((o for o in self.est.map.obstacles if o.id == oid), None)
 
-    def orbit_circle(self, o, pose) -> tuple[np.ndarray, float, bool]:
+    def orbit_circle(self, o, pose, first_contact: bool = False) -> tuple[np.ndarray, float, bool]:
         """(centre ENU m, radius m, clockwise) of the circle to orbit obstacle ``o`` on.
 
         Centre: the mapper's centre of the obstacle; radius: its farthest
@@ -528,6 +534,17 @@ class Service:
         rmax = float(np.max(np.hypot(ring[:, 0] - c[0], ring[:, 1] - c[1]))) if len(ring) else 0.0
         pad = ORBIT_UNSEEN_PAD_M * (1.0 - float(np.clip(o.coverage, 0.0, 1.0)))
         r = max(ORBIT_MIN_RADIUS_FACTOR * self.cfg.turn_radius, rmax + self.cfg.standoff + pad)
+        if first_contact:
+            # seen from one side only, the centre estimate sits near the seen arc:
+            # put the circle through the vehicle instead, its centre r away along
+            # the line of sight, so the far side of the circle lies beyond the
+            # part of the obstacle not seen yet
+            p = np.asarray(pose[:2], float)
+            los = c - p
+            d = float(np.hypot(*los))
+            if d > 1e-6:
+                r = max(r, d)
+                c = p + los / d * r
         hx, hy = math.cos(pose[2]), math.sin(pose[2])
         dx, dy = c[0] - pose[0], c[1] - pose[1]
         clockwise = (hx * dy - hy * dx) < 0  # centre on the right of the heading
@@ -543,6 +560,10 @@ class Service:
             return
         c, r, _cw = self.orbit_circle(o, pose)
         c0, r0, t0 = self._orbit
+        ring = np.asarray(o.ring(1.0), float).reshape(-1, 2)
+        # how close the circle being flown now passes to what is mapped of the obstacle
+        gap = float(np.min(np.abs(np.hypot(ring[:, 0] - c0[0], ring[:, 1] - c0[1]) - r0))) if len(ring) else np.inf
+        inside = bool(len(ring)) and bool(np.any(np.hypot(ring[:, 0] - c0[0], ring[:, 1] - c0[1]) > r0))
         lap = 2 * math.pi * r / max(1.0, self._speed())
         if self.t - t0 > MAX_LAPS * lap:
             # give up closing it; it stays mapped and avoided
@@ -551,8 +572,11 @@ class Service:
                         f"splinegon: obstacle {self.orbit_id} not closed", SEV_WARNING)
             self.plan_reason = "orbit_abandoned"
             self._replan.set()
+        elif inside or gap < ORBIT_MIN_GAP * self.cfg.standoff:
+            self.plan_reason = "orbit_grew"      # the obstacle reaches towards the circle
+            self._replan.set()
         elif float(np.hypot(*(c - c0))) > ORBIT_CHANGE_M or abs(r - r0) > ORBIT_CHANGE_M:
-            self.plan_reason = "orbit_grew"
+            self.plan_reason = "orbit_refined"   # enough seen for a circle about its centre
             self._replan.set()
 
     def _speed(self) -> float:
@@ -782,6 +806,7 @@ class Service:
         (``mode="orbit"``) or until a safe route is found (``mode="hold"``)."""
         import dataclasses as dc
 
+        first_orbit = self.mode != mode or self.orbit_id != o.id
         c, r, clockwise = self.orbit_circle(o, pose)
         items = PLANNING.mission_items(c[None, :], self.est.origin, self.route_alt,
                                        acceptance_radius=self.cfg.acceptance, home=self._home())
@@ -790,7 +815,6 @@ class Service:
                                param3=float(r if clockwise else -r))
         ang = np.linspace(0.0, 2 * math.pi, 73)
         circle = np.column_stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang)])
-        first_orbit = self.mode != mode or self.orbit_id != o.id
         self.mode, self.orbit_id = mode, o.id
         self.counts["replans"] += 1
         ok = await self._upload(items, np.vstack([[pose[0], pose[1]], circle]), None, reason)
@@ -807,8 +831,12 @@ class Service:
                     self.plan_reason = "stale"
                     self._replan.set()
                     return False
+                await self._settle()
                 t_up = self.t
-                await self.client.upload(items)
+                try:
+                    await self.client.upload(items)
+                finally:
+                    self._transfer_done()
                 await self.client.set_current(first)
                 self._upload_time = 0.5 * self._upload_time + 0.5 * max(0.0, self.t - t_up)
         except Exception as exc:  # noqa: BLE001
@@ -854,6 +882,16 @@ class Service:
             out.append(fence_polygon(ring, self.cfg.margin))
         return out
 
+    async def _settle(self) -> None:
+        """Inside the transfer lock: let the previous transfer's repeated final
+        MISSION_ACKs pass before a new transfer starts (see ACK_SETTLE_S)."""
+        wait = self._last_transfer_end + ACK_SETTLE_S - time.monotonic()
+        if wait > 0:
+            await asyncio.sleep(wait)
+
+    def _transfer_done(self) -> None:
+        self._last_transfer_end = time.monotonic()
+
     async def _fencer(self) -> None:
         """Fence uploads in their own task: a slow fence never holds up a mission."""
         while True:
@@ -875,9 +913,11 @@ class Service:
         polys = [enu_to_latlon(r, self.est.origin).tolist() for r in rings]
         try:
             async with self._transfer:
-                await asyncio.sleep(ACK_SETTLE_S)
-                await self.client.upload_fences(polys)
-                await asyncio.sleep(ACK_SETTLE_S)
+                await self._settle()
+                try:
+                    await self.client.upload_fences(polys)
+                finally:
+                    self._transfer_done()
         except Exception as exc:  # noqa: BLE001
             self.counts["fence_errors"] += 1
             self._error(f"geofence upload failed: {exc}")
@@ -920,7 +960,11 @@ class Service:
             return
         try:
             async with self._transfer:
-                theirs = await self.client.download()
+                await self._settle()
+                try:
+                    theirs = await self.client.download()
+                finally:
+                    self._transfer_done()
         except Exception as exc:  # noqa: BLE001
             self._error(f"mission re-check failed: {exc}")
             self._replan.set()
