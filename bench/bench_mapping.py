@@ -19,8 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import synth  # noqa: E402
-from mapping import ObstacleMap, Splinegon, fit_splinegon, select_vertices  # noqa: E402
-from mapping.vertices import boundary_ring, select_paper  # noqa: E402
+from mapping import ObstacleMap, fit_splinegon  # noqa: E402
+from mapping.vertices import boundary_ring, fit_ring  # noqa: E402
 
 AREA = "mapping"
 SHAPES = ["ellipse", "superellipse", "bean", "peanut"]
@@ -88,14 +88,15 @@ def accuracy_rows(quick):
     seeds = [0] if quick else [0, 1, 2]
     for name in SHAPES:
         sh = synth.shape_by_name(name)
-        acc = {k: [] for k in ("rm", "rh", "rd", "pm", "ph", "pd", "nm", "nh", "cov", "br", "inc",
+        acc = {k: [] for k in ("rm", "rh", "rd", "pm", "ph", "pd", "nm", "nh", "fl", "inc",
                                "am", "ah", "apm", "aph")}
         for seed in seeds:
             for pos_sigma in (0.5, 0.0):
                 scans = synth.orbit_scans([sh], seed=seed, pos_sigma=pos_sigma)
                 pts = synth.all_points(scans)
-                v = select_vertices(pts, 20)
-                ms, hs = synth.splinegon_errors(sh, Splinegon.from_vertices(v))
+                sg = fit_splinegon(pts, 20)
+                v = sg.vertices
+                ms, hs = synth.splinegon_errors(sh, sg)
                 mp, hp = synth.polygon_errors(sh, v)
                 if pos_sigma == 0.0:
                     acc["nm"].append(ms / mp)
@@ -103,8 +104,9 @@ def accuracy_rows(quick):
                     continue
                 md, _ = synth.splinegon_errors(sh, fit_splinegon(pts, 200))
                 ring, _ = boundary_ring(pts, 360)
-                vp = select_paper(ring, 20)
-                pm, ph = synth.splinegon_errors(sh, Splinegon.from_vertices(vp))
+                sp = fit_ring(ring, 20, method="paper")
+                vp = sp.vertices
+                pm, ph = synth.splinegon_errors(sh, sp)
                 ppm, pph = synth.polygon_errors(sh, vp)
                 acc["am"].append(ms)
                 acc["ah"].append(hs)
@@ -124,9 +126,8 @@ def accuracy_rows(quick):
                 mi, _ = synth.splinegon_errors(sh, ob.splinegon)
                 lr = shapely.LinearRing(ob.ring(0.5))
                 _, _, err = synth.boundary_errors(sh, lambda p: shapely.distance(lr, shapely.points(p)))
-                acc["cov"].append(float(np.mean(err <= ob.bound_m)))
-                acc["br"].append(ob.bound_m / mi)
                 acc["inc"].append(mi / ms)
+                acc["fl"].append(ms / synth.data_floor(sh, seed=seed)[0])
         w = lambda k: round(float(np.max(acc[k])), 3)  # noqa: E731
         n = f"worst of seeds {seeds}"
         mean = lambda k: round(float(np.mean(acc[k])), 3)  # noqa: E731
@@ -143,16 +144,69 @@ def accuracy_rows(quick):
             _row(f"{name}: paper's rule: splinegon/polygon mean, Hausdorff, /dense",
                  f"{w('pm')} / {w('ph')} / {w('pd')}", "ratio", "", n),
             _row(f"{name}: incremental map / batch fit mean error", w("inc"), "ratio", "~1", n),
-            _row(f"{name}: bound_m coverage of true boundary", round(float(np.min(acc["cov"])), 4),
-                 "fraction", ">= 0.99", f"min over seeds {seeds}"),
-            _row(f"{name}: bound_m / mean error", w("br"), "ratio", "<= 4", n),
+            _row(f"{name}: splinegon mean error / data floor (nav error left in the mean curve)",
+                 f"{round(float(np.min(acc['fl'])), 3)}-{w('fl')}", "ratio", "", f"seeds {seeds}"),
         ]
+    return rows
+
+
+def bound_rows(quick):
+    """bound_m against the truth over independent draws of the navigation error."""
+    import shapely
+
+    rows = []
+    seeds = list(range(3 if quick else 10))
+    for name in SHAPES:
+        sh = synth.shape_by_name(name)
+        cov, b, m = [], [], []
+        for seed in seeds:
+            om = ObstacleMap()
+            for s in synth.orbit_scans([sh], seed=seed):
+                om.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
+            om.refit()
+            ob = om.obstacles[0]
+            lr = shapely.LinearRing(ob.ring(0.5))
+            _, _, err = synth.boundary_errors(sh, lambda p: shapely.distance(lr, shapely.points(p)))
+            cov.append(float(np.mean(err <= ob.bound_m)))
+            b.append(ob.bound_m)
+            m.append(float(np.mean(err)))
+        b, m = np.array(b), np.array(m)
+        n = f"seeds 0-{seeds[-1]}"
+        rows += [
+            _row(f"{name}: bound_m coverage of true boundary, worst flight", round(min(cov), 4),
+                 "fraction", ">= 0.99", n),
+            _row(f"{name}: bound_m / mean error over flights", round(float(b.mean() / m.mean()), 2),
+                 "ratio", "<= 4", f"{n}; bound_m {b.min():.2f}-{b.max():.2f} m"),
+            _row(f"{name}: bound_m / mean error, per flight", f"{np.min(b / m):.1f}-{np.max(b / m):.1f}",
+                 "ratio", "<= 4", f"{n}; mean error {m.min():.2f}-{m.max():.2f} m"),
+        ]
+    return rows
+
+
+def size_rows(quick):
+    """Splinegon vs polygon as the shapes grow (same sensor, standoff, noise):
+    the polygon's error grows with size, the data's floor does not."""
+    rows = []
+    seeds = [0, 1] if quick else [0, 1, 2, 3]
+    for scale in ((1.0, 2.0) if quick else (1.0, 1.5, 2.0)):
+        for name in SHAPES:
+            sh = synth.shape_by_name(name, scale=scale)
+            e = []
+            for seed in seeds:
+                pts = synth.all_points(synth.orbit_scans([sh], seed=seed))
+                sg = fit_splinegon(pts, 20)
+                e.append(synth.splinegon_errors(sh, sg) + synth.polygon_errors(sh, sg.vertices))
+            ms, hs, mp, hp = np.mean(e, axis=0)
+            size = float(np.ptp(sh.boundary, axis=0).max())
+            rows.append(_row(f"{name} x{scale} ({size:.0f} m): splinegon/polygon mean, Hausdorff",
+                             f"{ms / mp:.2f} / {hs / hp:.2f}", "ratio", "<= 0.5 / 0.6",
+                             f"ratio of means, seeds {seeds}; splinegon {ms:.2f} m, polygon {mp:.2f} m"))
     return rows
 
 
 def run(quick: bool = False) -> list[dict]:
     """Benchmark rows (see module docstring)."""
-    return speed_rows(quick) + accuracy_rows(quick)
+    return speed_rows(quick) + accuracy_rows(quick) + bound_rows(quick) + size_rows(quick)
 
 
 if __name__ == "__main__":

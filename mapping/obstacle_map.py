@@ -8,7 +8,7 @@ constant number of vertices however long the mission): ``n_bins`` angular bins
 about a reference centre, each holding only running sums of the returns that
 fell in it (count, position, sigma^2). A bin's mean point is the denoised
 boundary in that direction; the bins in angular order are the ordered ring that
-:func:`mapping.vertices.select_from_ring` turns into 16-20 vertices. When the
+:func:`mapping.vertices.fit_ring` turns into 16-20 vertices. When the
 centre moves (more of the obstacle seen), the bins are re-binned about the new
 centre, still in O(n_bins).
 
@@ -26,8 +26,16 @@ peanut); a deeply folded boundary would need the batch
 ``bound_m`` (CONTRACT: the true boundary within it of the polyline along
 99 % of its length) combines the claimed 1-sigma of the returns (EKF + laser),
 less the part that is seen to vary between the scans of one bin (it averages
-out in the bin's mean), with the fit residual, at the two-sided 99 % normal
-quantile; an open boundary claims at least half the obstacle's size.
+out in the bin's mean), with the fit residual. The position error left in the
+bin means is a slowly varying 2-D field along the boundary that the data
+cannot reveal (an EKF's error is, by definition, what its estimate does not
+know); it holds about one independent 2-D draw per correlation time of the
+observation span, so the bound is its sup at ``bound_confidence`` over
+flights: sigma sqrt(2 ln(k / (1 - confidence))), k = 1 + span / correlation
+time (a union over k Rayleigh tails). The two-sided 1-D 99 % quantile
+(2.576 sigma) covers 99 % of the length only on average over flights: measured,
+the worst 1 flight in 10 then leaves 12-15 % of the boundary outside.
+An open boundary claims at least half the obstacle's size.
 
 Refit is lazy: an obstacle's splinegon is rebuilt when it has gathered new
 data for ``refit_every`` scans, when its coverage grew markedly, or when it
@@ -43,11 +51,12 @@ import numpy as np
 
 from mapping.biarc import roll as _roll
 from mapping.splinegon import Splinegon
-from mapping.vertices import select_from_ring
+from mapping.vertices import fit_ring
 
 __all__ = ["MapConfig", "Obstacle", "MapEvent", "ObstacleMap"]
 
-#: two-sided 99 % quantile of a normal distribution (bound_m covers 99 % of length)
+#: two-sided 99 % quantile of a normal distribution (kept for reference: a
+#: bound at Z99 sigma covers 99 % of the length only on average over flights)
 Z99 = 2.576
 #: the shared (non-averaging) part of the claimed variance is taken as at
 #: least this fraction of it, whatever the scatter says
@@ -85,6 +94,8 @@ class MapConfig:
     closed_coverage: float = 0.9      # fraction of bins observed to call the boundary closed
     closed_max_gap_deg: float = 15.0  # ... and no unobserved gap wider than this
     laser_sigma_m: float = 0.1        # range noise, 1-sigma (enters bound_m)
+    pos_corr_time_s: float = 20.0     # correlation time of the navigation error (enters bound_m)
+    bound_confidence: float = 0.995   # fraction of flights whose bound_m covers 99 % of the length
 
     def __post_init__(self):
         if int(self.n_bins) != self.n_bins or self.n_bins < 16:
@@ -98,6 +109,11 @@ class MapConfig:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"MapConfig.{k} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.pos_corr_time_s, (int, float)) and np.isfinite(self.pos_corr_time_s)
+                and self.pos_corr_time_s > 0):
+            raise ValueError(f"MapConfig.pos_corr_time_s must be a finite number > 0, got {self.pos_corr_time_s!r}")
+        if not 0 < self.bound_confidence < 1:
+            raise ValueError(f"MapConfig.bound_confidence must be in (0, 1), got {self.bound_confidence!r}")
         if not 0 < self.closed_coverage <= 1:
             raise ValueError(f"MapConfig.closed_coverage must be in (0, 1], got {self.closed_coverage!r}")
 
@@ -161,6 +177,8 @@ class _Track:
         self.look = np.zeros(2)      # sum of unit vectors sensor -> return
         self.n_seen = 0              # scans that contributed returns
         self.last_seen = 0           # ObstacleMap.n_scans when it last did
+        self.t_first = None          # times (s, the caller's clock) of the first and last
+        self.t_last = None           # scans that contributed: the span enters bound_m
         self.closed = False
         self.splinegon: Splinegon | None = None
         self.bound = float("inf")
@@ -280,6 +298,9 @@ class _Track:
         self.n_meas += other.n_meas
         self.n_seen += other.n_seen
         self.look += other.look
+        ts = [t for t in (self.t_first, self.t_last, other.t_first, other.t_last) if t is not None]
+        if ts:
+            self.t_first, self.t_last = min(ts), max(ts)
         self.dirty = True
 
     def recentre(self, cfg: MapConfig):
@@ -301,6 +322,15 @@ class _Track:
         if np.hypot(*(c - self.center)) > cfg.rebin_shift * max(r, 1e-9):
             self.rebin(c)
 
+    def bound_factor(self, cfg: MapConfig) -> float:
+        """Multiple of the bin means' 1-sigma (per axis) that bounds their error
+        along the whole boundary at ``cfg.bound_confidence``: k independent 2-D
+        Gaussian draws (one per correlation time of the observation span), each
+        beyond K sigma with probability exp(-K^2 / 2) (Rayleigh), union bound."""
+        span = 0.0 if self.t_first is None else max(self.t_last - self.t_first, 0.0)
+        k = 1.0 + span / cfg.pos_corr_time_s
+        return float(np.sqrt(2.0 * np.log(k / (1.0 - cfg.bound_confidence))))
+
     # -- fit ---------------------------------------------------------------
     def fit(self, cfg: MapConfig):
         ok = self.n > 0
@@ -311,7 +341,7 @@ class _Track:
         if len(ring) < cfg.min_fit_bins:
             return
         try:
-            sg = Splinegon.from_vertices(select_from_ring(ring, cfg.max_vertices, cfg.method))
+            sg = fit_ring(ring, cfg.max_vertices, cfg.method)
         except ValueError:
             return           # e.g. all returns on one straight line so far
         self.splinegon = sg
@@ -325,8 +355,8 @@ class _Track:
         sc = self.scatter_var()
         shared = sig2 if sc is None else max(sig2 - sc, SHARED_FLOOR * sig2)
         # bound_m: the shared error and the fit residual, independent, at the
-        # 99 % two-sided quantile
-        b = Z99 * np.sqrt(shared + resid2)
+        # sup of the error field over the boundary at bound_confidence
+        b = self.bound_factor(cfg) * np.sqrt(shared + resid2)
         if not self.closed:
             # the unseen side is only the chord across the gap: claim no more
             # than the obstacle's own size
@@ -393,6 +423,8 @@ class ObstacleMap:
             before = self._confirmed(tid)
             tr.n_seen += 1
             tr.last_seen = self.n_scans
+            tr.t_first = t if tr.t_first is None else min(tr.t_first, t)
+            tr.t_last = t if tr.t_last is None else max(tr.t_last, t)
             if self._confirmed(tid) and not before:
                 events.append(MapEvent("obstacle_found", tid, t))
             events.extend(self._update(tid, t))
@@ -506,6 +538,7 @@ class ObstacleMap:
                 "n_meas": tr.n_meas, "closed": tr.closed, "n_seen": tr.n_seen,
                 "look": tr.look.tolist(),
                 "last_seen": tr.last_seen,
+                "t_first": tr.t_first, "t_last": tr.t_last,
             } for tr in self._tracks.values()],
         }
 
@@ -536,6 +569,9 @@ class ObstacleMap:
                 tr.n_seen = int(td.get("n_seen", cfg.confirm_scans))
                 tr.look = np.asarray(td.get("look", [0.0, 0.0]), float).reshape(2)
                 tr.last_seen = int(td.get("last_seen", om.n_scans))
+                tf, tl = td.get("t_first"), td.get("t_last")
+                tr.t_first = None if tf is None else float(tf)
+                tr.t_last = None if tl is None else float(tl)
                 tr.fit(cfg)
                 om._tracks[tr.id] = tr
         except (KeyError, TypeError) as exc:

@@ -18,7 +18,13 @@ From noisy, unordered boundary returns of one obstacle:
      for biarcs, which reproduce constant curvature exactly, so it follows the
      change of curvature (:func:`select_weighted`). Measured better than the paper's rule
      (bench/bench_mapping.py, tests/test_vertices.py).
-3. :func:`fit_splinegon`: the splinegon through those vertices.
+3. :func:`fit_splinegon`: the splinegon through those vertices, each vertex's
+   tangent taken from the ring (the chord of the denoised mean curve across
+   the vertex, :func:`ring_tangents`) rather than from the circle through it
+   and its two neighbouring vertices. Measured (bench/bench_mapping.py): laser
+   noise only, mean error 0.050 -> 0.022 m (ellipse), 0.115 -> 0.028 m
+   (superellipse); with the 0.5 m navigation error 1-2 % lower (the fit is
+   at the data's floor there).
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from mapping.biarc import roll as _roll
 from mapping.splinegon import Splinegon, _as_points
 
 __all__ = ["boundary_ring", "select_vertices", "select_paper", "select_weighted",
-           "fit_splinegon", "ring_curvature", "DEFAULT_METHOD"]
+           "fit_splinegon", "fit_ring", "ring_curvature", "ring_tangents", "DEFAULT_METHOD"]
 
 DEFAULT_METHOD = "curvature"
 #: returns per angular bin aimed for when building the ring
@@ -58,6 +64,13 @@ FOLD_FRACTION = 0.01
 HULL_RATIO = 0.05
 #: phases of the vertex comb tried by select_weighted
 PHASES = 4
+#: vertex tangents from the ring: the chord between the ring points this
+#: fraction of the ring's length before and after the vertex (at least
+#: TANGENT_MIN_SPACINGS ring spacings). Measured on the test shapes: 1 % is
+#: flat between 0.5 % and 2 % (laser noise only); wider bends the tangent
+#: at the superellipse's corners.
+TANGENT_HALF_FRACTION = 0.01
+TANGENT_MIN_SPACINGS = 1.5
 
 
 def boundary_ring(points, nbins: int | None = None, center=None):
@@ -159,9 +172,37 @@ def _smooth(x, w=SMOOTH):
     return np.convolve(np.r_[x[-pad:], x, x[:pad]], np.ones(w) / w, "same")[pad:-pad]
 
 
+def ring_tangents(ring, s_vert):
+    """(N,) tangent angles (rad, CCW from east) of an ordered ring (M, 2) at arc
+    lengths ``s_vert`` (N,) m from its first point: the direction of the chord
+    between the ring points TANGENT_HALF_FRACTION of its length before and after
+    (a central difference of the denoised curve)."""
+    s, seg = _cumlen(ring)
+    total = s[-1]
+    half = max(TANGENT_HALF_FRACTION * total, TANGENT_MIN_SPACINGS * float(np.median(seg)))
+    sv = np.asarray(s_vert, float)
+    d = (_interp_ring(ring, s, np.mod(sv + half, total))
+         - _interp_ring(ring, s, np.mod(sv - half, total)))
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+def _splinegon(v, tangents):
+    """The splinegon on vertices v with the ring's tangents, or with estimated
+    ones if those cannot be used."""
+    try:
+        return Splinegon.from_vertices(v, tangents)
+    except ValueError:
+        return Splinegon.from_vertices(v)
+
+
 def select_weighted(ring, max_vertices: int = 20, gain: float | None = None):
     """At most ``max_vertices`` points on an ordered ring (M, 2), uniform in the
     weighted length w = integral (1 + gain |dk/ds| (L/2pi)^2)^(1/3) ds."""
+    return _weighted(ring, max_vertices, gain)[0]
+
+
+def _weighted(ring, max_vertices, gain=None):
+    """select_weighted's vertices (N, 2) and their arc lengths on the ring (N,)."""
     gain = KP_GAIN if gain is None else gain
     s, seg = _cumlen(ring)
     total = s[-1]
@@ -178,7 +219,7 @@ def select_weighted(ring, max_vertices: int = 20, gain: float | None = None):
         ts = np.interp(targets_w, w, s)
         v = _interp_ring(ring, s, ts)
         try:
-            sg = Splinegon.from_vertices(v)
+            sg = _splinegon(v, ring_tangents(ring, ts))
         except ValueError:
             continue
         if len(sg) != n:
@@ -186,9 +227,11 @@ def select_weighted(ring, max_vertices: int = 20, gain: float | None = None):
         d = _edge_residuals(sg, ring, s[:-1], ts)
         cost = float(np.mean(d * d))
         if cost < best_cost:
-            best, best_cost = v, cost
-    return best if best is not None else _interp_ring(ring, s, np.interp(
-        w[-1] * np.arange(n) / n, w, s))
+            best, best_cost = (v, ts), cost
+    if best is None:
+        ts = np.interp(w[-1] * np.arange(n) / n, w, s)
+        best = (_interp_ring(ring, s, ts), ts)
+    return best
 
 
 def _edge_residuals(sg, ring, s_ring, s_vert):
@@ -209,6 +252,11 @@ def select_paper(ring, max_vertices: int = 20):
     """The paper's rule (IV-B) on an ordered ring (M, 2): repeatedly eliminate
     vertices whose segment length or curvature is at or below a threshold, the
     threshold raised step by step until at most ``max_vertices`` remain."""
+    return ring[_paper_idx(ring, max_vertices)]
+
+
+def _paper_idx(ring, max_vertices):
+    """Indices into the ring of select_paper's vertices."""
     idx = np.arange(len(ring))
     _, seg0 = _cumlen(ring)
     perim = seg0.sum()
@@ -236,7 +284,7 @@ def select_paper(ring, max_vertices: int = 20):
             if len(idx) - removed.sum() <= max_vertices:
                 break
         idx = idx[~removed]
-    return ring[idx]
+    return idx
 
 
 def select_vertices(points, max_vertices: int = 20, method: str = DEFAULT_METHOD):
@@ -247,6 +295,10 @@ def select_vertices(points, max_vertices: int = 20, method: str = DEFAULT_METHOD
     (the paper's elimination rule). Raises ValueError for NaN/inf, a wrong
     shape, fewer than 3 points or ``max_vertices`` < 3.
     """
+    return select_from_ring(_ring_of(points, max_vertices), int(max_vertices), method)
+
+
+def _ring_of(points, max_vertices):
     p = _as_points("points", points, min_rows=3)
     if int(max_vertices) != max_vertices or max_vertices < 3:
         raise ValueError(f"max_vertices must be an integer >= 3, got {max_vertices!r}")
@@ -258,18 +310,32 @@ def select_vertices(points, max_vertices: int = 20, method: str = DEFAULT_METHOD
     if len(ring) < 3:
         raise ValueError(f"points span fewer than 3 distinct directions about their centroid "
                          f"({len(ring)} bins): not the boundary of an obstacle")
-    return select_from_ring(ring, int(max_vertices), method)
+    return ring
+
+
+def _select(ring, max_vertices, method):
+    """Vertices (N, 2) on the ring and their arc lengths along it (N,) m."""
+    if method == "curvature":
+        return _weighted(ring, max_vertices)
+    if method == "paper":
+        idx = _paper_idx(ring, max_vertices)
+        return ring[idx], _cumlen(ring)[0][idx]
+    raise ValueError(f"method must be 'curvature' or 'paper', got {method!r}")
 
 
 def select_from_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD):
     """Vertices (N, 2) from an already ordered, denoised ring (M, 2)."""
-    if method == "curvature":
-        return select_weighted(ring, max_vertices)
-    if method == "paper":
-        return select_paper(ring, max_vertices)
-    raise ValueError(f"method must be 'curvature' or 'paper', got {method!r}")
+    return _select(ring, max_vertices, method)[0]
+
+
+def fit_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD) -> Splinegon:
+    """Splinegon on the vertices :func:`select_from_ring` picks from an ordered,
+    denoised ring (M, 2) ENU m, with the ring's tangents at them."""
+    v, sv = _select(ring, max_vertices, method)
+    return _splinegon(v, ring_tangents(ring, sv))
 
 
 def fit_splinegon(points, max_vertices: int = 20, method: str = DEFAULT_METHOD) -> Splinegon:
-    """Splinegon (ENU m) fitted to noisy unordered boundary points (K, 2) of one obstacle."""
-    return Splinegon.from_vertices(select_vertices(points, max_vertices, method))
+    """Splinegon (ENU m) fitted to noisy unordered boundary points (K, 2) of one
+    obstacle: the vertices of :func:`select_vertices`, the ring's tangents."""
+    return fit_ring(_ring_of(points, max_vertices), int(max_vertices), method)

@@ -30,19 +30,29 @@ class Scan:
     sigma: np.ndarray          # (K,) 1-sigma position uncertainty claimed for each return
 
 
-def test_shapes(center=(0.0, 0.0)):
-    """The issue's four shapes, each about 100-170 m across."""
+def test_shapes(center=(0.0, 0.0), scale: float = 1.0):
+    """The issue's four shapes, each about 100-170 m across (times ``scale``)."""
     c = np.asarray(center, float)
+    k = float(scale)
     return {
-        "ellipse": make_ellipse(c, (80.0, 40.0), rotation=0.5),
-        "superellipse": make_superellipse(c, (50.0, 50.0), 4.0, rotation=0.2),
-        "bean": make_bean(c, 60.0, dent=0.35, width=0.6, rotation=0.3),
-        "peanut": make_peanut(c, 35.0, 45.0, rotation=-0.4),
+        "ellipse": make_ellipse(c, (80.0 * k, 40.0 * k), rotation=0.5),
+        "superellipse": make_superellipse(c, (50.0 * k, 50.0 * k), 4.0, rotation=0.2),
+        "bean": make_bean(c, 60.0 * k, dent=0.35, width=0.6, rotation=0.3),
+        "peanut": make_peanut(c, 35.0 * k, 45.0 * k, rotation=-0.4),
     }
 
 
-def shape_by_name(name, center=(0.0, 0.0)):
-    return test_shapes(center)[name]
+def shape_by_name(name, center=(0.0, 0.0), scale: float = 1.0):
+    return test_shapes(center, scale)[name]
+
+
+def position_errors(shape, seed=0, **kw):
+    """(n_scans, 2) m: the position error each scan of ``orbit_scans([shape],
+    seed=seed, **kw)`` carries (the same scans flown without it share every
+    other random draw)."""
+    a = orbit_scans([shape], seed=seed, **kw)
+    b = orbit_scans([shape], seed=seed, **{**kw, "pos_sigma": 0.0})
+    return np.array([x.sensor_xy - y.sensor_xy for x, y in zip(a, b)])
 
 
 def fan_raycast(shapes, origin, ang0, increment, sectors, max_range):
@@ -193,3 +203,43 @@ def polygon_errors(shape, vertices):
 def all_points(scans):
     """(K, 2) every return of a list of scans."""
     return np.vstack([s.points for s in scans])
+
+
+#: half-width (m along the true boundary) over which data_floor averages the
+#: position error of the returns: about one 2.5 degree bin of the map
+FLOOR_HALF_WIDTH_M = 2.0
+
+
+def data_floor(shape, seed=0, n=2000, **kw):
+    """(mean, per-point) m: the error a perfect denoiser of ``orbit_scans([shape],
+    seed=seed, **kw)`` would keep. At each of n points of the true boundary, the
+    position error of the returns that hit within FLOOR_HALF_WIDTH_M of it,
+    averaged and projected on the normal: what is left in the data's mean
+    curve once the laser noise is gone. No fit of those returns can be closer
+    to the truth on average without knowing the navigation error."""
+    from scipy.spatial import cKDTree
+
+    err = position_errors(shape, seed, **kw)
+    clean = orbit_scans([shape], seed=seed, **{**kw, "pos_sigma": 0.0})
+    hits = np.vstack([s.points for s in clean])
+    e = np.repeat(err, [len(s.points) for s in clean], axis=0)
+    b = shape.boundary
+    closed = np.vstack([b, b[:1]])
+    s = np.concatenate([[0], np.cumsum(np.hypot(*np.diff(closed, axis=0).T))])
+    si = np.linspace(0, s[-1], n, endpoint=False)
+    pts = np.stack([np.interp(si, s, closed[:, 0]), np.interp(si, s, closed[:, 1])], 1)
+    tan = np.roll(pts, -1, 0) - np.roll(pts, 1, 0)
+    nor = np.stack([tan[:, 1], -tan[:, 0]], 1) / np.hypot(*tan.T)[:, None]
+    _, j = cKDTree(pts).query(hits)
+    w = max(1, int(round(FLOOR_HALF_WIDTH_M / (s[-1] / n))))
+    box = np.ones(2 * w + 1)
+
+    def window(a):
+        return np.convolve(np.r_[a[-w:], a, a[:w]], box, "valid")
+
+    cnt = window(np.bincount(j, minlength=n).astype(float))
+    ex = window(np.bincount(j, e[:, 0], n))
+    ey = window(np.bincount(j, e[:, 1], n))
+    ok = cnt > 0
+    en = np.abs(ex * nor[:, 0] + ey * nor[:, 1])[ok] / cnt[ok]
+    return float(en.mean()), en

@@ -7,10 +7,13 @@ vehicle circling each shape at 45 m standoff, 72 sectors of 5 degrees, range
 noise 0.1 m, slowly varying position error 0.5 m) over an ellipse 2:1, a
 superellipse of exponent 4, a bean and a peanut, and check the figures the
 issue names. Measured, not assumed: with the position error in, the error of
-every fit sits at the data's noise floor (~0.25-0.45 m), so the ratio to the
-polygon cannot reach the issue's 0.5x at these sizes; the geometric claim is
-checked with the position error switched off, the noisy claim at the measured
-level (see NOISY_POLY_RATIO_MAX).
+every fit sits at the data's noise floor (~0.25-0.55 m: the navigation error
+left after averaging, measured by synth.data_floor, and matched by the fit
+within a few per cent), so the ratio to the polygon cannot reach the issue's
+0.5x at these sizes (100-160 m across; the polygon's error grows with size,
+the floor does not: bench/bench_mapping.py sweeps it); the geometric claim
+is checked with the position error switched off, the noisy claim at the
+measured level (see NOISY_POLY_RATIO_MAX).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import pytest
 
 import synth
 from mapping import Splinegon, fit_splinegon, select_vertices
-from mapping.vertices import select_paper, boundary_ring
+from mapping.vertices import boundary_ring, fit_ring, select_paper
 
 SHAPES = ["ellipse", "superellipse", "bean", "peanut"]
 #: the issue's targets: splinegon / polygon on the same vertices
@@ -31,14 +34,19 @@ DENSE_RATIO_MAX = 1.3
 #: with the 0.5 m position error the polygon's error is partly noise too;
 #: measured worst over the four shapes: 0.80 (mean), 0.81 (Hausdorff), seeds 0-1
 NOISY_POLY_RATIO_MAX = 0.9
+#: splinegon mean error / the data's floor (synth.data_floor: the navigation
+#: error left in a perfectly denoised mean curve), measured 0.97-1.07 over
+#: seeds 0-3: the fit is at the floor, there is nothing left to gain by fitting
+FLOOR_RATIO_MAX = 1.12
 N_VERTICES = 20
 
 
 def _fit_all(name, **kw):
     sh = synth.shape_by_name(name)
     pts = synth.all_points(synth.orbit_scans([sh], seed=0, **kw))
-    v = select_vertices(pts, N_VERTICES)
-    sg = Splinegon.from_vertices(v)
+    sg = fit_splinegon(pts, N_VERTICES)
+    v = sg.vertices
+    assert np.allclose(v, select_vertices(pts, N_VERTICES))
     dense = fit_splinegon(pts, 200)
     return sh, pts, v, sg, dense
 
@@ -64,6 +72,17 @@ def test_fit_with_position_error_is_near_the_dense_fit(name):
     assert hs <= NOISY_POLY_RATIO_MAX * hp, (hs, hp)
 
 
+@pytest.mark.parametrize("name", SHAPES)
+def test_fit_with_position_error_sits_at_the_datas_floor(name):
+    # why the noisy ratio to the polygon stays above the issue's 0.5x at these
+    # sizes: the splinegon is as close to the truth as the data's mean curve
+    # is; what remains is the navigation error, not the fit
+    sh, _, _, sg, _ = _fit_all(name)
+    floor, _ = synth.data_floor(sh, seed=0)
+    ms, _ = synth.splinegon_errors(sh, sg)
+    assert ms <= FLOOR_RATIO_MAX * floor, (ms, floor)
+
+
 def test_curvature_placement_beats_the_papers_rule():
     # measured on all four shapes: the paper's elimination rule leaves long
     # edges where the curvature changes (superellipse corners, peanut waist)
@@ -72,8 +91,9 @@ def test_curvature_placement_beats_the_papers_rule():
         sh = synth.shape_by_name(name)
         pts = synth.all_points(synth.orbit_scans([sh], seed=0))
         ring, _ = boundary_ring(pts, 360)
-        ours.append(synth.splinegon_errors(sh, Splinegon.from_vertices(select_vertices(pts, 20))))
-        paper.append(synth.splinegon_errors(sh, Splinegon.from_vertices(select_paper(ring, 20))))
+        ours.append(synth.splinegon_errors(sh, fit_splinegon(pts, 20)))
+        paper.append(synth.splinegon_errors(sh, fit_ring(ring, 20, method="paper")))
+        assert np.allclose(fit_ring(ring, 20, method="paper").vertices, select_paper(ring, 20))
     ours, paper = np.array(ours), np.array(paper)
     assert ours[:, 0].mean() < paper[:, 0].mean()
     assert ours[:, 1].max() < paper[:, 1].max()
