@@ -665,7 +665,13 @@ class Autopilot:
         elif cmd == R.MAV_CMD_GET_HOME_POSITION:
             after = self.home_msg()
         elif cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
-            res = R.MAV_RESULT_ACCEPTED      # the stub's rates come from the world file
+            # per link, as ArduPilot does; only ever slower than the world's rate (or off):
+            # the world file sets the sensors, a client may thin its own stream
+            mid, us = int(p[0]), p[1]
+            if us == 0:
+                link.intervals.pop(mid, None)
+            else:
+                link.intervals[mid] = -1.0 if us < 0 else us / 1e6
         elif cmd == R.MAV_CMD_DO_SET_HOME:
             if p[0] >= 0.5:
                 self.home = (self.vehicle.s.x, self.vehicle.s.y)

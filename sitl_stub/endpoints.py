@@ -65,6 +65,9 @@ class Link:
         self.loss, self.corruption = hub.link_faults(url)
         self.out: list[bytes] = []
         self.uploads = {}
+        #: message id -> sim s between messages (-1: off), from MAV_CMD_SET_MESSAGE_INTERVAL
+        self.intervals: dict = {}
+        self._last_sent: dict = {}
         #: mission_type -> (last seq, MISSION_ACK result, wall time) of the last finished upload
         self.completed = {}
         #: (due wall time, peer, mission_type) of repeats of a final MISSION_ACK
@@ -98,6 +101,20 @@ class Link:
             buf = bytes(b)
             self.stats["corrupted_tx"] += 1
         self.out.append(buf)
+
+    def wants(self, msg_id: int, t: float) -> bool:
+        """Whether a broadcast message ``msg_id`` at sim time ``t`` (s) passes this link's interval."""
+        iv = self.intervals.get(msg_id)
+        if iv is None:
+            return True
+        if iv < 0:
+            return False
+        last = self._last_sent.get(msg_id)
+        # half a step of slack so that an interval equal to the world's period keeps every message
+        if last is not None and t - last < iv - 1e-4:
+            return False
+        self._last_sent[msg_id] = t
+        return True
 
     def flush(self) -> None:
         """Write everything queued (UDP: datagrams of whole frames)."""

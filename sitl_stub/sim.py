@@ -242,8 +242,14 @@ class Simulator:
     def _broadcast(self, msg) -> None:
         if self.faults.silent_until is not None:
             return
+        links = self.links
+        if not links:
+            return
         buf = self.pack(msg)
-        for lk in self.links:
+        mid = msg.get_msgId()
+        for lk in links:
+            if lk.intervals and not lk.wants(mid, self.t):
+                continue
             lk.queue(buf)
 
     async def _main(self):
@@ -373,6 +379,7 @@ class Simulator:
         for lk in self.links:
             lk.uploads.clear()
             lk.out.clear()
+            lk.intervals.clear()      # stream rates are back to the defaults after a boot
 
     def _write_truth(self):
         s = self.ap.vehicle.s

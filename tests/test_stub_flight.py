@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from stub_helpers import running, world
 from sitl_stub.world import GRAVITY
@@ -39,6 +40,21 @@ def _cmd(m, c, *p):
         if a is not None and a.command == c:
             return a.result
     raise AssertionError(f"no ack for {c}")
+
+
+#: streams a flight test's client does not read: switched off for it (per link, as ArduPilot
+#: does), so that a free-running sim does not bury its acks under telemetry
+QUIET = ("HIGHRES_IMU", "ATTITUDE", "OBSTACLE_DISTANCE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "VFR_HUD",
+         "SYS_STATUS", "SYSTEM_TIME", "EXTENDED_SYS_STATE", "HOME_POSITION")
+
+
+def _connect(sim):
+    m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+    m.wait_heartbeat(timeout=5)
+    for name in QUIET:
+        m.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                getattr(mavlink2, f"MAVLINK_MSG_ID_{name}"), -1, 0, 0, 0, 0, 0)
+    return m
 
 
 def _upload(m, sim, items, alt=80.0):
@@ -71,9 +87,8 @@ def test_auto_flies_items_in_order_on_track_within_turn_limits():
     w = world("calm")
     wps = np.vstack([w.route])        # the preloaded mission: home + these
     with running(w, speedup=0, keep_truth=True) as sim:
-        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        m = _connect(sim)
         try:
-            m.wait_heartbeat(timeout=5)
             assert _cmd(m, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
             assert _cmd(m, M.MAV_CMD_DO_SET_MODE, 1, 10) == M.MAV_RESULT_ACCEPTED
             on_wire = _reached(m, sim, len(wps))
@@ -113,9 +128,8 @@ def test_auto_flies_items_in_order_on_track_within_turn_limits():
 def test_mission_uploaded_in_flight_continues_from_the_current_item():
     w = world("calm")
     with running(w, speedup=10, keep_truth=True) as sim:
-        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        m = _connect(sim)
         try:
-            m.wait_heartbeat(timeout=5)
             _cmd(m, M.MAV_CMD_DO_SET_MODE, 1, 10)
             assert [s for s, _ in _reached(m, sim, 1)] == [1]
             cur_before = sim.call(lambda ap: ap.current)
@@ -137,9 +151,8 @@ def test_mission_uploaded_in_flight_continues_from_the_current_item():
 def test_loiter_turns_and_end_of_mission_loiter():
     w = world("calm")
     with running(w, speedup=0, keep_truth=True) as sim:
-        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        m = _connect(sim)
         try:
-            m.wait_heartbeat(timeout=5)
             pts = [(0.0, -300.0, 16, 0, 0), (0.0, 0.0, 16, 0, 0), (300.0, 0.0, 18, 2, 80.0)]
             assert _upload(m, sim, pts) == M.MAV_MISSION_ACCEPTED
             _cmd(m, M.MAV_CMD_MISSION_START, 0)
@@ -167,9 +180,8 @@ def test_loiter_turns_and_end_of_mission_loiter():
 def test_loiter_unlimited_holds_and_rtl_orbits_home():
     w = world("calm")
     with running(w, speedup=0, keep_truth=True) as sim:
-        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        m = _connect(sim)
         try:
-            m.wait_heartbeat(timeout=5)
             pts = [(0.0, -300.0, 16, 0, 0), (300.0, 0.0, 17, 0, -70.0)]     # CCW, radius 70
             assert _upload(m, sim, pts) == M.MAV_MISSION_ACCEPTED
             _cmd(m, M.MAV_CMD_MISSION_START, 0)
@@ -180,9 +192,8 @@ def test_loiter_unlimited_holds_and_rtl_orbits_home():
         assert [s for s, _ in sim.call(lambda ap: list(ap.reached_log))] == []    # never "reached"
         t1 = sim.t
         # a fresh link: the old one would first have to chew through 300 s of telemetry
-        m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
+        m = _connect(sim)
         try:
-            m.wait_heartbeat(timeout=5)
             assert _cmd(m, M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
         finally:
             m.close()

@@ -332,3 +332,43 @@ def test_clients_are_served_independently():
         finally:
             for m in (a, b, c):
                 m.close()
+
+
+def test_set_message_interval_thins_one_link_only():
+    M = mavutil.mavlink
+    with running(world("calm"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"]) as sim:
+        a = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=250)
+        b = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[1]}", source_system=251)
+        try:
+            for m in (a, b):
+                m.wait_heartbeat(timeout=5)
+            a.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, M.MAVLINK_MSG_ID_ATTITUDE,
+                                    200_000, 0, 0, 0, 0, 0)                     # 5 Hz
+            a.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, M.MAVLINK_MSG_ID_HIGHRES_IMU,
+                                    -1, 0, 0, 0, 0, 0)                          # off
+            ack = [a.recv_match(type="COMMAND_ACK", blocking=True, timeout=3) for _ in range(2)]
+            assert all(x is not None and x.result == M.MAV_RESULT_ACCEPTED for x in ack)
+
+            def times(m, n_sec):
+                att, imu = [], 0
+                t_end = None
+                while True:
+                    x = m.recv_match(type=["ATTITUDE", "HIGHRES_IMU"], blocking=True, timeout=3)
+                    assert x is not None
+                    if x.get_type() == "HIGHRES_IMU":
+                        imu += 1
+                        continue
+                    t = x.time_boot_ms / 1000
+                    t_end = t_end or t + n_sec
+                    if t >= t_end:
+                        return att, imu
+                    att.append(t)
+
+            att_a, imu_a = times(a, 2.0)
+            att_b, imu_b = times(b, 2.0)
+        finally:
+            a.close()
+            b.close()
+    assert imu_a == 0 and imu_b > 100
+    assert 9 <= len(att_a) <= 11                       # 5 Hz over 2 s
+    assert len(att_b) >= 45                           # the world's 25 Hz, untouched
