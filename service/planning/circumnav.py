@@ -38,8 +38,8 @@ QUAD_SEGS = 32
 #: at most this many entry candidates are checked for clearance, shortest first
 ENTRY_CANDIDATES = 60
 #: heading candidates along the lap: the curve's tangent +/- LAP_SPREAD rad
-LAP_CANDIDATES = 31
-LAP_SPREAD = math.radians(15.0)
+LAP_CANDIDATES = 21
+LAP_SPREAD = math.radians(10.0)
 #: the curve is shaped at least this far (m) beyond the margin
 ORBIT_PAD = 1.0
 #: verification of entry and lap: sample spacing (m) and extra clearance (m)
