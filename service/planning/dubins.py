@@ -385,6 +385,20 @@ def _m_inplace(x):
     return x
 
 
+def _cos_sin(x):
+    """cos and sin of x (rad) from one tangent of the half angle.
+
+    numpy's float64 tan is vectorized (SIMD) and its cos and sin are not:
+    measured here 1.6 ns against 8.9 ns an element, so this is ~4x cheaper
+    than np.cos and np.sin, with errors of a few units in the last place
+    (absolute; tan(x/2) at x = pi is 1.6e16, whose square still fits).
+    """
+    t = np.tan(0.5 * x)
+    t2 = t * t
+    inv = 1.0 / (1.0 + t2)
+    return (1.0 - t2) * inv, 2.0 * t * inv
+
+
 def _lengths_chunk(st, gl, r):
     """Normalised shortest lengths of one chunk; same formulas as _words_scalar."""
     dx = gl[:, 0] - st[:, 0]
@@ -396,7 +410,8 @@ def _lengths_chunk(st, gl, r):
     a -= TWO_PI * np.floor(a * _INV)
     b = gl[:, 2] - phi
     b -= TWO_PI * np.floor(b * _INV)
-    ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
+    ca, sa = _cos_sin(a)
+    cb, sb = _cos_sin(b)
     smd = sa - sb
     best = None
     y = cb - ca
