@@ -27,6 +27,7 @@ from service.cli import main as cli_main
 #: the mapping issue's figures, here with EKF poses
 SPLINEGON_VS_POLYGON_MEAN = 0.5
 SPLINEGON_VS_POLYGON_HAUSDORFF = 0.6
+SPLINEGON_VS_DENSE_MEAN = 1.3
 #: incremental map vs batch fit of the same returns (mapping issue: "the same accuracy")
 INCREMENTAL_VS_BATCH_MEAN = 1.2
 #: mean boundary error with EKF poses, m (measured 0.11-0.26 over seeds 5-7)
@@ -89,15 +90,11 @@ def test_replay_maps_three_shapes_with_ekf_poses(map_replay):
     assert seen == set(shapes)
 
 
-def test_replay_map_matches_a_batch_fit_of_the_same_data(map_replay):
-    """The incremental map, fed scan by scan with EKF poses, against a batch
-    ``fit_splinegon(returns, 20)`` of the same returns.
-
-    Not asserted, measured (bench/bench_replay.py): against a dense 200-vertex
-    batch fit the ratio is 0.96-1.67 here (the mapping issue's 1.3 holds for
-    its 0.5 m position error; with the EKF's ~0.2 m, the 20-vertex shape error
-    of the superellipse's corners dominates, for the batch fit as much as for
-    the incremental map).
+def test_replay_map_matches_batch_and_dense_fits_of_the_same_data(map_replay):
+    """The incremental map, fed scan by scan with EKF poses, against batch fits
+    of the same returns: ``fit_splinegon(returns, 20)`` (the same accuracy) and
+    a dense ``fit_splinegon(returns, 200)`` (the mapping issue's 1.3x; measured
+    0.93-1.13 over seeds 5-8 with mapping at 02087b9, 0.96-1.67 before it).
     """
     log, _ = map_replay
     from mapping import fit_splinegon
@@ -128,9 +125,12 @@ def test_replay_map_matches_a_batch_fit_of_the_same_data(map_replay):
         sh = min(shapes.values(), key=lambda s: np.hypot(*(s.center - np.asarray(o.center))))
         mine = pts[sh.distance(pts) < 10.0]      # this obstacle's returns
         batch = fit_splinegon(mine, 20)
+        dense = fit_splinegon(mine, 200)
         e = _distances(o.splinegon.polyline(0.1), sh.boundary).mean()
         e_batch = _distances(batch.polyline(0.1), sh.boundary).mean()
+        e_dense = _distances(dense.polyline(0.1), sh.boundary).mean()
         assert e <= INCREMENTAL_VS_BATCH_MEAN * e_batch, (sh.kind, e, e_batch)
+        assert e <= SPLINEGON_VS_DENSE_MEAN * e_dense, (sh.kind, e, e_dense)
         assert e <= MAP_MEAN_ERR_MAX_M, (sh.kind, e)
 
 
