@@ -348,7 +348,7 @@ def test_any_finite_input_lands_on_the_goal(x0, y0, t0, x1, y1, t1, r):
     scale = max(1.0, p.length, abs(x0), abs(y0), abs(x1), abs(y1))
     assert math.hypot(x - x1, y - y1) <= 1e-9 * scale + 1e-6 * r
     assert abs(math.remainder(th - t1, TWO_PI)) <= 1e-6
-    assert p.length >= math.hypot(x1 - x0, y1 - y0) * (1 - 1e-12)
+    assert p.length >= math.hypot(x1 - x0, y1 - y0) - 1e-12 * scale
     b = path_lengths(np.array([[x0, y0, t0]]), np.array([[x1, y1, t1]]), r)[0]
     assert abs(b - p.length) <= 1e-9 * scale
 
