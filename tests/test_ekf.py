@@ -263,3 +263,16 @@ def test_without_imu_it_coasts_on_gps_alone():
     assert math.hypot(p.x - 100.0, p.y) < 3.0
     assert ekf.counters["imu:coast"] == 50 and ekf.counters["gps_pos:fused"] == 50
     assert math.hypot(p.x - 100.0, p.y) <= p.bound_m
+
+
+def test_without_attitude_the_gyro_still_turns_the_heading():
+    """No ATTITUDE in the log: the specific force cannot be levelled (counted, not
+    used), but the yaw rate is integrated as if level."""
+    ekf = GpsEkf()
+    ekf.gps(0.0, (0.0, 0.0), (10.0, 0.0), 1.0, 0.1)     # heading from the course: east
+    f, w = np.array([0.0, 0.0, -9.80665]), np.array([0.0, 0.0, 0.1])   # r > 0: turning right
+    for k in range(1, 501):
+        ekf.imu(ImuSample(0.01 * k, f, w))
+    p = ekf.pose()
+    assert p.heading == pytest.approx(-0.5, abs=1e-6)
+    assert ekf.counters["imu:unlevelled"] == 500

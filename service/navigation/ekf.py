@@ -302,10 +302,13 @@ class GpsEkf:
         psi = st[4]
         att = self._att
         if att is None or t - att.t > ATTITUDE_STALE_S:
+            # no attitude to level with: the specific force is unusable (its
+            # horizontal part hides in the unknown bank; large noise instead), the
+            # yaw rate is taken as if level
             self.counters["imu:unlevelled"] += 1
             self._acc_unlevelled += dt
             ux = uy = 0.0
-            rate = 0.0
+            rate = -(gz - st[6])
             cphi, sphi, cth, sth = 1.0, 0.0, 1.0, 0.0
         else:
             phi, th = att.roll, att.pitch
