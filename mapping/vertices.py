@@ -66,9 +66,9 @@ HULL_RATIO = 0.05
 PHASES = 4
 #: vertex tangents from the ring: the chord between the ring points this
 #: fraction of the ring's length before and after the vertex (at least
-#: TANGENT_MIN_SPACINGS ring spacings). Measured on the test shapes: 1 % is
-#: flat between 0.5 % and 2 % (laser noise only); wider bends the tangent
-#: at the superellipse's corners.
+#: TANGENT_MIN_SPACINGS ring spacings). Measured on the test shapes (laser
+#: noise only, seeds 0-2): 0.5 % and 1 % within a few mm of each other; 2 %
+#: is 40-60 % worse at the superellipse's corners and the peanut's waist.
 TANGENT_HALF_FRACTION = 0.01
 TANGENT_MIN_SPACINGS = 1.5
 

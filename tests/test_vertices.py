@@ -9,11 +9,11 @@ superellipse of exponent 4, a bean and a peanut, and check the figures the
 issue names. Measured, not assumed: with the position error in, the error of
 every fit sits at the data's noise floor (~0.25-0.55 m: the navigation error
 left after averaging, measured by synth.data_floor, and matched by the fit
-within a few per cent), so the ratio to the polygon cannot reach the issue's
-0.5x at these sizes (100-160 m across; the polygon's error grows with size,
+within a few per cent), so the ratio to the polygon meets the issue's 0.5x
+on only 14 of 40 flights at these sizes (100-160 m across; the polygon's error grows with size,
 the floor does not: bench/bench_mapping.py sweeps it); the geometric claim
 is checked with the position error switched off, the noisy claim at the
-measured level (see NOISY_POLY_RATIO_MAX).
+measured level over ten draws of the navigation error (see NOISY_MEAN_RATIO_MAX).
 """
 
 from __future__ import annotations
@@ -31,19 +31,30 @@ MEAN_RATIO_MAX = 0.5
 HAUSDORFF_RATIO_MAX = 0.6
 #: splinegon (20 vertices) / dense fit (200 vertices), mean error
 DENSE_RATIO_MAX = 1.3
-#: with the 0.5 m position error the polygon's error is partly noise too;
-#: measured worst over the four shapes: 0.80 (mean), 0.81 (Hausdorff), seeds 0-1
-NOISY_POLY_RATIO_MAX = 0.9
+#: independent draws of the navigation error the noisy figures are taken over
+NOISY_SEEDS = range(10)
+#: with the 0.5 m position error the polygon's error is partly noise too.
+#: Measured over seeds 0-9, splinegon / polygon mean error: median 0.67
+#: ellipse, 0.66 superellipse, 0.47 bean, 0.45 peanut; worst 0.93 (ellipse,
+#: seed 6). The issue's 0.5x is met on 14 of 40 flights.
+NOISY_MEAN_RATIO_MEDIAN_MAX = 0.72
+NOISY_MEAN_RATIO_MAX = 0.97
+#: Hausdorff: the issue's 0.6x holds on 34 of 40 flights (seed 7, the largest
+#: navigation error of the ten, and two others exceed it; worst 0.79,
+#: superellipse seed 7). With the ring's tangents; the 3-vertex-circle
+#: tangents gave worst 0.99.
+NOISY_HAUSDORFF_FLIGHTS_MET_MIN = 0.8
+NOISY_HAUSDORFF_RATIO_MAX = 0.85
 #: splinegon mean error / the data's floor (synth.data_floor: the navigation
 #: error left in a perfectly denoised mean curve), measured 0.97-1.07 over
-#: seeds 0-3: the fit is at the floor, there is nothing left to gain by fitting
-FLOOR_RATIO_MAX = 1.12
+#: seeds 0-9: the fit is at the floor, there is nothing left to gain by fitting
+FLOOR_RATIO_MAX = 1.1
 N_VERTICES = 20
 
 
-def _fit_all(name, **kw):
+def _fit_all(name, seed=0, **kw):
     sh = synth.shape_by_name(name)
-    pts = synth.all_points(synth.orbit_scans([sh], seed=0, **kw))
+    pts = synth.all_points(synth.orbit_scans([sh], seed=seed, **kw))
     sg = fit_splinegon(pts, N_VERTICES)
     v = sg.vertices
     assert np.allclose(v, select_vertices(pts, N_VERTICES))
@@ -63,13 +74,20 @@ def test_splinegon_beats_polygon_on_laser_noise(name):
 
 @pytest.mark.parametrize("name", SHAPES)
 def test_fit_with_position_error_is_near_the_dense_fit(name):
-    sh, pts, v, sg, dense = _fit_all(name)
-    ms, hs = synth.splinegon_errors(sh, sg)
-    md, _ = synth.splinegon_errors(sh, dense)
-    mp, hp = synth.polygon_errors(sh, v)
-    assert ms <= DENSE_RATIO_MAX * md, (ms, md)
-    assert ms <= NOISY_POLY_RATIO_MAX * mp, (ms, mp)
-    assert hs <= NOISY_POLY_RATIO_MAX * hp, (hs, hp)
+    mean_ratio, haus_ratio = [], []
+    for seed in NOISY_SEEDS:
+        sh, pts, v, sg, dense = _fit_all(name, seed=seed)
+        ms, hs = synth.splinegon_errors(sh, sg)
+        md = synth.boundary_errors(sh, dense.distance, n=1000)[0]   # its mean only: cheaper
+        mp, hp = synth.polygon_errors(sh, v)
+        assert ms <= DENSE_RATIO_MAX * md, (seed, ms, md)
+        mean_ratio.append(ms / mp)
+        haus_ratio.append(hs / hp)
+    mean_ratio, haus_ratio = np.array(mean_ratio), np.array(haus_ratio)
+    assert np.median(mean_ratio) <= NOISY_MEAN_RATIO_MEDIAN_MAX, mean_ratio
+    assert mean_ratio.max() <= NOISY_MEAN_RATIO_MAX, mean_ratio
+    assert np.mean(haus_ratio <= HAUSDORFF_RATIO_MAX) >= NOISY_HAUSDORFF_FLIGHTS_MET_MIN, haus_ratio
+    assert haus_ratio.max() <= NOISY_HAUSDORFF_RATIO_MAX, haus_ratio
 
 
 @pytest.mark.parametrize("name", SHAPES)
