@@ -40,6 +40,8 @@ ENTRY_CANDIDATES = 60
 #: heading candidates along the lap: the curve's tangent +/- LAP_SPREAD rad
 LAP_CANDIDATES = 21
 LAP_SPREAD = math.radians(10.0)
+#: refinement sweeps of the lap's headings (after the joint grid)
+LAP_SWEEPS = 1
 #: the curve is shaped at least this far (m) beyond the margin
 ORBIT_PAD = 1.0
 #: verification of entry and lap: sample spacing (m) and extra clearance (m)
@@ -233,7 +235,7 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
         n_legs = 3 * k + n_over
         idx = (1 + np.arange(n_legs)) % k
         chain = plan_route(tuple(est[0]), est[idx, :2], r, candidates=LAP_CANDIDATES,
-                           guess=est[idx, 2], spread=LAP_SPREAD)
+                           guess=est[idx, 2], spread=LAP_SPREAD, sweeps=LAP_SWEEPS)
         lens_legs = np.array([p.length for p in chain.paths])
         stretch = lens_legs / chords[np.arange(n_legs) % k]
         chains[dr] = (chain, k, n_over, stretch)

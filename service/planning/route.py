@@ -164,11 +164,12 @@ def optimise_headings(start, wp, radius, candidates=HEADING_CANDIDATES, refine=T
     heads = np.array([opts[i + 1][idx[i]] for i in range(n)])
     free = np.flatnonzero(np.isnan(wp[:, 2]))
     if refine and len(free):
-        heads = _refine(start, wp, heads, free, radius, width, sweeps)
+        # with a guess the headings are known to lie near it: no all-round scan
+        heads = _refine(start, wp, heads, free, radius, width, sweeps, all_round=guess is None)
     return heads
 
 
-def _refine(start, wp, heads, free, r, width, sweeps=REFINE_SWEEPS):
+def _refine(start, wp, heads, free, r, width, sweeps=REFINE_SWEEPS, all_round=True):
     """Shrinking-bracket search on each free heading, neighbours held fixed (red-black)."""
     n = len(wp)
     pos = np.vstack([np.asarray(start[:2], float)[None], wp[:, :2]])
@@ -179,7 +180,7 @@ def _refine(start, wp, heads, free, r, width, sweeps=REFINE_SWEEPS):
             if len(sel) == 0:
                 continue
             half = np.full(len(sel), width)
-            for rnd in range(REFINE_ROUNDS + 1):
+            for rnd in range(0 if all_round else 1, REFINE_ROUNDS + 1):
                 full = np.concatenate([[start[2]], heads])
                 if rnd == 0:
                     # all round first: another basin may have become the best
