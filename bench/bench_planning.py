@@ -54,7 +54,7 @@ def dubins_rows(quick):
             shortest_path(s, g, r)
         return (time.perf_counter() - t0) / n_loop
 
-    reps = 3 if quick else 7
+    reps = 5 if quick else 7
     # interleaved, best of each: the machine is shared, and a slow moment
     # should not fall on one side of the comparison only
     t_ompl = t_ompl_np = t_batch = t_scalar = math.inf
