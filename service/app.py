@@ -59,12 +59,12 @@ MAX_LAPS = 3
 ORBIT_MIN_RADIUS_FACTOR = 1.5
 #: extra orbit radius (m) while none of an obstacle has been seen; shrinks
 #: linearly to 0 as its coverage grows to 1 (the unseen side may reach further)
-ORBIT_UNSEEN_PAD_M = 40.0
+ORBIT_UNSEEN_PAD_M = 80.0
 #: below this coverage an obstacle counts as seen from one side only
 FIRST_CONTACT_COVERAGE = 0.5
 #: sim s between two checks of the orbit circle against the growing map, and
 #: the change (m) of centre or radius that makes it worth a new upload
-ORBIT_CHECK_PERIOD_S = 3.0
+ORBIT_CHECK_PERIOD_S = 1.5
 ORBIT_CHANGE_M = 10.0
 #: re-plan the orbit when the mapped boundary comes within this fraction of the standoff
 ORBIT_MIN_GAP = 0.8

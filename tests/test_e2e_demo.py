@@ -77,7 +77,8 @@ def test_demo_default_world_with_watchers(tmp_path):
         threading.Thread(target=lambda: early_lines.extend(early.stdout), daemon=True).start()
         # the late joiner comes once the map has something in it
         end = time.monotonic() + DEMO_WALL_S
-        while not any('"obstacles":[{' in x for x in early_lines) and time.monotonic() < end:
+        while not any(json.loads(x)["map"].get("obstacles") for x in list(early_lines) if x.strip()) \
+                and demo.poll() is None and time.monotonic() < end:
             time.sleep(0.2)
         late = subprocess.run([sys.executable, "-m", "service", "watch", "--zenoh-connect", ep, "--json",
                                "--duration", "0.5"], capture_output=True, text=True, timeout=60)

@@ -208,3 +208,20 @@ def test_unreachable_tcp_is_a_cli_error():
             await link.start()
 
     asyncio.run(main())
+
+
+def test_mode_tables_for_both_families():
+    from service.link import AutopilotInfo
+    from service.missions import has_home_item, mode_name, mode_number, route_from_items
+
+    plane = AutopilotInfo(1, 1, 3, 1, 129, 10, 4)        # ArduPilot, fixed wing, AUTO
+    copter = AutopilotInfo(1, 1, 3, 2, 129, 3, 4)        # ArduPilot, quad, AUTO
+    px4 = AutopilotInfo(1, 1, 12, 1, 129, (4 << 16) | (4 << 24), 4)   # PX4 AUTO.MISSION
+    assert (plane.family, copter.family, px4.family) == ("ardupilot", "ardupilot", "px4")
+    assert mode_name(plane) == "AUTO" and mode_name(copter) == "AUTO" and mode_name(px4) == "AUTO"
+    assert mode_number(plane, "RTL") == 11 and mode_number(copter, "RTL") == 6
+    assert mode_number(px4, "LOITER") == (4 << 16) | (3 << 24)
+    assert has_home_item(3) and not has_home_item(12)
+    items = _items(4)
+    # ArduPilot: item 0 is home and not part of the route; PX4: every item is
+    assert len(route_from_items(items, 3)) == 3 and len(route_from_items(items, 12)) == 4
