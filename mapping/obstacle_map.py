@@ -34,8 +34,12 @@ observation span, so the bound is its sup at ``bound_confidence`` over
 flights: sigma sqrt(2 ln(k / (1 - confidence))), k = 1 + span / correlation
 time (a union over k Rayleigh tails). The two-sided 1-D 99 % quantile
 (2.576 sigma) covers 99 % of the length only on average over flights: measured,
-the worst 1 flight in 10 then leaves 12-15 % of the boundary outside.
-An open boundary claims at least half the obstacle's size.
+the worst 1 flight in 10 then leaves 8-15 % of the boundary outside. With
+the defaults (tests/test_obstacle_map.py, seeds 0-9, four shapes): every
+flight covered, the worst using 95 % of the bound; bound / mean error 4.0-5.0
+averaged over flights, 2.5-8.7 per flight (the realized error varies 3x
+between flights, invisibly to the map). An open boundary claims at least
+half the obstacle's size.
 
 Refit is lazy: an obstacle's splinegon is rebuilt when it has gathered new
 data for ``refit_every`` scans, when its coverage grew markedly, or when it
@@ -135,7 +139,8 @@ class Obstacle:
     """One mapped obstacle (ENU m). ``splinegon`` is None until enough of it is seen.
 
     ``bound_m``: the true boundary lies within this distance of ``ring()`` along
-    at least 99 % of its length (for an open boundary, a generous bound: the
+    at least 99 % of its length, on all but 1 - ``MapConfig.bound_confidence``
+    of flights (for an open boundary, a generous bound: the
     unseen side is a guess). ``coverage``: fraction (0..1) of the angular bins
     about ``center`` that have returns.
     """

@@ -229,6 +229,8 @@ def test_add_scan_tolerates_empty_and_bad_returns_and_ignores_specks():
     ({"method": "best"}, "method"),
     ({"assoc_gate_m": float("nan")}, "assoc_gate_m"),
     ({"closed_coverage": 1.5}, "closed_coverage"),
+    ({"pos_corr_time_s": 0.0}, "pos_corr_time_s"),
+    ({"bound_confidence": 1.0}, "bound_confidence"),
 ])
 def test_bad_config_is_refused_by_name(kw, message):
     with pytest.raises(ValueError, match=message):
