@@ -211,3 +211,28 @@ def test_crowded_scenes_never_return_an_unsafe_path():
         assert_flyable(route)
     print(f"\ncrowded: {returned} planned, {raised} NoSafePath")
     assert returned >= 5 and raised >= 1
+
+
+def test_long_routes_grow_pads_leg_by_leg():
+    # ten waypoints zig-zagging through the obstacles: only the legs that
+    # fail verification get a bigger pad; every returned route is safe
+    rng = np.random.default_rng(9)
+    planned = 0
+    for _ in range(6):
+        shapes, _ = scene(rng)
+        wps = []
+        while len(wps) < 10:
+            p = rng.uniform([-700, 0], [700, 1600])
+            if all(o.distance(p[None])[0] > MARGIN + RADIUS and not o.contains(p[None])[0] for o in shapes):
+                wps.append(p)
+        wps = np.array(sorted(wps, key=lambda p: p[1]))
+        try:
+            route = plan_safe_path((0.0, -100.0, math.pi / 2), wps, [resample(s.boundary) for s in shapes],
+                                   RADIUS, MARGIN)
+        except NoSafePath:
+            continue
+        planned += 1
+        assert true_clearance(route, shapes) >= MARGIN + CHECK_STEP / 2
+        assert_flyable(route)
+        assert len(route.meta["pads_m"]) == len(wps)
+    assert planned >= 4

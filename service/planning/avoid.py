@@ -10,14 +10,15 @@ point which will by pass the obstacle").
 
 How:
 
-1. The direct route (free headings chosen jointly, route.py) is tried first.
-2. Otherwise each obstacle is wrapped in a convex K-gon: the half-planes of
-   its support function in K directions, pushed out by margin + pad. A
-   visibility graph over the K-gons' vertices is searched lazily (A*, edges
-   tested only when a node is expanded) for the shortest polyline of every
-   blocked leg; its vertices become free-heading waypoints and the whole
-   route is re-planned through them. The pad (room for the turns) grows
-   until the route verifies.
+1. A leg whose straight line keeps the margin is first flown directly
+   (free headings chosen jointly along the whole route, route.py).
+2. Where a leg is blocked each obstacle is wrapped in a convex K-gon: the
+   half-planes of its support function in K directions, pushed out by
+   margin + pad. A visibility graph over the K-gons' vertices is searched
+   lazily (A*, edges tested only when a node is expanded) for the shortest
+   polyline of the leg; its vertices become free-heading waypoints and the
+   whole route is re-planned through them. The pad (room for the turns)
+   grows, leg by leg, on the legs where the verification finds a fault.
 3. Every candidate is verified before it is returned: the route is sampled
    every ``check_step`` m and each sample must lie outside every obstacle
    and at least ``margin + check_step / 2 + CHECK_CUSHION`` from its ring
@@ -57,6 +58,8 @@ PADS = (0.15, 0.4, 0.8, 1.5)
 #: refinement sweeps of the route's free headings (route.py uses 3 off-line;
 #: online one sweep after the joint grid gives nearly the same length)
 AVOID_SWEEPS = 1
+#: candidate routes verified at most (each leg's pad grows where it failed)
+MAX_ATTEMPTS = 8
 #: spacing (m) of the probe along the straight legs before the direct route
 LEG_PROBE_STEP = 2.0
 #: samples this far (m) beyond the margin of an obstacle's bounding box are
@@ -316,22 +319,40 @@ class _Graph:
         return path[::-1]
 
 
-def _bypass_points(start_xy, wp_xy, prep, offset, supports):
-    # the graph's nodes sit just outside their own polygon
-    polys_nodes = []
-    for h0 in supports:
-        u, h, _ = _kgon(h0, offset)
-        _, _, v = _kgon(h0, offset + NODE_EPS)
-        polys_nodes.append((u, h, v))
-    graph = _Graph(polys_nodes)
-    pts = [np.asarray(start_xy, float)] + [w for w in wp_xy]
-    legs = []
-    for i in range(len(wp_xy)):
-        mid = graph.shortest(pts[i], pts[i + 1])
-        if mid is None:
-            return None
-        legs.append(mid)
-    return legs
+def _sample_with_index(route, step):
+    """Samples of every path of a route (every <= step m) and the index of the path each belongs to."""
+    pts, idx = [], []
+    for k, p in enumerate(route.paths):
+        q = p.sample(step)[:, :2]
+        pts.append(q)
+        idx.append(np.full(len(q), k))
+    return np.vstack(pts), np.concatenate(idx)
+
+
+def _violations(pts, prep, need):
+    """(bad mask (K,), smallest distance m, its obstacle): samples inside an obstacle or nearer than need."""
+    import shapely
+
+    bad = np.zeros(len(pts), bool)
+    worst, who = math.inf, -1
+    band = need + SIMPLIFY_TOL + REPORT_BAND
+    for ob in prep:
+        near = np.flatnonzero(np.all((pts >= ob.lo - band) & (pts <= ob.hi + band), axis=1))
+        if len(near) == 0:
+            continue
+        q = pts[near]
+        d = ob.distance(q) - SIMPLIFY_TOL
+        doubt = d < need
+        if doubt.any():
+            d[doubt] = ob.distance(q[doubt], exact=True)
+        inside = shapely.contains_xy(ob.polygon, q[:, 0], q[:, 1])
+        d = np.where(inside, -d, d)
+        hit = d < need
+        bad[near[hit]] = True
+        k = int(np.argmin(d))
+        if d[k] < worst:
+            worst, who = float(d[k]), ob.index
+    return bad, worst, who
 
 
 def _densify(poly, step):
@@ -406,38 +427,71 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
             raise NoSafePath("every waypoint lies within margin of an obstacle", dropped=dropped)
     else:
         dropped = []
+    if not prep:
+        route = plan_route(s, wp, r, sweeps=AVOID_SWEEPS)
+        route.meta.update(clearance_m=math.inf, bypass_points=0, pad_m=0.0, attempts=1, dropped=dropped)
+        return route
+    need = m + 0.5 * check_step + CHECK_CUSHION
+    supports = [_support(ob.ring) for ob in prep]
+    graphs = {}
+
+    def graph(level):
+        if level not in graphs:
+            offset = m + pads[level] * r
+            graphs[level] = _Graph([(u, h, _kgon(h0, offset + NODE_EPS)[2])
+                                    for h0 in supports for (u, h, _) in [_kgon(h0, offset)]])
+        return graphs[level]
+
+    ends = [start_xy] + [w[:2] for w in wp]
+    n = len(wp)
+    # per leg: -1 flies it directly, k >= 0 bypasses with pads[k]. A leg
+    # starts direct when its straight line keeps the margin (the Dubins
+    # route through the same points hugs it), and each leg on which the
+    # verification finds a violation moves to the next pad.
+    level = [-1 if _check_points(_densify(np.array([ends[i], ends[i + 1]]), LEG_PROBE_STEP), prep, m)[0]
+             else 0 for i in range(n)]
+    mids = [None] * n
+
+    def bypass(i):
+        while level[i] >= 0:
+            mid = graph(level[i]).shortest(ends[i], ends[i + 1])
+            if mid is not None:
+                return mid
+            if level[i] + 1 >= len(pads):
+                return None
+            level[i] += 1
+        return []
+
     attempts = 0
     last = (math.nan, None)
-    # the direct route is worth planning only if the straight legs keep the
-    # margin: when they do not, the Dubins route through the same points
-    # (which hugs them) almost never does
-    legs_xy = np.vstack([start_xy[None], wp[:, :2]])
-    if not prep or _check_points(_densify(legs_xy, LEG_PROBE_STEP), prep, m)[0]:
-        direct = plan_route(s, wp, r, sweeps=AVOID_SWEEPS)
-        attempts += 1
-        ok, clr, _ = check_route(direct, prep, m, check_step) if prep else (True, math.inf, -1)
-        if ok:
-            direct.meta.update(clearance_m=clr, bypass_points=0, pad_m=0.0, attempts=attempts, dropped=dropped)
-            return direct
-        last = (clr, None)
-    supports = [_support(ob.ring) for ob in prep]
-    for pad in pads:
-        offset = m + pad * r
-        legs = _bypass_points(start_xy, wp[:, :2], prep, offset, supports)
-        if legs is None:
-            continue
-        rows = []
-        for w, mid in zip(wp, legs):
+    for i in range(n):
+        mids[i] = bypass(i)
+    while attempts < MAX_ATTEMPTS:
+        if any(x is None for x in mids):
+            break
+        rows, leg_of_path = [], []
+        for i, (w, mid) in enumerate(zip(wp, mids)):
             rows.extend([[p[0], p[1], np.nan] for p in mid])
             rows.append(list(w))
-        pts = np.array(rows, float)
-        route = plan_route(s, pts, r, sweeps=AVOID_SWEEPS)
+            leg_of_path.extend([i] * (len(mid) + 1))
+        route = plan_route(s, np.array(rows, float), r, sweeps=AVOID_SWEEPS)
         attempts += 1
-        ok, clr, who = check_route(route, prep, m, check_step)
-        if ok:
-            route.meta.update(clearance_m=clr, bypass_points=int(sum(len(x) for x in legs)),
-                              pad_m=pad * r, attempts=attempts, dropped=dropped)
+        pts, idx = _sample_with_index(route, check_step)
+        bad, clr, who = _violations(pts, prep, need)
+        if not bad.any():
+            route.meta.update(clearance_m=clr, bypass_points=int(sum(len(x) for x in mids)),
+                              pad_m=max((pads[k] * r for k in level if k >= 0), default=0.0),
+                              attempts=attempts, dropped=dropped, pads_m=[pads[k] * r if k >= 0 else 0.0
+                                                                        for k in level])
             return route
         last = (clr, who)
+        moved = False
+        for i in sorted({leg_of_path[p] for p in np.unique(idx[bad])}):
+            if level[i] + 1 < len(pads):
+                level[i] += 1
+                mids[i] = bypass(i)
+                moved = True
+        if not moved:
+            break
     raise NoSafePath("no candidate route kept the margin", attempts=attempts, worst_clearance_m=last[0],
                      obstacle=last[1], margin_m=m)
