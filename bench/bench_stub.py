@@ -53,9 +53,13 @@ def _drain_tcp(port, stop, parse=False):
     s.close()
 
 
-def speedup(seconds: float, parse: bool, requested: float = 0.0) -> float:
-    """Sim seconds per wall second with one TCP client reading everything."""
-    with running(world("default"), speedup=requested) as sim:
+def speedup(seconds: float, parse: bool, requested: float = 0.0, start=None) -> float:
+    """Sim seconds per wall second with one TCP client reading everything (``start``: ENU m)."""
+    w = world("default")
+    if start is not None:
+        import dataclasses
+        w = dataclasses.replace(w, vehicle=dataclasses.replace(w.vehicle, start=tuple(start)))
+    with running(w, speedup=requested) as sim:
         stop = threading.Event()
         th = threading.Thread(target=_drain_tcp, args=(sim.ports[0], stop, parse), daemon=True)
         th.start()
@@ -131,6 +135,9 @@ def run(quick: bool = False) -> list[dict]:
     rows.append(_row("max sustained speedup, 1 TCP client decoding every message with pymavlink",
                      round(speedup(secs, parse=True), 1), "x", "",
                      "the client's decoding shares the 2 cores"))
+    rows.append(_row("max sustained speedup loitering beside the bean (laser busiest)",
+                     round(speedup(secs, parse=False, start=(100.0, 740.0)), 1), "x", ">= 50",
+                     "1 TCP client reading raw bytes; every ray within range of the 4096-point ring"))
     rows.append(_row("achieved speedup at --speedup 50", round(speedup(secs, parse=False, requested=50.0), 1),
                      "x", "50", "paced sim clock"))
     fast, exact = laser_cost(200 if quick else 1000)

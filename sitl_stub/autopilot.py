@@ -129,6 +129,7 @@ class MissionUpload:
     last_tx: float = 0.0
     last_progress: float = 0.0
     retries: int = 0
+    peer: tuple = (0, 0)                 # (system, component) of the uploading client
 
 
 class NavTarget:
