@@ -1,10 +1,25 @@
 """``splinegon serve``: the service against a live autopilot, one asyncio loop.
 
 telemetry (link) -> TelemetryDecoder -> Pipeline (EKF + ObstacleMap) ->
-planner (orbit an unclosed obstacle, else a safe Dubins path through the rest
-of the route) -> MissionRaw upload in flight + set current -> exclusion fences
-for the mapped obstacles; map/state/mission/events on zenoh; the map and the
+planner -> MissionRaw upload in flight + set current -> exclusion fences for
+the mapped obstacles; map/state/mission/events on zenoh; the map and the
 route progress persisted atomically in ``--state-dir``.
+
+The flight logic, in modes:
+
+- ``route``: a safe Dubins path (service.planning.plan_safe_path, margin +
+  tracking allowance + the map's bound) from just ahead of the vehicle
+  through the rest of the route, sampled into waypoints and uploaded.
+- ``orbit``: an obstacle found and not closed: a NAV_LOITER_UNLIM about the
+  mapper's centre of it, radius = farthest mapped point + standoff + a pad
+  for the side not yet seen (shrinking with coverage). The autopilot flies
+  the circle itself (a 2-item upload, quick even at 10x real time); the
+  circle is re-planned when the mapped boundary nears it; after closing,
+  ORBIT_AFTER_CLOSE_S more, then back to ``route``.
+- ``hold``: no safe path: loiter clear of the nearest obstacle, retry.
+
+A plan is checked again right before upload (the first legs from where the
+vehicle is then); a stale one is dropped and re-planned.
 
 Times: the service's clock is the messages' own (sim seconds when the
 autopilot is the stub); only link-loss detection, throttles and latency
@@ -12,9 +27,11 @@ figures use the wall clock (``time.monotonic``).
 
 What never stalls the loop: telemetry comes from the link's bounded queue
 (drop-oldest, counted), zenoh puts drop under congestion, MAVSDK calls run in
-its executor, planning runs in a worker thread on copies of the obstacle
-rings, and state files are written at most every ``PERSIST_INTERVAL_S``
-wall seconds except on structural map events.
+its executor (no MAVSDK subscription is used: MAVSDK's asyncio subscriptions
+queue without bound; mission progress comes from pymavlink's MISSION_CURRENT),
+planning runs in a worker process on copies of the obstacle rings, and state
+files are written at most every ``PERSIST_INTERVAL_S`` wall seconds except on
+structural map events.
 """
 
 from __future__ import annotations
@@ -51,8 +68,6 @@ PLAN_LEAD_S = 1.5
 PLAN_LEAD_MAX_S = 15.0
 #: messages handled per loop turn before zenoh and the planner get their turn
 DRAIN_BATCH = 4000
-#: items from the end of an orbit mission at which the next lap is planned
-ORBIT_REPLAN_ITEMS = 3
 #: laps around one obstacle before the service gives up closing it
 MAX_LAPS = 3
 #: the orbit circle's radius is at least this many planning turn radii
@@ -218,7 +233,6 @@ class Service:
         self.restored = False
         self._state_path: Path | None = None
         self._replan = None  # asyncio.Event, made inside the running loop
-        self._laps: dict = {}
         self._orbit = None  # (centre, radius, sim t of the first orbit upload)
         self._last_orbit_check = -math.inf
         self._retry_at = None
@@ -1120,40 +1134,6 @@ PLANNING = _PlanningApi()
 def _planning_missing() -> str:
     """The names the planner does not (yet) provide, comma-separated; "" when complete."""
     return ", ".join(n for n in _PLANNING_API if not hasattr(PLANNING, n))
-
-
-def orbit_points(pose, ring, standoff: float, radius: float, sagitta: float) -> np.ndarray:
-    """One lap around an obstacle at ``standoff`` from its ring, as mission points.
-
-    A stand-in while ``service.planning`` has no ``orbit``: the ring inflated
-    by ``standoff`` (shapely buffer: its curvature radius is >= standoff
-    everywhere), flown in the sense that matches the vehicle's heading,
-    entered at the point with the shortest Dubins path from ``pose`` (ENU m,
-    rad), sampled so that chords stay within ``sagitta`` m of a circle of
-    ``radius`` m, and closed with a quarter lap of overlap so the laser sees
-    where it started. Row 0 is ``pose``'s position. ENU m.
-    """
-    from shapely.geometry import LineString, Polygon
-
-    planning = PLANNING
-    ring = np.asarray(ring, float)
-    poly = Polygon(ring).buffer(0).buffer(float(standoff), quad_segs=16)
-    lap = LineString(poly.exterior.coords)
-    step = max(5.0, 2.0 * math.sqrt(max(1e-6, 2.0 * max(radius, standoff) * sagitta)))
-    n = max(12, int(math.ceil(lap.length / step)))
-    pts = np.asarray([lap.interpolate(i * lap.length / n).coords[0] for i in range(n)])
-    x, y, th = (float(v) for v in pose[:3])
-    d = np.diff(np.vstack([pts, pts[:1]]), axis=0)
-    tang = np.arctan2(d[:, 1], d[:, 0])
-    if float(np.mean(np.cos(tang - th)[np.argsort(np.hypot(pts[:, 0] - x, pts[:, 1] - y))[:3]])) < 0:
-        pts = pts[::-1]
-        d = np.diff(np.vstack([pts, pts[:1]]), axis=0)
-        tang = np.arctan2(d[:, 1], d[:, 0])
-    starts = np.tile([x, y, th], (n, 1))
-    goals = np.column_stack([pts, tang])
-    k = int(np.argmin(planning.path_lengths(starts, goals, radius)))
-    order = [(k + i) % n for i in range(n + n // 4 + 1)]
-    return np.vstack([[x, y], pts[order]])
 
 
 def _set_map(est, om) -> None:
