@@ -59,19 +59,27 @@ def speed_rows(quick):
                      f"fit / hull = {t_fit / t_hull:.2f} (goal <= 1)"))
     rows.append(_row("shapely concave_hull, same points (ratio=0.3)", round(t_hull3, 2), "ms", "",
                      f"fit / hull = {t_fit / t_hull3:.2f}"))
-    # one incremental update: a 72-sector scan into the map, over a whole lap
+    # one incremental update: a 72-sector scan into the map, over a whole lap.
+    # The refit is lazy (done when the map is read): timed here is add_scan
+    # plus a read of ``obstacles`` after every scan, the live service's worst
+    # case; a replay reads once at the end and pays add_scan alone
     scans = synth.orbit_scans([sh], seed=1, laps=2.2)
     om = ObstacleMap()
-    ts, refit = [], []
+    ts, refit, t_add = [], [], []
     for s in scans:
         v = om.obstacles[0].splinegon if om.obstacles else None
         t = time.perf_counter()
         om.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
+        t1 = time.perf_counter()
+        obs = om.obstacles
         ts.append(time.perf_counter() - t)
-        refit.append(bool(om.obstacles) and om.obstacles[0].splinegon is not v)
-    ts, refit = 1e3 * np.array(ts), np.array(refit)
+        t_add.append(t1 - t)
+        refit.append(bool(obs) and obs[0].splinegon is not v)
+    ts, refit, t_add = 1e3 * np.array(ts), np.array(refit), 1e3 * np.array(t_add)
     rows.append(_row("ObstacleMap.add_scan, 72-sector scan, mean incl. refits", round(float(ts.mean()), 3),
-                     "ms", "<= 1", f"{len(ts)} scans, {int(refit.sum())} refits"))
+                     "ms", "<= 1", f"{len(ts)} scans, {int(refit.sum())} refits, map read after each scan"))
+    rows.append(_row("ObstacleMap.add_scan alone (refits deferred), mean", round(float(t_add.mean()), 3),
+                     "ms", "", "what a replay pays per scan (it reads the map once, at the end)"))
     rows.append(_row("ObstacleMap.add_scan without a refit, median", round(float(np.median(ts[~refit])), 3),
                      "ms", "<= 1", f"p95 {np.percentile(ts[~refit], 95):.3f} ms"))
     rows.append(_row("ObstacleMap.add_scan with a refit, median", round(float(np.median(ts[refit])), 3),

@@ -190,6 +190,9 @@ class _Track:
         self.scans_since_fit = 0
         self.coverage_at_fit = 0.0
         self.dirty = False
+        self.fit_due = False         # a refit was called for; done when the map is read
+        self._ring = None            # cached samples(); None when the bins changed
+        self._ring_r = None          # (ring, its radius about the centre) for association
 
     # -- bins --------------------------------------------------------------
     def bin_of(self, pts):
@@ -199,18 +202,29 @@ class _Track:
         return np.minimum(((th + np.pi) * (nb / (2 * np.pi))).astype(int), nb - 1), rel
 
     def add(self, pts, sig2):
-        b, rel = self.bin_of(pts)
         nb = len(self.n)
-        self.n += np.bincount(b, minlength=nb)
-        self.sx += np.bincount(b, weights=rel[:, 0], minlength=nb)
-        self.sy += np.bincount(b, weights=rel[:, 1], minlength=nb)
-        self.ss += np.bincount(b, weights=sig2, minlength=nb)
-        u = np.arctan2(rel[:, 1], rel[:, 0]) - (-np.pi + (b + 0.5) * (2 * np.pi / nb))
+        rel = pts - self.center
+        th = np.arctan2(rel[:, 1], rel[:, 0])
+        b = np.minimum(((th + np.pi) * (nb / (2 * np.pi))).astype(int), nb - 1)
+        u = th - (-np.pi + (b + 0.5) * (2 * np.pi / nb))
         r = np.hypot(rel[:, 0], rel[:, 1])
-        for i, wgt in enumerate((None, u, u * u, r, r * r, u * r)):
-            self.mom[i] += np.bincount(b, weights=wgt, minlength=nb)
+        k = len(b)
+        # all ten per-bin sums in one bincount: row i of w goes to bins i * nb + b
+        w = np.empty((10, k))
+        w[0] = 1.0
+        w[1], w[2], w[3] = rel[:, 0], rel[:, 1], sig2
+        w[4] = 1.0
+        w[5], w[6], w[7], w[8], w[9] = u, u * u, r, r * r, u * r
+        idx = (b[None, :] + (nb * np.arange(10))[:, None]).ravel()
+        sums = np.bincount(idx, weights=w.ravel(), minlength=10 * nb).reshape(10, nb)
+        self.n += sums[0]
+        self.sx += sums[1]
+        self.sy += sums[2]
+        self.ss += sums[3]
+        self.mom += sums[4:]
         self.n_meas += len(pts)
         self.dirty = True
+        self._ring = None
 
     def scatter_var(self):
         """Variance (m^2) of single returns across the boundary about their bin's
@@ -235,8 +249,16 @@ class _Track:
         return float(np.median(var))
 
     def samples(self):
-        ok = self.n > 0
-        return self.center + np.stack([self.sx[ok], self.sy[ok]], 1) / self.n[ok, None]
+        # cached: association reads every track's ring for every cluster
+        if self._ring is None:
+            ok = self.n > 0
+            r = np.empty((int(np.count_nonzero(ok)), 2))
+            nk = self.n[ok]
+            r[:, 0] = self.center[0] + self.sx[ok] / nk
+            r[:, 1] = self.center[1] + self.sy[ok] / nk
+            r.flags.writeable = False
+            self._ring = r
+        return self._ring
 
     def coverage(self):
         return float(np.count_nonzero(self.n) / len(self.n))
@@ -265,6 +287,7 @@ class _Track:
         occ = self.n > 0
         if not occ.any():
             self.center = np.asarray(new_center, float).copy()
+            self._ring = None
             return
         pos = np.full((nb, 2), np.nan)
         pos[occ] = self.samples()
@@ -288,6 +311,7 @@ class _Track:
         self.sx = np.bincount(bi, weights=rel[:, 0] * w, minlength=nb)
         self.sy = np.bincount(bi, weights=rel[:, 1] * w, minlength=nb)
         self.ss = np.bincount(bi, weights=ws, minlength=nb)
+        self._ring = None
 
     def absorb(self, other: "_Track"):
         ok = other.n > 0
@@ -300,6 +324,7 @@ class _Track:
         self.sy += np.bincount(b, weights=rel[:, 1] * n, minlength=nb)
         self.ss += np.bincount(b, weights=ss, minlength=nb)
         self.mom[:] = 0.0
+        self._ring = None
         self.n_meas += other.n_meas
         self.n_seen += other.n_seen
         self.look += other.look
@@ -312,8 +337,9 @@ class _Track:
         s = self.samples()
         if len(s) < 3:
             return
-        c = _behind(s, self.look)
-        if self.coverage() > 0.5:
+        if self.coverage() <= 0.5:
+            c = _behind(s, self.look)
+        else:
             # area centroid of the ring: the mean of the bin points leans
             # towards the side the bins crowd on
             c = s.mean(axis=0)
@@ -338,11 +364,16 @@ class _Track:
 
     # -- fit ---------------------------------------------------------------
     def fit(self, cfg: MapConfig):
-        ok = self.n > 0
-        ring = self.samples()
         self.scans_since_fit = 0
         self.coverage_at_fit = self.coverage()
         self.dirty = False
+        self.fit_splinegon(cfg)
+
+    def fit_splinegon(self, cfg: MapConfig):
+        """The splinegon and bound from the bins as they are now (no cadence bookkeeping)."""
+        ok = self.n > 0
+        ring = self.samples()
+        self.fit_due = False
         if len(ring) < cfg.min_fit_bins:
             return
         try:
@@ -391,9 +422,12 @@ class ObstacleMap:
         """
         cfg = self.config
         pts = np.asarray(points, float).reshape(-1, 2)
-        sig = np.broadcast_to(np.asarray(sigma, float), (len(pts),))
-        good = np.all(np.isfinite(pts), axis=1) & np.isfinite(sig)
-        pts, sig = pts[good], sig[good]
+        sig = np.asarray(sigma, float)
+        if sig.shape != (len(pts),):
+            sig = np.broadcast_to(sig, (len(pts),))
+        good = np.isfinite(pts[:, 0]) & np.isfinite(pts[:, 1]) & np.isfinite(sig)
+        if not good.all():
+            pts, sig = pts[good], sig[good]
         self.n_scans += 1
         events: list[MapEvent] = []
         touched: set[int] = set()
@@ -457,13 +491,21 @@ class ObstacleMap:
             if len(s) == 0:
                 continue
             # cheap reject by the bounding circle of the ring
-            r = float(np.max(np.hypot(*(s - tr.center).T)))
-            dc = np.hypot(*(cp - tr.center).T)
-            if dc.min() > r + gate:
+            cx, cy = tr.center
+            if tr._ring_r is None or tr._ring_r[0] is not s:
+                tr._ring_r = (s, float(np.sqrt(np.max((s[:, 0] - cx) ** 2 + (s[:, 1] - cy) ** 2))))
+            r = tr._ring_r[1]
+            dc2 = np.min((cp[:, 0] - cx) ** 2 + (cp[:, 1] - cy) ** 2)
+            if dc2 > (r + gate) ** 2:
                 continue
-            d2 = ((cp[:, None, :] - s[None, :, :]) ** 2).sum(-1).min()
-            if d2 <= gate * gate or (tr.splinegon is not None and tr.splinegon.contains(cp).any()):
-                hits.append((float(d2), tr.id))
+            dx = cp[:, 0, None] - s[None, :, 0]
+            dy = cp[:, 1, None] - s[None, :, 1]
+            d2 = float(np.min(dx * dx + dy * dy))
+            # returns inside the ring of bin means belong to it however far from it
+            # (the ring, not the splinegon: association must not depend on when
+            # the map was last read, see ``fit_due``)
+            if d2 <= gate * gate or (len(s) >= 3 and _in_ring(cp, s).any()):
+                hits.append((d2, tr.id))
         return [tid for _, tid in sorted(hits)]
 
     def _merge(self, keep: int, other: int):
@@ -488,12 +530,17 @@ class ObstacleMap:
         # bin or two; the boundary was still observed)
         tr.closed = tr.closed or (cov >= cfg.closed_coverage and
                                   tr.max_gap_bins() * 360.0 / cfg.n_bins <= cfg.closed_max_gap_deg)
-        if (tr.splinegon is None or tr.scans_since_fit >= cfg.refit_every
+        if ((tr.splinegon is None and not tr.fit_due) or tr.scans_since_fit >= cfg.refit_every
                 or cov - tr.coverage_at_fit >= cfg.refit_coverage_step
                 or tr.closed != was_closed):
-            had = tr.splinegon is not None
-            tr.fit(cfg)
-            if tr.splinegon is not None:
+            # lazy refit: the cadence is kept here, the fit itself (~3 ms, most of
+            # the map's cost) waits until someone reads the map (``obstacles``,
+            # ``refit``); a replay reads it once, at the end
+            tr.scans_since_fit = 0
+            tr.coverage_at_fit = cov
+            tr.dirty = False
+            if len(tr.samples()) >= cfg.min_fit_bins:
+                tr.fit_due = True
                 ev.append(MapEvent("obstacle_updated", tid, t))
         if tr.closed and not was_closed:
             ev.append(MapEvent("boundary_closed", tid, t))
@@ -503,7 +550,7 @@ class ObstacleMap:
         """Refit every obstacle with unfitted data now (e.g. at the end of a flight)."""
         changed = False
         for tr in self._tracks.values():
-            if tr.dirty:
+            if tr.dirty or tr.fit_due:
                 tr.fit(self.config)
                 changed = True
         if changed:
@@ -516,6 +563,9 @@ class ObstacleMap:
         by id; cached until the next change."""
         if self._cache is not None and self._cache[0] == self.version:
             return self._cache[1]
+        for tr in self._tracks.values():
+            if tr.fit_due and tr.n_seen >= self.config.confirm_scans:
+                tr.fit_splinegon(self.config)
         out = [Obstacle(tr.id, tr.closed, tr.splinegon, tr.bound, tr.n_meas, tr.coverage(),
                         (float(tr.center[0]), float(tr.center[1])), tr.samples())
                for tr in sorted(self._tracks.values(), key=lambda x: x.id)
@@ -565,6 +615,7 @@ class ObstacleMap:
                     if arr.shape != (cfg.n_bins,):
                         raise ValueError(f"track {tr.id}: '{k}' must have {cfg.n_bins} bins")
                     setattr(tr, k, arr)
+                tr._ring = None
                 mom = np.asarray(td.get("mom", np.zeros((6, cfg.n_bins))), float)
                 if mom.shape != (6, cfg.n_bins):
                     raise ValueError(f"track {tr.id}: 'mom' must be 6 x {cfg.n_bins} bins")
@@ -586,6 +637,17 @@ class ObstacleMap:
 
 def _unit(v) -> np.ndarray:
     return v / np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-12)[:, None]
+
+
+def _in_ring(pts, ring) -> np.ndarray:
+    """Which of ``pts`` (K, 2) lie inside the closed polygon ``ring`` (M, 2) (crossing number)."""
+    x0, y0 = ring[:, 0], ring[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    px, py = pts[:, 0, None], pts[:, 1, None]
+    up = (y0 <= py) != (y1 <= py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
+    return np.count_nonzero(up & (px < xc), axis=1) % 2 == 1
 
 
 def _behind(pts, look) -> np.ndarray:

@@ -27,6 +27,7 @@ import io
 import json
 import math
 import os
+import struct
 import sys
 import time
 from collections import Counter
@@ -43,6 +44,11 @@ __all__ = ["main", "parse_origin", "read_log", "replay", "DecodeReport"]
 TLOG_STAMP_BYTES = 8
 #: refresh the progress display every this many messages
 PROGRESS_EVERY = 4096
+#: ... (fast reader) every this many bytes
+PROGRESS_BYTES = 1 << 18
+#: a resync point must carry a tlog stamp this close to the last good one, s
+#: (pymavlink's scan_timestamp uses the same three days)
+RESYNC_MAX_DT_S = 3 * 24 * 3600.0
 #: reader exceptions in a row at one file position before the rest is given up
 MAX_STUCK_ERRORS = 100
 
@@ -91,12 +97,135 @@ def parse_origin(text: str | None):
     return lat, lon, alt
 
 
-def read_log(path, sink, progress=None) -> DecodeReport:
+def read_log(path, sink, progress=None, *, reader: str = "fast") -> DecodeReport:
     """Decode every packet of the .tlog at ``path``; call ``sink(msg)`` for each good one.
 
     ``progress(bytes_read, file_bytes)`` is called now and then. Returns the
-    ``DecodeReport``.
+    ``DecodeReport``. ``reader``: ``"fast"`` (default) frames the tlog records
+    itself and hands each packet to pymavlink's ``MAVLink.decode`` (CRC checked,
+    the same message objects); ``"pymavlink"`` reads through
+    ``mavutil.mavlink_connection(...).recv_msg`` byte-stream parsing (about 2.5x
+    slower; kept for comparison, bench/bench_replay.py).
     """
+    if reader == "fast":
+        return _read_log_fast(Path(path), sink, progress)
+    if reader != "pymavlink":
+        raise ValueError(f"read_log: reader must be 'fast' or 'pymavlink', got {reader!r}")
+    return _read_log_mavutil(Path(path), sink, progress)
+
+
+def _v2_dialect():
+    from pymavlink import mavutil
+
+    # the MAVLink 2 module of mavutil's dialect decodes MAVLink 1 packets too
+    import importlib
+
+    return importlib.import_module(f"pymavlink.dialects.v20.{mavutil.current_dialect}")
+
+
+def _read_log_fast(path: Path, sink, progress) -> DecodeReport:
+    """tlog framing done here: [8-byte big-endian usec][packet], repeated.
+
+    A record whose packet does not decode (bad marker, length, CRC) starts a
+    resync: the next offset whose packet decodes and whose timestamp lies
+    within ``RESYNC_MAX_DT_S`` of the last good one (pymavlink's
+    scan_timestamp rule) is taken; the bytes in between count as one run of
+    bad data. The per-byte state machine, the per-message bookkeeping of
+    mavutil (copies of every instanced message, timestamps from the wall
+    clock) and the index mavmmaplog builds of the whole file first are what
+    this saves.
+    """
+    dialect = _v2_dialect()
+    mav = dialect.MAVLink(None)
+    decode = mav.decode
+    MAVError = dialect.MAVError
+    rep = DecodeReport(str(path), file_bytes=path.stat().st_size)
+    t0 = time.perf_counter()
+    data = path.read_bytes()
+    size = len(data)
+    types: Counter = Counter()
+    n = 0
+    good_bytes = 0
+    last_stamp = None
+    next_progress = PROGRESS_BYTES
+
+    def packet_at(ofs):
+        """(message, end offset) of the record at ``ofs``, or None if it is not a good one."""
+        p = ofs + TLOG_STAMP_BYTES
+        if p + 1 >= size:
+            return None
+        mk = data[p]
+        if mk == 0xFD:
+            if p + 10 > size:
+                return None
+            end = p + data[p + 1] + 12 + (13 if data[p + 2] & 1 else 0)
+        elif mk == 0xFE:
+            end = p + data[p + 1] + 8
+        else:
+            return None
+        if end > size:
+            return None
+        try:
+            return decode(bytearray(data[p:end])), end
+        except (MAVError, ValueError, TypeError, IndexError, struct.error):
+            return None
+
+    ofs = 0
+    while ofs + TLOG_STAMP_BYTES < size:
+        got = packet_at(ofs)
+        if got is None:
+            # resync: the next record start that decodes with a plausible stamp
+            q = ofs + 1
+            while True:
+                i1 = data.find(b"\xfd", q + TLOG_STAMP_BYTES)
+                i2 = data.find(b"\xfe", q + TLOG_STAMP_BYTES)
+                cands = [i for i in (i1, i2) if i >= 0]
+                if not cands:
+                    break
+                q = min(cands) - TLOG_STAMP_BYTES
+                if last_stamp is None or abs(_stamp(data, q) - last_stamp) <= RESYNC_MAX_DT_S:
+                    got = packet_at(q)
+                    if got is not None:
+                        break
+                q += 1
+            if got is None:
+                # nothing decodable after ``ofs``: a truncated last packet or junk
+                rep.tail_bytes = size - ofs
+                break
+            rep.bad_data += 1
+            rep.bad_data_bytes += q - ofs
+            ofs = q
+        msg, end = got
+        last_stamp = _stamp(data, ofs)
+        msg._timestamp = last_stamp
+        good_bytes += end - ofs
+        ofs = end
+        if msg.get_type() == "BAD_DATA":
+            continue
+        n += 1
+        types[msg.get_type()] += 1
+        sink(msg)
+        if progress is not None and ofs >= next_progress:
+            progress(ofs, size)
+            next_progress = ofs + PROGRESS_BYTES
+    if 0 < size - ofs <= TLOG_STAMP_BYTES:
+        rep.tail_bytes = size - ofs
+    rep.messages = n
+    rep.types = dict(types)
+    rep.bytes_skipped = max(0, rep.file_bytes - good_bytes)
+    rep.wall_s = time.perf_counter() - t0
+    if progress is not None:
+        progress(rep.file_bytes, rep.file_bytes)
+    return rep
+
+
+def _stamp(data, ofs) -> float:
+    """The tlog record stamp at ``ofs`` (s since the epoch)."""
+    return int.from_bytes(data[ofs:ofs + TLOG_STAMP_BYTES], "big") * 1e-6
+
+
+def _read_log_mavutil(path: Path, sink, progress=None) -> DecodeReport:
+    """``read_log`` through mavutil's byte-stream parser (the reference reader)."""
     from pymavlink import mavutil
 
     path = Path(path)
