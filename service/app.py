@@ -85,7 +85,7 @@ ORBIT_CHANGE_M = 10.0
 ORBIT_MIN_GAP = 0.8
 MAV_CMD_NAV_LOITER_UNLIM = 17
 #: vertices per exclusion polygon (each one fence-protocol item)
-FENCE_MAX_VERTICES = 12
+FENCE_MAX_VERTICES = 8
 #: m added to the margin when planning: the autopilot flies chords between the
 #: sampled points and overshoots their corners (measured: 0.6 m inside a 20 m
 #: margin on the default world without it)

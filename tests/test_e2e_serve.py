@@ -33,6 +33,8 @@ WORLD = Path(__file__).with_name("e2e_worlds") / "small_circle_bean.toml"
 #: sim/wall: fast, yet slow enough that a 10 s cut lasts 1 s wall (> the link timeout)
 SPEEDUP = 10.0
 LINK_CUT = (130.0, 10.0)   # sim s: start, duration
+#: a real obstacle, orbited, holds thousands of returns (measured 7000-18000)
+REAL_TRACK_RETURNS = 1000
 #: wall s allowed for the whole flight (about 40 s here)
 FLIGHT_WALL_S = 150.0
 
@@ -48,6 +50,11 @@ def _ids(state) -> list:
     """Obstacle ids in a saved state (the ObstacleMap's persisted tracks)."""
     m = state["map"]
     return sorted(t["id"] for t in m.get("tracks", m.get("obstacles", [])))
+
+
+def _meas(state) -> dict:
+    """Obstacle id -> number of returns it holds, in a saved state."""
+    return {t["id"]: int(t["n_meas"]) for t in state["map"]["tracks"]}
 
 
 def _wait(pred, timeout, what):
@@ -124,18 +131,33 @@ def test_serve_against_sitl_cut_kill_restart(tmp_path):
         serve.wait(10)
         saved = _state(state)
         serve = subprocess.Popen(serve_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
-        after = _wait(lambda: (s := _state(state)) and s["t"] > saved["t"] + 20 and s,
-                      FLIGHT_WALL_S, "the restarted service carrying on")
+        saved_total = sum(_meas(saved).values())
+        # mapping carries on: the restored tracks keep gaining returns
+        after = _wait(lambda: (s := _state(state)) and s["t"] > saved["t"] + 5 and sum(
+            n for i, n in _meas(s).items() if i in _meas(saved)) > saved_total and s,
+            FLIGHT_WALL_S, "the restarted service carrying on")
         ids_saved, ids_after = _ids(saved), _ids(after)
-        assert ids_saved and set(ids_before) <= set(ids_saved) <= set(ids_after)   # nothing lost
-        assert len(ids_after) == len(set(ids_after))        # nothing duplicated
-        assert len(ids_after) <= 2                          # the world has two obstacles
+        assert ids_saved and set(ids_before) <= set(ids_saved)
+        # nothing lost: a saved obstacle is gone only if the mapper merged it
+        # into another (an obstacle_merged event after the restart)
+        merges = sum(1 for e in drain() if e["kind"] == "obstacle_merged" and e["t"] > saved["t"])
+        assert len(set(ids_saved) - set(ids_after)) <= merges
+        assert len(ids_after) == len(set(ids_after))
+        # mapping carried on from the restored tracks (no fresh copy of any of them)
+        meas_saved, meas_after = _meas(saved), _meas(after)
+        kept = set(ids_saved) & set(ids_after)
+        assert kept and all(meas_after[i] >= meas_saved[i] for i in kept)
+        assert sum(meas_after[i] for i in kept) > sum(meas_saved[i] for i in kept)
         assert after["next_wp"] >= saved["next_wp"]
         assert after["counts"]["obstacles_found"] >= saved["counts"]["obstacles_found"]
         # 4. the route is finished
         done = _wait(lambda: (s := _state(state)) and s["next_wp"] >= len(s["route_ll"]) and s,
                      FLIGHT_WALL_S, "the route complete")
-        assert set(ids_after) <= set(_ids(done)) and len(_ids(done)) <= 2
+        # the world has two obstacles: both closed, each once. (The mapper may
+        # also keep a small spurious track of a few dozen returns near a real
+        # obstacle; a restart duplicate would be mapped as fully as the original.)
+        closed = [t["id"] for t in done["map"]["tracks"] if t["closed"] and t["n_meas"] >= REAL_TRACK_RETURNS]
+        assert len(closed) == 2, [(t["id"], t["closed"], t["n_meas"]) for t in done["map"]["tracks"]]
     finally:
         if watcher is not None:
             watcher.close()
