@@ -74,6 +74,8 @@ RECENTRE_EVERY = 5
 #: returns whose spread across their main line is below this fraction of the
 #: spread along it are "on a line": the bins' centre is moved behind them
 THIN_RATIO = 0.15
+#: association first tries every this many returns of a cluster against a ring
+ASSOC_PROBE_STRIDE = 8
 #: pieces each bin's content is split into when the bins are re-centred
 REBIN_SPLIT = 8
 
@@ -192,7 +194,7 @@ class _Track:
         self.dirty = False
         self.fit_due = False         # a refit was called for; done when the map is read
         self._ring = None            # cached samples(); None when the bins changed
-        self._ring_r = None          # (ring, its radius about the centre) for association
+        self._ring_r = None          # (ring, its bounding box) for association
 
     # -- bins --------------------------------------------------------------
     def bin_of(self, pts):
@@ -486,27 +488,29 @@ class ObstacleMap:
         cfg = self.config
         gate = cfg.assoc_gate_m + 3.0 * float(np.max(cs))
         hits = []
+        x0, y0 = cp.min(axis=0).tolist()
+        x1, y1 = cp.max(axis=0).tolist()
         for tr in self._tracks.values():
             s = tr.samples()
             if len(s) == 0:
                 continue
-            # cheap reject by the bounding circle of the ring
-            cx, cy = tr.center
+            # cheap (and exact) reject: bounding boxes further apart than the gate
             if tr._ring_r is None or tr._ring_r[0] is not s:
-                tr._ring_r = (s, float(np.sqrt(np.max((s[:, 0] - cx) ** 2 + (s[:, 1] - cy) ** 2))))
-            r = tr._ring_r[1]
-            dc2 = np.min((cp[:, 0] - cx) ** 2 + (cp[:, 1] - cy) ** 2)
-            if dc2 > (r + gate) ** 2:
+                tr._ring_r = (s, *s.min(axis=0).tolist(), *s.max(axis=0).tolist())
+            _, sx0, sy0, sx1, sy1 = tr._ring_r
+            if x0 - sx1 > gate or sx0 - x1 > gate or y0 - sy1 > gate or sy0 - y1 > gate:
                 continue
-            dx = cp[:, 0, None] - s[None, :, 0]
-            dy = cp[:, 1, None] - s[None, :, 1]
-            d2 = float(np.min(dx * dx + dy * dy))
+            # a probe of every few returns settles most hits at a fraction of
+            # the cost (which track is nearest does not matter, only which are hit)
+            d2 = _min_d2(cp[::ASSOC_PROBE_STRIDE], s)
+            if d2 > gate * gate and len(cp) > 1:
+                d2 = _min_d2(cp, s)
             # returns inside the ring of bin means belong to it however far from it
             # (the ring, not the splinegon: association must not depend on when
             # the map was last read, see ``fit_due``)
             if d2 <= gate * gate or (len(s) >= 3 and _in_ring(cp, s).any()):
                 hits.append((d2, tr.id))
-        return [tid for _, tid in sorted(hits)]
+        return [tid for _, tid in hits]
 
     def _merge(self, keep: int, other: int):
         a, b = self._tracks[keep], self._tracks.pop(other)
@@ -639,6 +643,13 @@ def _unit(v) -> np.ndarray:
     return v / np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-12)[:, None]
 
 
+def _min_d2(a, b) -> float:
+    """Smallest squared distance (m^2) between rows of ``a`` (K, 2) and ``b`` (M, 2)."""
+    dx = a[:, 0, None] - b[None, :, 0]
+    dy = a[:, 1, None] - b[None, :, 1]
+    return float(np.min(dx * dx + dy * dy))
+
+
 def _in_ring(pts, ring) -> np.ndarray:
     """Which of ``pts`` (K, 2) lie inside the closed polygon ``ring`` (M, 2) (crossing number)."""
     x0, y0 = ring[:, 0], ring[:, 1]
@@ -693,5 +704,5 @@ def _clusters(pts, sensor, cfg: MapConfig) -> list[np.ndarray]:
     k = int(np.flatnonzero(brk)[-1]) + 1
     o = _roll(order, -k)
     b = _roll(brk, -k)
-    cuts = np.flatnonzero(b[:-1]) + 1
-    return np.split(o, cuts)
+    cuts = [0, *(np.flatnonzero(b[:-1]) + 1).tolist(), len(o)]
+    return [o[i:j] for i, j in zip(cuts[:-1], cuts[1:])]

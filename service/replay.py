@@ -139,6 +139,8 @@ def _read_log_fast(path: Path, sink, progress) -> DecodeReport:
     mav = dialect.MAVLink(None)
     decode = mav.decode
     MAVError = dialect.MAVError
+    quick = _QuickDecoder(dialect)
+    quick_decode = quick.decode
     rep = DecodeReport(str(path), file_bytes=path.stat().st_size)
     t0 = time.perf_counter()
     data = path.read_bytes()
@@ -159,6 +161,10 @@ def _read_log_fast(path: Path, sink, progress) -> DecodeReport:
             if p + 10 > size:
                 return None
             end = p + data[p + 1] + 12 + (13 if data[p + 2] & 1 else 0)
+            if end <= size:
+                m = quick_decode(data, p, end)
+                if m is not None:
+                    return m, end
         elif mk == 0xFE:
             end = p + data[p + 1] + 8
         else:
@@ -217,6 +223,55 @@ def _read_log_fast(path: Path, sink, progress) -> DecodeReport:
     if progress is not None:
         progress(rep.file_bytes, rep.file_bytes)
     return rep
+
+
+class _QuickDecoder:
+    """pymavlink's ``MAVLink.decode`` for the common case, without its per-call
+    overheads: an unsigned MAVLink 2 packet of a message without arrays or
+    strings (IMU, ATTITUDE, GPS, ...). Same CRC check (CRC-16/MCRF4XX with the
+    type's crc_extra), the same zero-filling of truncated payloads, the same
+    message class and attributes. ``decode`` returns None for anything else,
+    and for a bad CRC; the caller then asks pymavlink, which decides."""
+
+    def __init__(self, dialect):
+        self._d = dialect
+        self._crc = getattr(dialect, "mcrf4xx", None)
+        self._plans: dict = {}
+
+    def _plan(self, msgid):
+        cls = self._d.mavlink_map.get(msgid)
+        if (cls is None or self._crc is None or sum(cls.lengths) != len(cls.lengths)
+                or any(c in cls.unpacker.format for c in "sc")):
+            return False
+        order = None if list(cls.orders) == list(range(len(cls.orders))) else tuple(cls.orders)
+        return cls, bytes((cls.crc_extra,)), cls.unpacker.size, cls.unpacker.unpack, order
+
+    def decode(self, data, p, end):
+        """The message in ``data[p:end]`` (a whole MAVLink 2 packet), or None."""
+        if data[p + 2] & 1:
+            return None
+        msgid = data[p + 7] | (data[p + 8] << 8) | (data[p + 9] << 16)
+        plan = self._plans.get(msgid)
+        if plan is None:
+            plan = self._plans[msgid] = self._plan(msgid)
+        if plan is False:
+            return None
+        cls, extra, csize, unpack, order = plan
+        crc = self._crc(extra, self._crc(data[p + 1:end - 2], 0xFFFF))
+        if crc != data[end - 2] | (data[end - 1] << 8):
+            return None
+        payload = data[p + 10:end - 2]
+        if len(payload) != csize:
+            payload = payload[:csize] if len(payload) > csize else payload + bytes(csize - len(payload))
+        t = unpack(payload)
+        m = cls(*t) if order is None else cls(*[t[i] for i in order])
+        msgbuf = bytearray(data[p:end])
+        m._msgbuf = msgbuf
+        m._payload = msgbuf[6:-2]
+        m._crc = crc
+        m._header = self._d.MAVLink_header(msgid, 0, data[p + 3], data[p + 1], data[p + 4],
+                                           data[p + 5], data[p + 6])
+        return m
 
 
 def _stamp(data, ofs) -> float:

@@ -59,3 +59,22 @@ def test_damaged_log_same_good_messages_as_pymavlink(log, tmp_path, seed):
 def test_unknown_reader_is_refused(log):
     with pytest.raises(ValueError, match="reader"):
         read_log(log.path, lambda m: None, reader="nope")
+
+
+def test_decoded_fields_and_headers_match_pymavlink(log):
+    def read(reader):
+        out = []
+
+        def sink(m):
+            h = m.get_header()
+            out.append((m.get_type(), m.to_dict(), m.get_crc(), bytes(m.get_payload()),
+                        (h.msgId, h.incompat_flags, h.compat_flags, h.mlen, h.seq, h.srcSystem,
+                         h.srcComponent), m.get_srcSystem(), m.get_srcComponent()))
+
+        read_log(log.path, sink, reader=reader)
+        return out
+
+    fast, ref = read("fast"), read("pymavlink")
+    assert len(fast) == len(ref) and len({r[0] for r in ref}) >= 6
+    for a, b in zip(fast, ref):
+        assert a == b
