@@ -341,7 +341,8 @@ class Service:
         import concurrent.futures as cf
         import multiprocessing as mp
 
-        self._pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        self._pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"),
+                                            initializer=_worker_init, initargs=(os.getpid(),))
         warm = loop.run_in_executor(self._pool, _warm_up)
         self.link = MavLink(self.cfg.mavlink, heartbeat_timeout=self.cfg.link_timeout,
                             queue_size=self.cfg.queue_size, on_event=on_link_event)
@@ -1079,6 +1080,28 @@ def fence_polygon(ring, margin: float, max_vertices: int = FENCE_MAX_VERTICES) -
         a = np.array([u[i], u[j]])
         out[i] = np.linalg.solve(a, [h[i], h[j]])    # corner of half-planes i and i+1
     return out
+
+
+def _worker_init(parent_pid: int) -> None:
+    """Planner worker start-up: die with the service, even when it is SIGKILLed
+    (a pool worker otherwise lives on, orphaned, blocked on its queue)."""
+    import signal
+    import threading
+
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch():
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(0)
+            time.sleep(1.0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _warm_up() -> bool:

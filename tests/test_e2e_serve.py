@@ -6,7 +6,8 @@ its own process, on loopback:
 - a 10 s (sim) link cut is reported on zenoh (link_lost, link_back) and the
   service carries on;
 - SIGKILL of the service mid-flight and a restart on the same --state-dir:
-  the map comes back with no obstacle lost or duplicated and mapping carries on;
+  the map comes back with no obstacle lost or duplicated and mapping carries on,
+  and the killed service's planner worker process does not outlive it;
 - the route is finished.
 
 One flight covers all four to keep the suite's time budget.
@@ -50,6 +51,26 @@ def _ids(state) -> list:
     """Obstacle ids in a saved state (the ObstacleMap's persisted tracks)."""
     m = state["map"]
     return sorted(t["id"] for t in m.get("tracks", m.get("obstacles", [])))
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
 
 
 def _meas(state) -> dict:
@@ -127,8 +148,12 @@ def test_serve_against_sitl_cut_kill_restart(tmp_path):
         before = _wait(lambda: (s := _state(state)) and s["t"] > LINK_CUT[0] + LINK_CUT[1] + 5 and s,
                        FLIGHT_WALL_S, "flight past the link cut")
         ids_before = _ids(before)
+        workers = _children(serve.pid)
+        assert workers, "serve runs its planner in a worker process"
         os.kill(serve.pid, signal.SIGKILL)
         serve.wait(10)
+        # the planner worker goes with it (no orphan left behind)
+        _wait(lambda: not any(_alive(w) for w in workers), 15, "the planner worker to exit")
         saved = _state(state)
         serve = subprocess.Popen(serve_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
         saved_total = sum(_meas(saved).values())
