@@ -8,14 +8,23 @@ Logs come from tests/loggen.py: a fixed-wing at 18 m/s in 4 m/s wind, IMU
 
 The reference "bare decode" is pymavlink's usual loop,
 ``mavutil.mavlink_connection(tlog).recv_msg()`` until None, CPU time. Replay
-reads with ``read_log``'s fast reader (tlog framing done in Python, each
-packet through pymavlink's ``MAVLink.decode``: same messages, same CRC check,
-~2.6x less CPU than the byte-stream parser; its own bare rate is a row here).
-Measured 2026-12-14 (mapping_flight seed 7, 28,513 messages), before -> after
-the speed work: navigation + mapping 0.21-0.29x -> ~0.5x bare decode;
-navigation only 0.45-0.56x -> 0.9-1.1x; split parsing 34 -> 26 %, conversion
-7 -> 12 %, EKF + pipeline 17 -> 33 %, mapping 42 -> 28 % (add_scan 0.72 ->
-0.3 ms per scan in replay: lazy refits, cached rings, one bincount per scan).
+reads with ``read_log``'s fast reader: the tlog framing done in Python, array-
+free MAVLink 2 packets unpacked with the message class's own struct (CRC
+checked as pymavlink does), the rest through pymavlink's ``MAVLink.decode``;
+the same messages, fields and headers (tests/test_replay_reader.py), ~4x less
+CPU than mavutil's byte-stream parser (its own bare rate is a row here).
+
+Measured 2026-12-14 (mapping_flight seed 7, 28,513 messages, 194 s, 3
+obstacles; best of 4, CPU time), before -> after the speed work:
+navigation + mapping 0.21-0.29x -> 0.61x bare decode (33,600 msg/s against
+54,700; single runs of the pair range 0.55-0.69x on this shared machine);
+navigation only 0.45-0.56x -> 1.17x; time split parsing 34 -> 22 %,
+telemetry conversion 7 -> 13 %, EKF + pipeline 17 -> 37 %, mapping 42 ->
+29 % (ObstacleMap.add_scan in replay 0.72 -> 0.16 ms per scan: refits
+deferred to the map's next read, association on cached bin rings with an
+exact bounding-box reject and a probe, one bincount per update, leaner
+clustering; standalone on the same scans 0.48 -> 0.12 ms). The EKF
+(service/navigation/ekf.py, ~4 us per IMU step) is now the largest share.
 """
 
 from __future__ import annotations
@@ -262,7 +271,7 @@ def run(quick: bool = False) -> list[dict]:
                          f"navigation only: {rv:.3f}x"))
         m, wall, conv, feed, mp, p_full = _replay(g.path, None, mapping=True)
         parse = wall - conv - feed - mp
-        rows.append(_row("time split: parsing (pymavlink)", round(100 * parse / wall, 1), "%", "",
+        rows.append(_row("time split: parsing (read_log: framing + decode)", round(100 * parse / wall, 1), "%", "",
                          "timers add ~0.3 us per message to the other shares"))
         rows.append(_row("time split: telemetry conversion", round(100 * conv / wall, 1), "%", "", ""))
         rows.append(_row("time split: EKF + pipeline", round(100 * feed / wall, 1), "%", "", ""))

@@ -41,10 +41,14 @@ averaged over flights, 2.5-8.7 per flight (the realized error varies 3x
 between flights, invisibly to the map). An open boundary claims at least
 half the obstacle's size.
 
-Refit is lazy: an obstacle's splinegon is rebuilt when it has gathered new
-data for ``refit_every`` scans, when its coverage grew markedly, or when it
-closes, so that one ``add_scan`` of 72 returns costs well under a millisecond
-most of the time.
+Refit is lazy twice over: an obstacle's splinegon is due for a rebuild when it
+has gathered new data for ``refit_every`` scans, when its coverage grew
+markedly, or when it closes (``obstacle_updated`` is reported then); the fit
+itself (~3 ms) is done when the map is next read (``obstacles``, ``refit``),
+on the data as it is then. Association tests returns against the ring of bin
+means (never the splinegon), so the map does not depend on when it is read. A
+72-return ``add_scan`` then costs ~0.12 ms (replay: the map is read once, at
+the end); a reader after every scan adds the due fits (bench/bench_mapping.py).
 """
 
 from __future__ import annotations
@@ -687,22 +691,29 @@ def _clusters(pts, sensor, cfg: MapConfig) -> list[np.ndarray]:
     rel = pts - sensor
     ang = np.arctan2(rel[:, 1], rel[:, 0])
     order = np.argsort(ang)
-    p = pts[order]
-    rng = np.hypot(*rel[order].T)
-    if len(p) == 1:
+    n = len(order)
+    if n == 1:
         return [order]
-    step = np.hypot(*(_roll(p, -1) - p).T)          # i -> i+1, last -> first
-    gap = cfg.cluster_gap_m + cfg.cluster_gap_per_m * np.maximum(rng, _roll(rng, -1))
-    # the wrap-around step only joins if the scan really closes the circle there
-    wrap_ok = (ang[order][0] + 2 * np.pi - ang[order][-1]) < np.pi / 2
+    p = pts[order]
+    r = rel[order]
+    d = np.empty_like(p)                           # i -> i+1, last -> first
+    d[:-1] = p[1:] - p[:-1]
+    d[-1] = p[0] - p[-1]
+    step = np.hypot(d[:, 0], d[:, 1])
+    rng = np.hypot(r[:, 0], r[:, 1])
+    rn = np.empty_like(rng)
+    rn[:-1] = rng[1:]
+    rn[-1] = rng[0]
+    gap = cfg.cluster_gap_m + cfg.cluster_gap_per_m * np.maximum(rng, rn)
     brk = step > gap
-    if not wrap_ok:
+    # the wrap-around step only joins if the scan really closes the circle there
+    if not (ang[order[0]] + 2 * np.pi - ang[order[-1]]) < np.pi / 2:
         brk[-1] = True
-    if not brk.any():
+    idx = np.flatnonzero(brk).tolist()
+    if not idx:
         return [order]
     # rotate so that a break ends the sequence, then split after every break
-    k = int(np.flatnonzero(brk)[-1]) + 1
-    o = _roll(order, -k)
-    b = _roll(brk, -k)
-    cuts = [0, *(np.flatnonzero(b[:-1]) + 1).tolist(), len(o)]
-    return [o[i:j] for i, j in zip(cuts[:-1], cuts[1:])]
+    k = idx[-1] + 1
+    o = order if k == n else np.concatenate([order[k:], order[:k]])
+    cuts = [0, *(i - k + n + 1 for i in idx[:-1]), n]
+    return [o[a:b] for a, b in zip(cuts[:-1], cuts[1:])]

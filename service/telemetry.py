@@ -239,7 +239,9 @@ class TelemetryDecoder:
         return False
 
     def _imu(self, mtype, t, ax, ay, az, gx, gy, gz):
-        if not _finite(ax, ay, az, gx, gy, gz):
+        # one isfinite on the sum clears the common case; the sum of finite
+        # values can still overflow, so a non-finite sum is checked one by one
+        if not math.isfinite(ax + ay + az + gx + gy + gz) and not _finite(ax, ay, az, gx, gy, gz):
             self.counters[mtype + ":nonfinite"] += 1
             return None
         if (abs(ax) > MAX_ACCEL_MS2 or abs(ay) > MAX_ACCEL_MS2 or abs(az) > MAX_ACCEL_MS2
