@@ -16,13 +16,13 @@ CPU than mavutil's byte-stream parser (its own bare rate is a row here).
 
 Measured 2026-12-14 (mapping_flight seed 7, 28,513 messages, 194 s, 3
 obstacles; best of 4, CPU time), before -> after the speed work:
-navigation + mapping 0.21-0.29x -> 0.61x bare decode (33,600 msg/s against
-54,700; single runs of the pair range 0.55-0.69x on this shared machine);
-navigation only 0.45-0.56x -> 1.17x; time split parsing 34 -> 22 %,
-telemetry conversion 7 -> 13 %, EKF + pipeline 17 -> 37 %, mapping 42 ->
-29 % (ObstacleMap.add_scan in replay 0.72 -> 0.16 ms per scan: refits
-deferred to the map's next read, association on cached bin rings with an
-exact bounding-box reject and a probe, one bincount per update, leaner
+navigation + mapping 0.21-0.29x -> 0.64x bare decode (34,100 msg/s against
+53,600; single runs of the pair range 0.55-0.69x on this shared machine);
+navigation only 0.45-0.56x -> 1.22x; the fast reader alone 4.5x; time split
+parsing 34 -> 20 %, telemetry conversion 7 -> 13 %, EKF + pipeline 17 -> 37 %,
+mapping 42 -> 30 % (ObstacleMap.add_scan in replay 0.72 -> 0.15 ms per scan:
+refits deferred to the map's next read, association on cached bin rings with
+an exact bounding-box reject and a probe, one bincount per update, leaner
 clustering; standalone on the same scans 0.48 -> 0.12 ms). The EKF
 (service/navigation/ekf.py, ~4 us per IMU step) is now the largest share.
 """

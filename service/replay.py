@@ -227,8 +227,8 @@ def _read_log_fast(path: Path, sink, progress) -> DecodeReport:
 
 class _QuickDecoder:
     """pymavlink's ``MAVLink.decode`` for the common case, without its per-call
-    overheads: an unsigned MAVLink 2 packet of a message without arrays or
-    strings (IMU, ATTITUDE, GPS, ...). Same CRC check (CRC-16/MCRF4XX with the
+    overheads: an unsigned MAVLink 2 packet of a message without strings
+    (IMU, ATTITUDE, GPS, OBSTACLE_DISTANCE, ...). Same CRC check (CRC-16/MCRF4XX with the
     type's crc_extra), the same zero-filling of truncated payloads, the same
     message class and attributes. ``decode`` returns None for anything else,
     and for a bad CRC; the caller then asks pymavlink, which decides."""
@@ -240,10 +240,15 @@ class _QuickDecoder:
 
     def _plan(self, msgid):
         cls = self._d.mavlink_map.get(msgid)
-        if (cls is None or self._crc is None or sum(cls.lengths) != len(cls.lengths)
-                or any(c in cls.unpacker.format for c in "sc")):
+        if cls is None or self._crc is None or any(c in cls.unpacker.format for c in "sc"):
             return False
-        order = None if list(cls.orders) == list(range(len(cls.orders))) else tuple(cls.orders)
+        lens = list(cls.lengths)
+        if sum(lens) == len(lens):
+            order = None if list(cls.orders) == list(range(len(cls.orders))) else tuple(cls.orders)
+        else:
+            # (length, index in the unpacked tuple) per field in declaration order,
+            # as pymavlink's decode walks them; arrays come back as lists
+            order = [(lens[o], sum(lens[:o])) for o in cls.orders]
         return cls, bytes((cls.crc_extra,)), cls.unpacker.size, cls.unpacker.unpack, order
 
     def decode(self, data, p, end):
@@ -264,7 +269,12 @@ class _QuickDecoder:
         if len(payload) != csize:
             payload = payload[:csize] if len(payload) > csize else payload + bytes(csize - len(payload))
         t = unpack(payload)
-        m = cls(*t) if order is None else cls(*[t[i] for i in order])
+        if order is None:
+            m = cls(*t)
+        elif type(order) is tuple:
+            m = cls(*[t[i] for i in order])
+        else:
+            m = cls(*[t[i] if n == 1 else list(t[i:i + n]) for n, i in order])
         msgbuf = bytearray(data[p:end])
         m._msgbuf = msgbuf
         m._payload = msgbuf[6:-2]
