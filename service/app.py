@@ -100,6 +100,21 @@ ACK_SETTLE_S = 0.15
 ORBIT_AFTER_CLOSE_S = 15.0
 #: sim s before a plan that found no safe path is tried again
 NO_PATH_RETRY_S = 3.0
+#: leaving an orbit: the new mission keeps the orbit's loiter as its current
+#: item and the service releases the vehicle onto the route (a set-current,
+#: one small command) only as it passes the point the route was planned from.
+#: So the plan-and-upload latency, which is wall time and so grows in sim time
+#: with the speedup, can no longer put the vehicle on a first leg planned from
+#: somewhere else (measured before: at 10x a rejoin uploaded ~10 sim s late cut
+#: 25 m into the ellipse of the default world). Release within this distance
+#: of the planned start, m, and with the heading within RELEASE_COS of it.
+RELEASE_RADIUS_M = 30.0
+RELEASE_COS = 0.7
+#: ... and no more than this far short of it along its heading, m (released
+#: early, the vehicle would cut the circle's chord towards the obstacle)
+RELEASE_AHEAD_M = 8.0
+#: laps of the held orbit without a release before the rejoin is planned anew
+RELEASE_MAX_LAPS = 1.5
 #: STATUSTEXT severities (MAV_SEVERITY)
 SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
 STATE_SCHEMA = "splinegon.state/1"
@@ -234,6 +249,9 @@ class Service:
         self._state_path: Path | None = None
         self._replan = None  # asyncio.Event, made inside the running loop
         self._orbit = None  # (centre, radius, sim t of the first orbit upload)
+        self._orbit_cw = True
+        #: a rejoin waiting on the orbit for its planned start (see RELEASE_RADIUS_M)
+        self._release: dict | None = None
         self._last_orbit_check = -math.inf
         self._retry_at = None
         self._leave_orbit_at = None
@@ -519,6 +537,8 @@ class Service:
             self._persist_now = True
         if self.mode == "orbit" and self.orbit_id is not None:
             self._check_orbit()
+        if self._release is not None:
+            self._check_release(pose)
         if self._leave_orbit_at is not None and self.t >= self._leave_orbit_at:
             self._leave_orbit_at = None
             self.plan_reason = "boundary_closed"
@@ -532,6 +552,39 @@ class Service:
             if self.last_points is not None and self._path_conflicts(pose):
                 self.plan_reason = "map_changed"
                 self._replan.set()
+
+    def _check_release(self, pose) -> None:
+        """Release a held rejoin once the vehicle passes its planned start."""
+        rel = self._release
+        if rel.get("sending"):
+            return
+        x, y, heading = float(pose[0]), float(pose[1]), float(pose[2])
+        ex, ey, eh = rel["start"]
+        ahead = (ex - x) * math.cos(eh) + (ey - y) * math.sin(eh)
+        near = (math.hypot(x - ex, y - ey) < RELEASE_RADIUS_M and ahead < RELEASE_AHEAD_M
+                and math.cos(heading - eh) > RELEASE_COS)
+        if near and self._first_leg_clear(rel["points"], rel["obstacles"], self.cfg.margin):
+            rel["sending"] = True
+            asyncio.ensure_future(self._release_hold(rel))
+            return
+        if self.t - rel["t"] > rel["max_wait"] and not self._planning:
+            # missed it (or its first leg is no longer clear): plan the rejoin anew
+            rel["t"] = self.t
+            self.plan_reason = "release_missed"
+            self._replan.set()
+
+    async def _release_hold(self, rel: dict) -> None:
+        try:
+            await self.client.set_current(rel["seq"])
+        except Exception as exc:  # noqa: BLE001 - try again on the next pass
+            rel["sending"] = False
+            self._error(f"release onto the route failed: {exc}")
+            return
+        if self._release is rel:
+            self._release = None
+            self._orbit = None
+            self.counts["releases"] = self.counts.get("releases", 0) + 1
+            self._event({"kind": "released", "seq": int(rel["seq"])})
 
     def _obstacle(self, oid):
         return next((o for o in self.est.map.obstacles if o.id == oid), None)
@@ -714,6 +767,7 @@ class Service:
             await self._upload_orbit(target, pose, reason)
             return
         left = self.orbit_id if self.mode in ("orbit", "hold") else None
+        held = (left is not None or self._release is not None) and self._orbit is not None
         rings = self._rings()
         obstacles = [r for _o, r in rings]
         # the margin is for the true track: add the map's own bound and what the
@@ -753,6 +807,9 @@ class Service:
                 await self._upload_orbit(near, pose, "no_safe_path", mode="hold")
             return
         self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, self.t - t_plan)
+        if held:
+            await self._upload_held_rejoin(route, points, obstacles, start, left, reason)
+            return
         if not self._first_leg_clear(points, obstacles, cfg.margin):
             # the vehicle moved on while we planned: from where it is now the
             # first leg would cut an obstacle; plan again from here
@@ -761,6 +818,7 @@ class Service:
             self._replan.set()
             return
         self.mode, self.orbit_id, self._orbit = "route", None, None
+        self._release = None
         if left is not None:
             self._event({"kind": "rejoin_route", "obstacle_id": left})
         self.counts["replans"] += 1
@@ -773,6 +831,38 @@ class Service:
                               check=lambda: self._first_leg_clear(points, obstacles, cfg.margin)):
             self._fences_wanted.set()
 
+    async def _upload_held_rejoin(self, route, points, obstacles, start, left, reason) -> None:
+        """Upload [home], the orbit's loiter (current), then the route planned
+        from ``start`` on the orbit; the release happens in ``_check_release``."""
+        import dataclasses as dc
+
+        cfg = self.cfg
+        c, r, _t0 = self._orbit
+        first = 1 if self.client.home_item else 0
+        loiter = PLANNING.mission_items(np.asarray(c, float)[None, :], self.est.origin, self.route_alt,
+                                        acceptance_radius=cfg.acceptance, home=self._home())[-1]
+        loiter = dc.replace(loiter, command=MAV_CMD_NAV_LOITER_UNLIM, param2=0.0,
+                            param3=float(r if self._orbit_cw else -r))
+        route_items = PLANNING.mission_items(points[1:], self.est.origin, self.route_alt,
+                                             acceptance_radius=cfg.acceptance, home=self._home())
+        items = list(route_items[:first]) + [loiter] + list(route_items[first:])
+        self.mode, self.orbit_id = "route", None
+        if left is not None:
+            self._event({"kind": "rejoin_route", "obstacle_id": left})
+        self.counts["replans"] += 1
+        dropped = (getattr(route, "meta", None) or {}).get("dropped") or []
+        for i in dropped:
+            self._event({"kind": "waypoint_dropped", "index": int(self.next_wp + i)})
+        # the loiter item stands at the planned start in the flown geometry
+        shown = np.vstack([points[:1], points])
+        self._release = None
+        if await self._upload(items, shown, route, reason):
+            lap = 2 * math.pi * r / max(1.0, self._speed())
+            self._release = {"start": tuple(float(v) for v in start), "points": points,
+                             "obstacles": obstacles, "seq": first + 1, "t": self.t,
+                             "max_wait": RELEASE_MAX_LAPS * lap, "sending": False}
+            self._fences_wanted.set()
+
     def _projected_start(self, x, y, heading, vx, vy):
         """Where the vehicle will be when the plan reaches the autopilot (ENU m, rad).
 
@@ -782,7 +872,7 @@ class Service:
         """
         lead = min(PLAN_LEAD_MAX_S, max(PLAN_LEAD_S, 1.2 * (self._plan_time + self._upload_time)))
         v = math.hypot(vx, vy)
-        if self.mode in ("orbit", "hold") and self._orbit is not None and v > 1.0:
+        if (self.mode in ("orbit", "hold") or self._release is not None) and self._orbit is not None and v > 1.0:
             (cx, cy), r, _t0 = self._orbit
             ang = math.atan2(y - cy, x - cx)
             # the sense of the circle from the heading: tangent CCW is ang + pi/2
@@ -835,6 +925,8 @@ class Service:
         ok = await self._upload(items, np.vstack([[pose[0], pose[1]], circle]), None, reason)
         if ok:
             self._orbit = (c, r, self.t if first_orbit or self._orbit is None else self._orbit[2])
+            self._orbit_cw = bool(clockwise)
+            self._release = None
 
     async def _upload(self, items, points: np.ndarray, route, reason: str, check=None) -> bool:
         first = 1 if self.client.home_item else 0
