@@ -30,12 +30,13 @@ __all__ = ["main", "extend_parser", "run_demo", "score", "DEFAULT_SPEEDUP"]
 log = logging.getLogger(__name__)
 
 #: default sim/wall ratio. The machine sustains ~24x (stub in a child process,
-#: nothing dropped), but the service's reaction (obstacle found -> mission on
-#: the autopilot) costs wall time, so the sim-time latency grows with the
-#: speedup: measured on the default world, min clearance 36 m at 10x, 15 m at
-#: 15x and -40..15 m at 25x against a 20 m margin (bench/bench_service.py).
-#: The default is the fastest that keeps the margin.
-DEFAULT_SPEEDUP = 10.0
+#: nothing dropped). The service's reaction costs wall time, so its latency in
+#: sim time grows with the speedup; since a rejoin waits on the orbit for its
+#: planned start (service/app.py, RELEASE_RADIUS_M) that latency no longer
+#: costs clearance: measured on the default world, min clearance 50 m at 10x,
+#: 44 m at 20x, 33 m at 25x against a 20 m margin (before: -5..36 m at 10x,
+#: -58..35 m at 25x).
+DEFAULT_SPEEDUP = 20.0
 #: a route waypoint counts as reached when the true track passes this close, m
 #: (the stub's default WP_RADIUS is 30 m; the service's reach radius is 40 m)
 WAYPOINT_REACHED_M = 40.0

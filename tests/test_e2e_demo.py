@@ -23,8 +23,8 @@ from conftest import free_port
 
 HERE = Path(__file__).parent
 SMALL_WORLDS = [HERE / "e2e_worlds" / "small_circle_bean.toml", HERE / "e2e_worlds" / "small_ellipse_square.toml"]
-#: the speedup the e2e checks are run at (see the closing note of issue 6: at
-#: 25x the detection-to-upload latency, in sim time, eats the safety margin)
+#: the speedup the e2e checks are run at: half the demo's default, so that a
+#: CI machine busy with other work still keeps the service's sim-time latency low
 E2E_SPEEDUP = 10.0
 #: wall s for one demo run
 DEMO_WALL_S = 240.0
