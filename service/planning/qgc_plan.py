@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -187,21 +186,10 @@ def write_plan(path, items, origin, fences=(), **kw) -> None:
     """
     doc = plan_document(items, origin, fences, **kw)
     text = json.dumps(doc, indent=4, allow_nan=False)
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".plan-", dir=d)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    # the same atomic write as map.json: temp file, fsync, rename
+    from mapping.mapio import atomic_write_text
+
+    atomic_write_text(os.fspath(path), text)
 
 
 def _need(obj, key, kind, where):
