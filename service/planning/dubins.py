@@ -285,8 +285,8 @@ def _mod2pi_v(x):
     return np.where(m > TWO_PI - ANGLE_SNAP, 0.0, m)
 
 
-def _batch(starts, goals, radius):
-    """Normalised (N, 6, 3) segment lengths of all words (inf where infeasible)."""
+def _check_pairs(starts, goals, radius):
+    """Validated (N, 3) starts, goals (ENU m, rad) and radius (m, scalar or (N,))."""
     st = np.asarray(starts, float)
     gl = np.asarray(goals, float)
     if st.ndim != 2 or st.shape[1] != 3 or gl.shape != st.shape:
@@ -298,6 +298,12 @@ def _batch(starts, goals, radius):
         raise ValueError("radius must be > 0 and finite (m)")
     if not (np.all(np.isfinite(st)) and np.all(np.isfinite(gl))):
         raise ValueError("starts and goals must be finite (NaN or inf found)")
+    return st, gl, r
+
+
+def _batch(starts, goals, radius):
+    """Normalised (N, 6, 3) segment lengths of all words (inf where infeasible)."""
+    st, gl, r = _check_pairs(starts, goals, radius)
     dx = gl[:, 0] - st[:, 0]
     dy = gl[:, 1] - st[:, 1]
     d = np.hypot(dx, dy) / r
@@ -477,17 +483,7 @@ def path_lengths(starts, goals, radius) -> np.ndarray:
     >>> path_lengths([[0, 0, 0]], [[10, 0, 0]], 5.0)
     array([10.])
     """
-    st = np.asarray(starts, float)
-    gl = np.asarray(goals, float)
-    if st.ndim != 2 or st.shape[1] != 3 or gl.shape != st.shape:
-        raise ValueError(f"starts and goals must both be (N, 3) arrays, got {st.shape} and {gl.shape}")
-    r = np.asarray(radius, float)
-    if r.ndim > 1 or (r.ndim == 1 and r.shape[0] != st.shape[0]):
-        raise ValueError(f"radius must be a scalar or (N,), got shape {r.shape}")
-    if not np.all(np.isfinite(r) & (r > 0)):
-        raise ValueError("radius must be > 0 and finite (m)")
-    if not (np.all(np.isfinite(st)) and np.all(np.isfinite(gl))):
-        raise ValueError("starts and goals must be finite (NaN or inf found)")
+    st, gl, r = _check_pairs(starts, goals, radius)
     n = len(st)
     out = np.empty(n)
     for i in range(0, n, CHUNK):
