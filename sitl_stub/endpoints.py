@@ -298,3 +298,27 @@ async def open_endpoint(hub, url: str) -> Endpoint:
     ep = Endpoint(hub, url)
     await ep.open()
     return ep
+
+
+class EndpointHost:
+    """What the simulator and the proxy share about their client endpoints.
+
+    The host keeps its opened endpoints in ``self.endpoints``.
+    """
+
+    endpoints: list
+
+    def flush_all(self) -> None:
+        """Write every client link's queued frames."""
+        for lk in self.links:
+            lk.flush()
+
+    @property
+    def links(self):
+        """Every live link of every endpoint."""
+        return [lk for ep in self.endpoints for lk in ep.all_links()]
+
+    @property
+    def ports(self) -> list[int]:
+        """Bound port of each endpoint, in the order given."""
+        return [ep.port for ep in self.endpoints]

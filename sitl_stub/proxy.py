@@ -26,7 +26,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl_stub.endpoints import Link, open_endpoint, parse_url
+from sitl_stub.endpoints import EndpointHost, Link, open_endpoint, parse_url
 from sitl_stub.faults import FaultState
 from sitl_stub.sensors import Laser
 from sitl_stub.sim import DEFAULT_ENDPOINTS, TRUTH_RATE_HZ
@@ -42,7 +42,7 @@ LASER_COMPONENT = 196
 CONNECT_TIMEOUT_S = 10.0
 
 
-class Proxy:
+class Proxy(EndpointHost):
     """Proxy between one upstream autopilot and any number of clients; same shape as Simulator."""
 
     def __init__(self, world: World, upstream: str, endpoints=None, truth_path=None,
@@ -112,21 +112,6 @@ class Proxy:
         if self._up_write is not None:
             self.counters["down_frames"] += 1
             self._up_write(bytes(m.get_msgbuf()))
-
-    def flush_all(self) -> None:
-        """Write every client link's queued frames."""
-        for lk in self.links:
-            lk.flush()
-
-    @property
-    def links(self):
-        """Every live client link."""
-        return [lk for ep in self.endpoints for lk in ep.all_links()]
-
-    @property
-    def ports(self):
-        """Bound port of each client endpoint."""
-        return [ep.port for ep in self.endpoints]
 
     @property
     def stats(self):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from sitl_stub.autopilot import Autopilot
-from sitl_stub.endpoints import open_endpoint, parse_url
+from sitl_stub.endpoints import EndpointHost, open_endpoint, parse_url
 from sitl_stub.faults import FaultState
 from sitl_stub.world import World
 
@@ -73,7 +73,7 @@ def read_signing_key(path) -> bytes:
     return hashlib.sha256(text).digest()
 
 
-class Simulator:
+class Simulator(EndpointHost):
     """One simulated vehicle + autopilot served on MAVLink endpoints.
 
     ``world``: a loaded World; ``speedup``: sim/wall time ratio (0 or inf = free
@@ -158,21 +158,7 @@ class Simulator:
         """One good message from ``link``: to the autopilot."""
         self.ap.handle(link, m)
 
-    def flush_all(self) -> None:
-        """Write every link's queued frames."""
-        for lk in self.links:
-            lk.flush()
-
-    # -- public --------------------------------------------------------------
-    @property
-    def links(self):
-        """Every live link of every endpoint."""
-        return [lk for ep in self.endpoints for lk in ep.all_links()]
-
-    @property
-    def ports(self) -> list[int]:
-        """Bound port of each endpoint, in the order given."""
-        return [ep.port for ep in self.endpoints]
+    # -- public (links, ports, flush_all: EndpointHost) ----------------------
 
     @property
     def stats(self) -> dict:
