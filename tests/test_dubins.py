@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from service.planning import DubinsPath, path_lengths, shortest_path
-from service.planning.dubins import WORDS, all_words, path_words
+from service.planning.dubins import COINCIDENT_TOL, WORDS, all_words, path_words
 
 ob = pytest.importorskip("ompl.base")
 
@@ -330,7 +330,7 @@ def test_bad_batch_shapes_are_value_errors():
         path_lengths([[0, 0, float("nan")]], [[1, 1, 1]], 1.0)
 
 
-from hypothesis import given, settings, strategies as hs  # noqa: E402
+from hypothesis import example, given, settings, strategies as hs  # noqa: E402
 
 #: examples per hypothesis run
 HYPOTHESIS_EXAMPLES = int(os.environ.get("SPLINEGON_HYPOTHESIS_EXAMPLES", "400"))
@@ -340,6 +340,9 @@ _angle = hs.floats(-50.0, 50.0, allow_nan=False, allow_infinity=False)
 
 @settings(max_examples=HYPOTHESIS_EXAMPLES, deadline=None)
 @given(_coord, _coord, _angle, _coord, _coord, _angle, hs.floats(0.01, 1000.0))
+# found by hypothesis: a goal 1.3e-6 m to the side was taken as the start
+# (COINCIDENT_TOL was 1e-6 radii) and the path ended 1.8e-6 m from it
+@example(0.0, 0.0, 0.0, 0.0, 1.3e-6, 0.0, 1.5)
 def test_any_finite_input_lands_on_the_goal(x0, y0, t0, x1, y1, t1, r):
     # arbitrary magnitudes: the path flown in closed form reaches the goal
     # to rounding of the coordinates, and batch and scalar agree
@@ -402,3 +405,134 @@ def test_the_on_circle_trap_is_real_and_avoided():
           f"max error {np.max(np.abs(ours - exact)):.2e} m")
     assert loops > 0.05
     assert np.allclose(ours, exact, rtol=REL_TOL, atol=ABS_TOL)
+
+
+# ----------------------------------------------------------- near-coincident poses
+#
+# Goals a hair from the start: only within COINCIDENT_TOL radii (and
+# radians) is the goal the start; anything farther gets a real path, which
+# for a goal to the side with the same heading is a near-full loop.
+
+
+def _near_family(name, n, seed, lo=-8.0, hi=-3.0, r=RADIUS):
+    """Goals 10^lo .. 10^hi radii from random starts (ENU m, rad)."""
+    rng = _rng(seed)
+    st = _random_starts(rng, n)
+    dist = 10.0 ** rng.uniform(lo, hi, n) * r
+    same = rng.random(n) < 0.5
+    dth = np.where(same, 0.0, rng.choice([-1, 1], n) * 10.0 ** rng.uniform(lo, hi, n))
+    if name == "aside":
+        # off the start heading's line by >= 0.05 rad: no short path exists
+        ang = st[:, 2] + rng.choice([-1, 1], n) * rng.uniform(0.05, math.pi - 0.05, n)
+    elif name == "ahead":
+        ang, dth = st[:, 2], np.zeros(n)
+    else:
+        raise KeyError(name)
+    return st, st + np.column_stack([dist * np.cos(ang), dist * np.sin(ang), dth])
+
+
+def _batch_and_scalar(st, gl, r=RADIUS):
+    scalar = [shortest_path(s, g, r) for s, g in zip(st, gl)]
+    lengths = np.array([p.length for p in scalar])
+    batch = path_lengths(st, gl, r)
+    words_len, k, _ = path_words(st, gl, r)
+    assert np.all(_close(batch, lengths)), "path_lengths and shortest_path differ"
+    assert np.all(_close(words_len, lengths)), "path_words and shortest_path differ"
+    return scalar, lengths
+
+
+@pytest.mark.parametrize("side", [1, -1])
+@pytest.mark.parametrize("offset", [1.3e-6 / 1.5, 2 * COINCIDENT_TOL, 1e-8, 1e-7, 1e-6, 1e-4, 1e-2])
+def test_goal_a_hair_to_the_side_gets_the_full_loop(offset, side):
+    # offset in radii; same heading: LSL (or RSR) t = pi/2, p = offset, q = 3 pi/2
+    for r, s in ((1.5, (0.0, 0.0, 0.0)), (RADIUS, (37.25, -81.5, 2.1)), (400.0, (-1e4, 3e3, -0.7))):
+        n = np.array([-math.sin(s[2]), math.cos(s[2])]) * side * offset * r
+        g = (s[0] + n[0], s[1] + n[1], s[2])
+        p = shortest_path(s, g, r)
+        x, y, th = p.end_pose()
+        assert math.hypot(x - g[0], y - g[1]) <= 1e-9 * max(1.0, abs(s[0]), abs(s[1]))
+        assert abs(math.remainder(th - g[2], TWO_PI)) <= 1e-9
+        d = math.hypot(g[0] - s[0], g[1] - s[1])
+        assert p.length == pytest.approx(TWO_PI * r + d, rel=1e-9)
+        st, gl = np.array([s]), np.array([g])
+        _batch_and_scalar(st, gl, r)
+        assert _close(brute_force(st, gl, r)[0], p.length)
+
+
+def test_near_coincident_goals_agree_with_brute_force_batch_and_scalar():
+    st, gl = _near_family("aside", 3000, seed=31)
+    paths, lengths = _batch_and_scalar(st, gl)
+    ref = brute_force(st, gl, RADIUS)
+    assert np.all(np.isfinite(ref))
+    bad = ~_close(lengths, ref)
+    assert not bad.any(), f"{bad.sum()} differ from brute force, e.g. {st[bad][0]} -> {gl[bad][0]}: {lengths[bad][0]} vs {ref[bad][0]}"
+    assert np.all(lengths > TWO_PI * RADIUS * (1 - 1e-3))  # all loops: none is a short cut
+    for p, g in zip(paths, gl):
+        x, y, th = _fly_path(p)
+        assert math.hypot(x - g[0], y - g[1]) <= 1e-9 * max(1.0, p.length)
+        assert abs(math.remainder(th - g[2], TWO_PI)) <= 1e-9 * max(1.0, p.length)
+
+
+def test_goal_straight_ahead_at_any_small_distance_is_the_straight_line():
+    # no rounding draw between a straight line and a 2 pi r loop: the
+    # (d, alpha, beta) form got that wrong at 3e-8 .. 1e-7 radii
+    st, gl = _near_family("ahead", 3000, seed=32, lo=-8.0, hi=-2.0)
+    _, lengths = _batch_and_scalar(st, gl)
+    dist = np.hypot(*(gl[:, :2] - st[:, :2]).T)
+    assert np.allclose(lengths, dist, rtol=REL_TOL, atol=ABS_TOL)
+
+
+def test_goal_on_the_start_circle_a_tiny_arc_away_is_the_arc():
+    rng = _rng(33)
+    st = _random_starts(rng, 3000)
+    ang = 10.0 ** rng.uniform(-8, -3, 3000)
+    gl = _on_circle(st, rng.choice([-1, 1], 3000), ang, RADIUS)
+    _, lengths = _batch_and_scalar(st, gl)
+    assert np.allclose(lengths, ang * RADIUS, rtol=1e-6, atol=ABS_TOL)
+
+
+def test_coincident_only_within_the_tolerance():
+    rng = _rng(34)
+    n = 2000
+    st = _random_starts(rng, n)
+    ang = rng.uniform(-math.pi, math.pi, n)
+    for frac, loop in ((0.5, False), (2.0, True)):
+        dist = frac * COINCIDENT_TOL * RADIUS
+        dth = rng.uniform(-0.5, 0.5, n) * COINCIDENT_TOL
+        # to the side (the worst case for the straight piece of a coincident answer)
+        side = st[:, 2] + np.sign(ang) * math.pi / 2
+        gl = st + np.column_stack([dist * np.cos(side), dist * np.sin(side), dth])
+        paths, lengths = _batch_and_scalar(st, gl)
+        if loop:
+            assert np.all(lengths > TWO_PI * RADIUS * (1 - 1e-6))
+        else:
+            # the straight piece of the distance, as rounded into the goal
+            assert np.allclose(lengths, np.hypot(*(gl[:, :2] - st[:, :2]).T), rtol=1e-9, atol=0)
+        for p, g in zip(paths, gl):
+            x, y, th = p.end_pose()
+            assert math.hypot(x - g[0], y - g[1]) <= 2 * COINCIDENT_TOL * RADIUS + 1e-9 * max(1.0, p.length)
+
+
+_tiny = hs.floats(-12.0, -2.0)  # log10 of a distance (radii) or turn (rad)
+
+
+@settings(max_examples=HYPOTHESIS_EXAMPLES, deadline=None)
+@given(_coord, _coord, _angle, _tiny, hs.floats(-math.pi, math.pi), hs.one_of(hs.just(None), _tiny),
+       hs.booleans(), hs.floats(0.01, 1000.0))
+def test_near_coincident_input_lands_on_the_goal(x0, y0, t0, lg, bearing, lt, left, r):
+    # goals 1e-12 .. 1e-2 radii away, headings equal or 1e-12 .. 1e-2 rad
+    # apart: the end lands within the coincident miss (2 COINCIDENT_TOL r),
+    # batch and scalar agree, and no path is shorter than the straight line
+    # but for touching circles overlapping by RADICAND_TOL (2.5e-11 radii),
+    # which at these distances cost up to ~8e-14 r
+    d = 10.0 ** lg * r
+    x1, y1 = x0 + d * math.cos(t0 + bearing), y0 + d * math.sin(t0 + bearing)
+    t1 = t0 + (0.0 if lt is None else (1 if left else -1) * 10.0 ** lt)
+    p = shortest_path((x0, y0, t0), (x1, y1, t1), r)
+    x, y, th = p.end_pose()
+    scale = max(1.0, p.length, abs(x0), abs(y0), abs(x1), abs(y1))
+    assert math.hypot(x - x1, y - y1) <= 1e-9 * scale + 2 * COINCIDENT_TOL * r
+    assert abs(math.remainder(th - t1, TWO_PI)) <= 1e-9 * scale + COINCIDENT_TOL
+    assert p.length >= math.hypot(x1 - x0, y1 - y0) - 1e-12 * scale - 1e-13 * r
+    b = path_lengths(np.array([[x0, y0, t0]]), np.array([[x1, y1, t1]]), r)[0]
+    assert abs(b - p.length) <= 1e-9 * scale

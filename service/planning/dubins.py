@@ -18,8 +18,17 @@ DubinsStateSpace does:
   "goal on the start turning circle" queries return a spurious full loop
   (a 2 pi r detour) for a large share of inputs;
 * start and goal circles within ``CENTRE_TOL`` are the same circle;
-* poses closer than ``COINCIDENT_TOL`` radii with headings within
-  ``COINCIDENT_TOL`` are the same pose (a straight piece of length d).
+* poses closer than ``COINCIDENT_TOL`` radii (so the tolerance in metres
+  scales with the radius) with headings within ``COINCIDENT_TOL`` rad are
+  the same pose (a straight piece of length d). Any goal farther than that
+  gets a real path: a goal a hair to the side with the same heading gets
+  the near-full loop (~2 pi r) that is its true shortest path;
+* poses closer than ``NEAR_D`` radii are solved in the start pose's frame
+  (``_near_segments``), where the circle-centre offsets keep their relative
+  precision: in the (d, alpha, beta) form they are differences of unit
+  cosines, off by ~1e-16 absolute, which for poses 1e-8 radii apart turns
+  the line's direction 1e-8 rad wrong and whether an arc is 0 or a full
+  turn into a rounding draw (ANGLE_SNAP absorbs only 1e-9).
 """
 
 from __future__ import annotations
@@ -42,6 +51,7 @@ __all__ = [
     "ANGLE_SNAP",
     "COINCIDENT_TOL",
     "CENTRE_TOL",
+    "NEAR_D",
 ]
 
 #: the six words, in OMPL's order (ties are broken by this order)
@@ -59,8 +69,20 @@ ACOS_TOL = 1e-9
 ANGLE_SNAP = 1e-9
 #: start and goal circles closer than this (radii) are one circle (LSL, RSR)
 CENTRE_TOL = 1e-9
-#: distance (in radii) and heading difference (rad) under which poses coincide
-COINCIDENT_TOL = 1e-6
+#: distance (in radii) and heading difference (rad) under which poses
+#: coincide. The answer is then a straight piece of the distance along the
+#: start heading, which misses a goal off to the side or behind by up to
+#: twice this (radii). OMPL uses 1e-6: a goal 1.3e-6 m to the side at r =
+#: 1.5 m then got a 1.3e-6 m straight line that ends 1.8e-6 m from it,
+#: where the true shortest path is a near-full loop. It must not go below
+#: 2 ANGLE_SNAP: a goal up to that far behind the start is otherwise
+#: "reached" by touching circles whose two arcs (~d / 2 rad each) are both
+#: snapped to 0, a path of length 0. 4e-9 keeps the miss within 8e-9 r
+COINCIDENT_TOL = 4e-9
+#: poses closer than this (radii) are solved by _near_segments (start frame);
+#: the (d, alpha, beta) form errs by ~1e-16 / d rad in the line's direction,
+#: 1e-12 here, far inside ANGLE_SNAP
+NEAR_D = 1e-4
 
 TWO_PI = 2.0 * math.pi
 _INF = math.inf
@@ -110,7 +132,6 @@ def _words_scalar(d: float, a: float, b: float):
     # circle centres, taken with hypot rather than as the root of the
     # classical radicand (2 + d^2 - 2 cos(a - b) +- 2 d (sa - sb)), which
     # cancels to rounding noise when the goal lies on the start circle and
-    # whose root then turns 1e-16 into 1e-8
     # whose root then turns 1e-16 into 1e-8. When the two circles are one
     # (goal on the start circle) the line's direction is rounding noise and
     # may put a spurious full loop into t + q: fly the circle directly.
@@ -159,6 +180,93 @@ def _words_scalar(d: float, a: float, b: float):
         q = _mod2pi(b - a - t + p)
         out.append((t + p + q, 5, t, p, q))
     return out
+
+
+def _near_segments(dx, dy, th0, dth, r):
+    """Normalised (N, 6, 3) (t, p, q) of every word, inf where infeasible, in the start frame.
+
+    ``dx``, ``dy`` (N,) goal minus start (m), ``th0`` (N,) start heading,
+    ``dth`` (N,) goal minus start heading (rad), ``r`` m (scalar or (N,)).
+    The same words and tie order as _words_scalar, for any input, but the
+    start circle centres are (0, +-1) and every centre offset is formed
+    from small quantities (X - sin dth, Y - 2 sin^2(dth / 2), ...) so that
+    it keeps its relative precision when the poses nearly coincide. Used
+    by the scalar and the vectorized solvers alike (the scalar with N = 1),
+    so both return the same numbers there.
+    """
+    c0, s0 = np.cos(th0), np.sin(th0)
+    X = (c0 * dx + s0 * dy) / r
+    Y = (c0 * dy - s0 * dx) / r
+    sd = np.sin(dth)
+    h = np.sin(0.5 * dth)
+    s2 = 2.0 * h * h  # 1 - cos(dth), without the cancellation
+    out = np.full((len(X), 6, 3), np.inf)
+    # LSL, RSR: goal circle centre minus start circle centre. The offset
+    # keeps its digits relative to the terms it is formed from (scale m),
+    # not to 1, so the circles are one when it is CENTRE_TOL of m (goal on
+    # the start circle, offset = rounding of X - sin dth), and its direction
+    # is trusted down to there
+    lx, ly = X - sd, Y - s2
+    rx, ry = X + sd, Y + s2
+    m = np.abs(X) + np.abs(Y) + np.abs(sd) + s2
+    with np.errstate(invalid="ignore"):
+        for k, vx, vy, sgn in ((0, lx, ly, 1.0), (1, rx, ry, -1.0)):
+            p = np.hypot(vx, vy)
+            psi = np.where(p >= CENTRE_TOL * m, np.arctan2(vy, vx), 0.0)  # one circle: fly it
+            out[:, k, 0] = _mod2pi_v(sgn * psi)
+            out[:, k, 1] = p
+            out[:, k, 2] = _mod2pi_v(sgn * (dth - psi))
+        # RSL (centres (0, -1), (X - sin, Y + cos)), LSR ((0, 1), (X + sin, Y - cos)):
+        # p^2 = D^2 - 4 = wx^2 + (wy -+ 2)(wy +- 2), wy -+ 2 formed without the 2
+        for k, wx, e, wy, two, sgn in ((2, lx, ly, ly + 2.0, 2.0, -1.0),
+                                       (3, rx, ry, ry - 2.0, -2.0, 1.0)):
+            p2 = wx * wx + e * (e + 2.0 * two)
+            ok = p2 >= -RADICAND_TOL
+            p = np.sqrt(np.maximum(p2, 0.0))
+            psi = np.arctan2(wy, wx) - np.arctan2(two, p)
+            out[:, k, 0] = np.where(ok, _mod2pi_v(sgn * psi), np.inf)
+            out[:, k, 1] = np.where(ok, p, np.inf)
+            out[:, k, 2] = np.where(ok, _mod2pi_v(sgn * (psi - dth)), np.inf)
+        # RLR (right centres, offset (rx, ry)), LRL (left centres, (lx, ly)):
+        # acos(1 - D^2 / 8) = 2 asin(D / 4), which keeps its digits at small D
+        for k, vx, vy, sgn in ((4, rx, ry, -1.0), (5, lx, ly, 1.0)):
+            dd = np.hypot(vx, vy)
+            ok = dd * dd <= 16.0 + 8.0 * ACOS_TOL
+            p = TWO_PI - 2.0 * np.arcsin(np.minimum(0.25 * dd, 1.0))
+            t = _mod2pi_v(sgn * np.arctan2(vy, vx) + 0.5 * p)
+            q = _mod2pi_v(sgn * dth - t + p)
+            out[:, k, 0] = np.where(ok, t, np.inf)
+            out[:, k, 1] = np.where(ok, p, np.inf)
+            out[:, k, 2] = np.where(ok, q, np.inf)
+    return out
+
+
+def _turn(th0, th1):
+    """Heading change th1 - th0 (rad), scalars or arrays.
+
+    The plain difference keeps every digit of a small turn; only where it
+    overflows (headings ~1e308 of opposite signs) the difference of the
+    headings mod 2 pi is taken instead.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = th1 - th0
+        return np.where(np.isfinite(d), d, np.mod(th1, TWO_PI) - np.mod(th0, TWO_PI))
+
+
+def _is_near(dx, dy, r):
+    """Whether the poses are closer than NEAR_D radii (squares only, as _coincident)."""
+    lim = NEAR_D * r
+    return dx * dx + dy * dy < lim * lim
+
+
+def _words(start, goal, r):
+    """Every feasible word of one pose pair: list of normalised (total, index, t, p, q)."""
+    dx, dy = goal[0] - start[0], goal[1] - start[1]
+    if _is_near(dx, dy, r):
+        seg = _near_segments(np.array([dx]), np.array([dy]), np.array([start[2]]),
+                             _turn(np.array([start[2]]), np.array([goal[2]])), r)[0].tolist()
+        return [(t + p + q, i, t, p, q) for i, (t, p, q) in enumerate(seg) if t + p + q < _INF]
+    return _words_scalar(*_normalise(start, goal, r))
 
 
 class DubinsPath:
@@ -229,11 +337,22 @@ class DubinsPath:
         return pts
 
 
+def _coincident(dx, dy, dth, r):
+    """Whether a goal offset ``dx``, ``dy`` m and turn ``dth`` rad is the start pose.
+
+    Scalars or arrays. Compared as squares of the raw offsets (no root, no
+    division, no atan2), so the scalar and the vectorized solvers, given the
+    same doubles, decide the same way (the answer jumps from d to ~2 pi r).
+    """
+    lim = COINCIDENT_TOL * r
+    return (dx * dx + dy * dy < lim * lim) & (np.abs(wrap_angle(dth)) < COINCIDENT_TOL)
+
+
 def _solve(start, goal, r):
-    d, a, b = _normalise(start, goal, r)
-    if d < COINCIDENT_TOL and abs(wrap_angle(a - b)) < COINCIDENT_TOL:
-        return 0, (0.0, d, 0.0)
-    best = min(_words_scalar(d, a, b))  # (total, index) orders ties as WORDS
+    dx, dy = goal[0] - start[0], goal[1] - start[1]
+    if _is_near(dx, dy, r) and _coincident(dx, dy, _turn(start[2], goal[2]), r):
+        return 0, (0.0, math.hypot(dx, dy) / r, 0.0)
+    best = min(_words(start, goal, r))  # (total, index) orders ties as WORDS
     _, i, t, p, q = best
     return i, (t, p, q)
 
@@ -273,9 +392,8 @@ def all_words(start, goal, radius) -> dict[str, DubinsPath]:
     s = _check_pose(start, "start")
     g = _check_pose(goal, "goal")
     r = _check_radius(radius)
-    d, a, b = _normalise(s, g, r)
     return {WORDS[i]: DubinsPath(s, g, r, WORDS[i], (t * r, p * r, q * r))
-            for _, i, t, p, q in _words_scalar(d, a, b)}
+            for _, i, t, p, q in _words(s, g, r)}
 
 
 # ---------------------------------------------------------------- vectorized
@@ -350,7 +468,13 @@ def _batch(starts, goals, radius):
             out[:, k, 0] = np.where(ok, t, np.inf)
             out[:, k, 1] = np.where(ok, p, np.inf)
             out[:, k, 2] = np.where(ok, q, np.inf)
-    same = (d < COINCIDENT_TOL) & (np.abs(wrap_angle(a - b)) < COINCIDENT_TOL)
+    near = np.flatnonzero(_is_near(dx, dy, r))
+    if len(near):
+        out[near] = _near_segments(dx[near], dy[near], st[near, 2], _turn(st[near, 2], gl[near, 2]),
+                                   r if r.ndim == 0 else r[near])
+    same = np.zeros(len(d), bool)
+    same[near] = _coincident(dx[near], dy[near], _turn(st[near, 2], gl[near, 2]),
+                             r if r.ndim == 0 else r[near])
     if np.any(same):
         out[same] = np.inf
         out[same, 0, 0] = 0.0
@@ -387,7 +511,7 @@ def _m_inplace(x):
     np.floor(y, out=y)
     y *= -TWO_PI
     x += y
-    np.subtract(x, TWO_PI, out=x, where=x > _LIM)
+    np.copyto(x, 0.0, where=x > _LIM)  # exactly 0, as _mod2pi (not -1e-10)
     return x
 
 
@@ -466,10 +590,16 @@ def _lengths_chunk(st, gl, r):
             L[~ok] = np.inf
             np.minimum(sub, L, out=sub)
         best[near] = np.minimum(best[near], sub)
-    close = np.flatnonzero(d < COINCIDENT_TOL)
+    close = np.flatnonzero(d < 2.0 * NEAR_D)  # a superset of _is_near's
     if len(close):
-        same = close[np.abs(wrap_angle(a[close] - b[close])) < COINCIDENT_TOL]
-        best[same] = d[same]
+        rc = r if np.ndim(r) == 0 else r[close]
+        dxc, dyc, dth = dx[close], dy[close], _turn(st[close, 2], gl[close, 2])
+        m = _is_near(dxc, dyc, rc)
+        if m.any():
+            seg = _near_segments(dxc[m], dyc[m], st[close[m], 2], dth[m], rc if np.ndim(rc) == 0 else rc[m])
+            best[close[m]] = (seg[:, :, 0] + seg[:, :, 1] + seg[:, :, 2]).min(axis=1)
+        m = _coincident(dxc, dyc, dth, rc)
+        best[close[m]] = d[close[m]]
     return best
 
 
