@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import synth  # noqa: E402
-from mapping import ObstacleMap, fit_splinegon  # noqa: E402
+from mapping import MapConfig, ObstacleMap, fit_splinegon  # noqa: E402
 from mapping.vertices import boundary_ring, fit_ring  # noqa: E402
 
 AREA = "mapping"
@@ -159,32 +159,50 @@ def accuracy_rows(quick):
 
 
 def bound_rows(quick):
-    """bound_m against the truth over independent draws of the navigation error."""
+    """What the map reports (registered scans, the vertex budget) against the
+    truth over independent draws of the navigation error: the issue's
+    splinegon / polygon figures, and bound_m."""
     import shapely
 
     rows = []
     seeds = list(range(3 if quick else 10))
+    n = f"seeds 0-{seeds[-1]}"
     for name in SHAPES:
         sh = synth.shape_by_name(name)
-        cov, b, m = [], [], []
+        cov, b, m, rm, rh, nv, m_off = [], [], [], [], [], [], []
         for seed in seeds:
-            om = ObstacleMap()
-            for s in synth.orbit_scans([sh], seed=seed):
-                om.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
-            om.refit()
-            ob = om.obstacles[0]
-            lr = shapely.LinearRing(ob.ring(0.5))
-            _, _, err = synth.boundary_errors(sh, lambda p: shapely.distance(lr, shapely.points(p)))
-            cov.append(float(np.mean(err <= ob.bound_m)))
-            b.append(ob.bound_m)
-            m.append(float(np.mean(err)))
-        b, m = np.array(b), np.array(m)
-        n = f"seeds 0-{seeds[-1]}"
+            for register in (True, False):
+                om = ObstacleMap(MapConfig(register=register))
+                for s in synth.orbit_scans([sh], seed=seed):
+                    om.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
+                om.refit()
+                ob = om.obstacles[0]
+                lr = shapely.LinearRing(ob.ring(0.5))
+                _, _, err = synth.boundary_errors(sh, lambda p: shapely.distance(lr, shapely.points(p)))
+                if not register:
+                    m_off.append(float(np.mean(err)))
+                    continue
+                cov.append(float(np.mean(err <= ob.bound_m)))
+                b.append(ob.bound_m)
+                m.append(float(np.mean(err)))
+                ms, hs = synth.splinegon_errors(sh, ob.splinegon)
+                mp, hp = synth.polygon_errors(sh, ob.splinegon.vertices)
+                rm.append(ms / mp)
+                rh.append(hs / hp)
+                nv.append(len(ob.splinegon))
+        b, m, rm, rh = np.array(b), np.array(m), np.array(rm), np.array(rh)
         rows += [
+            _row(f"{name}: map splinegon/polygon mean error", f"{np.median(rm):.2f} ({rm.max():.2f})",
+                 "ratio", "<= 0.5", f"median (worst) of {n}; met on {int((rm <= 0.5).sum())}/{len(rm)}"),
+            _row(f"{name}: map splinegon/polygon Hausdorff", f"{np.median(rh):.2f} ({rh.max():.2f})",
+                 "ratio", "<= 0.6", f"median (worst) of {n}; met on {int((rh <= 0.6).sum())}/{len(rh)}"),
+            _row(f"{name}: map vertices (vertex budget)", f"{min(nv)}-{max(nv)}", "vertices", "16-20", n),
+            _row(f"{name}: map mean error, registered / not", f"{m.mean():.3f} / {np.mean(m_off):.3f}",
+                 "m", "", f"mean of {n}"),
             _row(f"{name}: bound_m coverage of true boundary, worst flight", round(min(cov), 4),
                  "fraction", ">= 0.99", n),
             _row(f"{name}: bound_m / mean error over flights", round(float(b.mean() / m.mean()), 2),
-                 "ratio", "<= 4", f"{n}; bound_m {b.min():.2f}-{b.max():.2f} m"),
+                 "ratio", "<= 4", f"{n}; bound_m {b.min():.2f}-{b.max():.2f} m; floor 4.08 at 99.5 %"),
             _row(f"{name}: bound_m / mean error, per flight", f"{np.min(b / m):.1f}-{np.max(b / m):.1f}",
                  "ratio", "<= 4", f"{n}; mean error {m.min():.2f}-{m.max():.2f} m"),
         ]

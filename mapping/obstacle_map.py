@@ -6,11 +6,24 @@ Frame: ENU metres about the map origin.
 Each obstacle is a *track* with bounded memory (the paper's point, IV-B: a
 constant number of vertices however long the mission): ``n_bins`` angular bins
 about a reference centre, each holding only running sums of the returns that
-fell in it (count, position, sigma^2). A bin's mean point is the denoised
-boundary in that direction; the bins in angular order are the ordered ring that
-:func:`mapping.vertices.fit_ring` turns into 16-20 vertices. When the
+fell in it (count, 1/sigma^2-weighted position, sigma^2). A bin's weighted mean
+point is the denoised boundary in that direction (returns taken while the
+navigation was poor, an EKF still converging, give way to better ones); the
+bins in angular order are the ordered ring that
+:func:`mapping.vertices.fit_ring` turns into 16-20 vertices, as few as the
+data's error allows (the vertex budget). When the
 centre moves (more of the obstacle seen), the bins are re-binned about the new
 centre, still in O(n_bins).
+
+Registration (``MapConfig.register``, :mod:`mapping.registration`): every
+return of a scan carries the same navigation error, so before its returns are
+binned a scan is aligned (a translation, Kalman-filtered through time) with
+the part of the track it overlaps. That removes the deformation a slowly
+varying navigation error writes into the bins (each holding the error of the
+moments it was seen); the track keeps one translation, its frame's, and is
+reported at its frame plus the mean registered offset, which leaves the
+navigation error averaged over the whole observation span. Measured on the
+issue's scenario (tests/test_obstacle_map.py): mean error 0.40 -> 0.33 m.
 
 Data association (per scan): returns are split into clusters where
 consecutive returns (by bearing from the sensor) jump further than a gap that
@@ -24,22 +37,25 @@ peanut); a deeply folded boundary would need the batch
 :func:`mapping.fit_splinegon`, which detects folds.
 
 ``bound_m`` (CONTRACT: the true boundary within it of the polyline along
-99 % of its length) combines the claimed 1-sigma of the returns (EKF + laser),
-less the part that is seen to vary between the scans of one bin (it averages
-out in the bin's mean), with the fit residual. The position error left in the
-bin means is a slowly varying 2-D field along the boundary that the data
-cannot reveal (an EKF's error is, by definition, what its estimate does not
-know); it holds about one independent 2-D draw per correlation time of the
-observation span, so the bound is its sup at ``bound_confidence`` over
-flights: sigma sqrt(2 ln(k / (1 - confidence))), k = 1 + span / correlation
-time (a union over k Rayleigh tails). The two-sided 1-D 99 % quantile
-(2.576 sigma) covers 99 % of the length only on average over flights: measured,
-the worst 1 flight in 10 then leaves 8-15 % of the boundary outside. With
-the defaults (tests/test_obstacle_map.py, seeds 0-9, four shapes): every
-flight covered, the worst using 95 % of the bound; bound / mean error 4.0-5.0
-averaged over flights, 2.5-8.7 per flight (the realized error varies 3x
-between flights, invisibly to the map). An open boundary claims at least
-half the obstacle's size.
+99 % of its length) on all but 1 - ``bound_confidence`` of flights. With
+registration the navigation error left is one 2-D translation, the error
+averaged over the span T (variance sigma^2 (2/x - 2 (1 - e^-x) / x^2),
+x = T / ``pos_corr_time_s``, per axis), whose length bounds the error along
+the whole boundary: the bound is its Rayleigh quantile sqrt(-2 ln(1 -
+confidence)) times the root sum of that variance, what the registration
+itself left (its mean covariance), the laser noise left in the bin means and
+the fit residual. The data cannot reveal the translation's realized size, so
+per flight the bound is 1.7-35x the realized mean error (a flight whose
+average error happens to be near zero); against the mean over flights a
+translation bound at 99.5 % can be no tighter than 4.08x, measured 3.8-4.0
+(seeds 0-9) and 4.2-4.4 (seeds 10-39), covering 99 % of the length on 159
+of 160 flights (the other 97.4 %). Without registration the error left is a
+field along the boundary with one independent 2-D draw per correlation time
+of the span, k = 1 + span / correlation time, and the bound is its sup at
+``bound_confidence``: sigma sqrt(2 ln(k / (1 - confidence))) (a union over k
+Rayleigh tails), sigma the claimed 1-sigma of the returns less the part seen
+to vary between the scans of one bin. An open boundary claims at least half
+the obstacle's size.
 
 Refit is lazy twice over: an obstacle's splinegon is due for a rebuild when it
 has gathered new data for ``refit_every`` scans, when its coverage grew
@@ -59,7 +75,8 @@ import numpy as np
 
 from mapping.biarc import roll as _roll
 from mapping.splinegon import Splinegon
-from mapping.vertices import fit_ring
+from mapping.registration import MAX_BIN_SIGMA_RATIO, bin_normals, placement_variance, update_offset
+from mapping.vertices import DETAIL_FRACTION, fit_ring
 
 __all__ = ["MapConfig", "Obstacle", "MapEvent", "ObstacleMap"]
 
@@ -82,6 +99,14 @@ THIN_RATIO = 0.15
 ASSOC_PROBE_STRIDE = 8
 #: pieces each bin's content is split into when the bins are re-centred
 REBIN_SPLIT = 8
+#: floor of a return's claimed variance (m^2) in its weight 1 / sigma^2
+MIN_SIGMA2 = 1e-4
+#: floats of a track's registration state: offset, covariance, time, and the
+#: sums that place its frame (mean offset, mean covariance, count)
+REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 4 + 1
+#: 1-sigma of a return about the map's bin means in registration, as a
+#: multiple of the laser's (the bin means and the tangents between them add some)
+REG_SIGMA_FACTOR = 1.5
 
 
 @dataclass(frozen=True)
@@ -90,6 +115,7 @@ class MapConfig:
 
     n_bins: int = 144                 # angular bins per obstacle (2.5 deg)
     max_vertices: int = 20
+    min_vertices: int | None = None   # the vertex budget's floor; None: 16 (the paper's 16-20), see mapping.vertices
     method: str = "curvature"         # vertex selection, see mapping.vertices
     assoc_gate_m: float = 6.0         # a cluster this close to a known ring joins it (+ 3 sigma)
     cluster_gap_m: float = 5.0        # consecutive returns further apart split a cluster ...
@@ -106,12 +132,17 @@ class MapConfig:
     laser_sigma_m: float = 0.1        # range noise, 1-sigma (enters bound_m)
     pos_corr_time_s: float = 20.0     # correlation time of the navigation error (enters bound_m)
     bound_confidence: float = 0.995   # fraction of flights whose bound_m covers 99 % of the length
+    register: bool = True             # register each scan against the map (mapping.registration)
 
     def __post_init__(self):
         if int(self.n_bins) != self.n_bins or self.n_bins < 16:
             raise ValueError(f"MapConfig.n_bins must be an integer >= 16, got {self.n_bins!r}")
         if int(self.max_vertices) != self.max_vertices or not 3 <= self.max_vertices <= self.n_bins:
             raise ValueError(f"MapConfig.max_vertices must be an integer in [3, n_bins], got {self.max_vertices!r}")
+        if self.min_vertices is not None and (int(self.min_vertices) != self.min_vertices
+                                              or not 3 <= self.min_vertices <= self.max_vertices):
+            raise ValueError(f"MapConfig.min_vertices must be an integer in [3, max_vertices], "
+                             f"got {self.min_vertices!r}")
         if self.method not in ("curvature", "paper"):
             raise ValueError(f"MapConfig.method must be 'curvature' or 'paper', got {self.method!r}")
         for k in ("assoc_gate_m", "cluster_gap_m", "laser_sigma_m", "cluster_gap_per_m", "rebin_shift",
@@ -175,7 +206,10 @@ class _Track:
         self.id = tid
         self.center = np.asarray(center, float).copy()
         self.n = np.zeros(nb)
-        self.sx = np.zeros(nb)       # sums of positions relative to the centre
+        # returns are weighted by 1 / sigma^2: those taken while the navigation
+        # was poor (an EKF converging, a glitch) give way to better ones
+        self.w = np.zeros(nb)        # sums of weights
+        self.sx = np.zeros(nb)       # weighted sums of positions relative to the centre
         self.sy = np.zeros(nb)
         self.ss = np.zeros(nb)       # sums of sigma^2
         # per-bin moments of (u, rho): u the angle from the bin's middle, rho the
@@ -199,6 +233,15 @@ class _Track:
         self.fit_due = False         # a refit was called for; done when the map is read
         self._ring = None            # cached samples(); None when the bins changed
         self._ring_r = None          # (ring, its bounding box) for association
+        # registration (mapping.registration): the current scans' offset from
+        # the track's frame, its covariance, and the running mean that places
+        # the frame (the obstacle is reported at bins + reg_sum / reg_n)
+        self.reg_d = np.zeros(2)
+        self.reg_P = np.zeros((2, 2))
+        self.reg_t = None
+        self.reg_sum = np.zeros(2)
+        self.reg_Psum = np.zeros((2, 2))
+        self.reg_n = 0.0             # sum of the scans' weights (1 / sigma^2)
 
     # -- bins --------------------------------------------------------------
     def bin_of(self, pts):
@@ -215,22 +258,51 @@ class _Track:
         u = th - (-np.pi + (b + 0.5) * (2 * np.pi / nb))
         r = np.hypot(rel[:, 0], rel[:, 1])
         k = len(b)
-        # all ten per-bin sums in one bincount: row i of w goes to bins i * nb + b
-        w = np.empty((10, k))
+        wt = 1.0 / np.maximum(sig2, MIN_SIGMA2)
+        # all eleven per-bin sums in one bincount: row i of w goes to bins i * nb + b
+        w = np.empty((11, k))
         w[0] = 1.0
-        w[1], w[2], w[3] = rel[:, 0], rel[:, 1], sig2
+        w[1], w[2], w[3] = rel[:, 0] * wt, rel[:, 1] * wt, sig2
         w[4] = 1.0
         w[5], w[6], w[7], w[8], w[9] = u, u * u, r, r * r, u * r
-        idx = (b[None, :] + (nb * np.arange(10))[:, None]).ravel()
-        sums = np.bincount(idx, weights=w.ravel(), minlength=10 * nb).reshape(10, nb)
+        w[10] = wt
+        idx = (b[None, :] + (nb * np.arange(11))[:, None]).ravel()
+        sums = np.bincount(idx, weights=w.ravel(), minlength=11 * nb).reshape(11, nb)
         self.n += sums[0]
         self.sx += sums[1]
         self.sy += sums[2]
         self.ss += sums[3]
-        self.mom += sums[4:]
+        self.mom += sums[4:10]
+        self.w += sums[10]
         self.n_meas += len(pts)
         self.dirty = True
         self._ring = None
+
+    def register(self, pts, sig, t, cfg: MapConfig):
+        """The returns ``pts`` (K, 2) of one scan moved into the track's frame
+        by the offset registration estimates (ENU m); ``sig`` (K,) their claimed
+        1-sigma, ``t`` s the scan's time."""
+        s = float(np.median(sig))
+        if self.reg_t is not None:
+            dt = max(float(t) - self.reg_t, 0.0)
+            self.reg_P = self.reg_P + (2.0 * s * s * dt / cfg.pos_corr_time_s) * np.eye(2)
+        self.reg_t = float(t)
+        lim2 = (MAX_BIN_SIGMA_RATIO * s) ** 2
+        usable = self.n <= lim2 * self.w          # the bins' harmonic-mean variance
+        idx, nrm, res = bin_normals(pts, self.center, self.n, self.w, self.sx, self.sy, usable=usable)
+        if len(idx):
+            self.reg_d, self.reg_P, _ = update_offset(self.reg_d, self.reg_P, nrm, res,
+                                                      REG_SIGMA_FACTOR * max(cfg.laser_sigma_m, 0.01))
+        # the frame's placement weighs each scan as its returns weigh in the bins
+        wt = 1.0 / max(s * s, MIN_SIGMA2)
+        self.reg_sum += wt * self.reg_d
+        self.reg_Psum += wt * self.reg_P
+        self.reg_n += wt
+        return pts - self.reg_d
+
+    def offset(self) -> np.ndarray:
+        """(2,) m from the track's frame to the world: the mean registered offset."""
+        return self.reg_sum / self.reg_n if self.reg_n else np.zeros(2)
 
     def scatter_var(self):
         """Variance (m^2) of single returns across the boundary about their bin's
@@ -259,9 +331,9 @@ class _Track:
         if self._ring is None:
             ok = self.n > 0
             r = np.empty((int(np.count_nonzero(ok)), 2))
-            nk = self.n[ok]
-            r[:, 0] = self.center[0] + self.sx[ok] / nk
-            r[:, 1] = self.center[1] + self.sy[ok] / nk
+            wk = self.w[ok]
+            r[:, 0] = self.center[0] + self.sx[ok] / wk
+            r[:, 1] = self.center[1] + self.sy[ok] / wk
             r.flags.writeable = False
             self._ring = r
         return self._ring
@@ -308,12 +380,14 @@ class _Track:
                               p[:, None, :] + (b - p)[:, None, :] * f[None, :, None]], 1)
         # shift the pieces so each bin keeps its exact mean
         sub += (p - sub.mean(axis=1))[:, None, :]
-        w = np.repeat(self.n[occ] / (2 * h), 2 * h)
+        cnt = np.repeat(self.n[occ] / (2 * h), 2 * h)
+        w = np.repeat(self.w[occ] / (2 * h), 2 * h)
         ws = np.repeat(self.ss[occ] / (2 * h), 2 * h)
         sub = sub.reshape(-1, 2)
         self.center = np.asarray(new_center, float).copy()
         bi, rel = self.bin_of(sub)
-        self.n = np.bincount(bi, weights=w, minlength=nb)
+        self.n = np.bincount(bi, weights=cnt, minlength=nb)
+        self.w = np.bincount(bi, weights=w, minlength=nb)
         self.sx = np.bincount(bi, weights=rel[:, 0] * w, minlength=nb)
         self.sy = np.bincount(bi, weights=rel[:, 1] * w, minlength=nb)
         self.ss = np.bincount(bi, weights=ws, minlength=nb)
@@ -321,13 +395,15 @@ class _Track:
 
     def absorb(self, other: "_Track"):
         ok = other.n > 0
-        pts = other.samples()
-        n, ss = other.n[ok], other.ss[ok]
+        # the other's bins are in its own frame
+        pts = other.samples() + (other.offset() - self.offset())
+        n, w, ss = other.n[ok], other.w[ok], other.ss[ok]
         b, rel = self.bin_of(pts)
         nb = len(self.n)
         self.n += np.bincount(b, weights=n, minlength=nb)
-        self.sx += np.bincount(b, weights=rel[:, 0] * n, minlength=nb)
-        self.sy += np.bincount(b, weights=rel[:, 1] * n, minlength=nb)
+        self.w += np.bincount(b, weights=w, minlength=nb)
+        self.sx += np.bincount(b, weights=rel[:, 0] * w, minlength=nb)
+        self.sy += np.bincount(b, weights=rel[:, 1] * w, minlength=nb)
         self.ss += np.bincount(b, weights=ss, minlength=nb)
         self.mom[:] = 0.0
         self._ring = None
@@ -378,27 +454,42 @@ class _Track:
     def fit_splinegon(self, cfg: MapConfig):
         """The splinegon and bound from the bins as they are now (no cadence bookkeeping)."""
         ok = self.n > 0
-        ring = self.samples()
+        ring = self.samples() + self.offset()
         self.fit_due = False
         if len(ring) < cfg.min_fit_bins:
             return
-        try:
-            sg = fit_ring(ring, cfg.max_vertices, cfg.method)
-        except ValueError:
-            return           # e.g. all returns on one straight line so far
-        self.splinegon = sg
-        w = self.n[ok]
-        resid2 = float(np.sum(w * sg.distance(ring) ** 2) / w.sum())
-        sig2 = float(self.ss.sum() / max(self.n.sum(), 1)) + cfg.laser_sigma_m ** 2
+        # the returns' claimed variance as the weighted bins hold it (harmonic mean)
+        sig2 = float(self.n.sum() / max(self.w.sum(), 1e-12)) + cfg.laser_sigma_m ** 2
         # The claimed variance of one return (EKF + laser) splits into what
         # varied between the scans of a bin (seen as scatter across the
         # boundary; it averages out in the bin's mean) and what they shared
         # (it does not). Var(e) = E[Var within a bin] + Var(bin mean).
         sc = self.scatter_var()
         shared = sig2 if sc is None else max(sig2 - sc, SHARED_FLOOR * sig2)
-        # bound_m: the shared error and the fit residual, independent, at the
-        # sup of the error field over the boundary at bound_confidence
-        b = self.bound_factor(cfg) * np.sqrt(shared + resid2)
+        try:
+            # the vertex budget: no vertex for detail finer than the shared
+            # error lets the bin means place (mapping.vertices.DETAIL_FRACTION)
+            sg = fit_ring(ring, cfg.max_vertices, cfg.method, min_vertices=cfg.min_vertices,
+                          detail_m=DETAIL_FRACTION * float(np.sqrt(shared)))
+        except ValueError:
+            return           # e.g. all returns on one straight line so far
+        self.splinegon = sg
+        w = self.n[ok]
+        resid2 = float(np.sum(w * sg.distance(ring) ** 2) / w.sum())
+        if cfg.register and self.reg_n:
+            # registered: the map holds one translation, the navigation error
+            # averaged over the span (mapping.registration), one 2-D draw whose
+            # length bounds the error along the whole boundary; plus what the
+            # registration itself left (its mean offset covariance) and the fit
+            span = 0.0 if self.t_first is None else max(self.t_last - self.t_first, 0.0)
+            nav = placement_variance(np.sqrt(sig2 - cfg.laser_sigma_m ** 2), span, cfg.pos_corr_time_s)
+            rest = 0.5 * float(np.trace(self.reg_Psum)) / self.reg_n + cfg.laser_sigma_m ** 2 / max(w.mean(), 1.0)
+            z = np.sqrt(-2.0 * np.log(1.0 - cfg.bound_confidence))
+            b = z * np.sqrt(nav + rest + resid2)
+        else:
+            # bound_m: the shared error and the fit residual, independent, at the
+            # sup of the error field over the boundary at bound_confidence
+            b = self.bound_factor(cfg) * np.sqrt(shared + resid2)
         if not self.closed:
             # the unseen side is only the chord across the gap: claim no more
             # than the obstacle's own size
@@ -460,6 +551,8 @@ class ObstacleMap:
                     if was_known:
                         events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
                     touched.discard(other)
+                if cfg.register:
+                    cp = self._tracks[keep].register(cp, cs, t, cfg)
                 self._tracks[keep].add(cp, cs * cs)
                 self._tracks[keep].look += _unit(cp - s).sum(axis=0)
                 touched.add(keep)
@@ -575,7 +668,7 @@ class ObstacleMap:
             if tr.fit_due and tr.n_seen >= self.config.confirm_scans:
                 tr.fit_splinegon(self.config)
         out = [Obstacle(tr.id, tr.closed, tr.splinegon, tr.bound, tr.n_meas, tr.coverage(),
-                        (float(tr.center[0]), float(tr.center[1])), tr.samples())
+                        tuple(float(c) for c in tr.center + tr.offset()), _frozen(tr.samples() + tr.offset()))
                for tr in sorted(self._tracks.values(), key=lambda x: x.id)
                if tr.n_seen >= self.config.confirm_scans]
         self._cache = (self.version, out)
@@ -584,7 +677,7 @@ class ObstacleMap:
     def memory_floats(self) -> int:
         """Number of floats held by all tracks, reported or not (bounded:
         10 n_bins + 2 per obstacle)."""
-        return sum(4 * len(tr.n) + tr.mom.size + 2 for tr in self._tracks.values())
+        return sum(5 * len(tr.n) + tr.mom.size + 2 + REG_STATE_FLOATS for tr in self._tracks.values())
 
     def to_dict(self) -> dict:
         """JSON-able state (restores with :meth:`from_dict`)."""
@@ -595,13 +688,15 @@ class ObstacleMap:
             "n_scans": self.n_scans,
             "config": {k: getattr(self.config, k) for k in self.config.__dataclass_fields__},
             "tracks": [{
-                "id": tr.id, "center": tr.center.tolist(), "n": tr.n.tolist(),
+                "id": tr.id, "center": tr.center.tolist(), "n": tr.n.tolist(), "w": tr.w.tolist(),
                 "sx": tr.sx.tolist(), "sy": tr.sy.tolist(), "ss": tr.ss.tolist(),
                 "mom": tr.mom.tolist(),
                 "n_meas": tr.n_meas, "closed": tr.closed, "n_seen": tr.n_seen,
                 "look": tr.look.tolist(),
                 "last_seen": tr.last_seen,
                 "t_first": tr.t_first, "t_last": tr.t_last,
+                "reg": {"d": tr.reg_d.tolist(), "P": tr.reg_P.tolist(), "t": tr.reg_t,
+                        "sum": tr.reg_sum.tolist(), "Psum": tr.reg_Psum.tolist(), "n": tr.reg_n},
             } for tr in self._tracks.values()],
         }
 
@@ -623,6 +718,18 @@ class ObstacleMap:
                     if arr.shape != (cfg.n_bins,):
                         raise ValueError(f"track {tr.id}: '{k}' must have {cfg.n_bins} bins")
                     setattr(tr, k, arr)
+                # a state saved before the bins were weighted: its sums are plain
+                tr.w = np.asarray(td["w"], float) if "w" in td else tr.n.copy()
+                if tr.w.shape != (cfg.n_bins,):
+                    raise ValueError(f"track {tr.id}: 'w' must have {cfg.n_bins} bins")
+                reg = td.get("reg")
+                if reg is not None:
+                    tr.reg_d = np.asarray(reg["d"], float).reshape(2)
+                    tr.reg_P = np.asarray(reg["P"], float).reshape(2, 2)
+                    tr.reg_t = None if reg["t"] is None else float(reg["t"])
+                    tr.reg_sum = np.asarray(reg["sum"], float).reshape(2)
+                    tr.reg_Psum = np.asarray(reg["Psum"], float).reshape(2, 2)
+                    tr.reg_n = float(reg["n"])
                 tr._ring = None
                 mom = np.asarray(td.get("mom", np.zeros((6, cfg.n_bins))), float)
                 if mom.shape != (6, cfg.n_bins):
@@ -641,6 +748,11 @@ class ObstacleMap:
         except (KeyError, TypeError) as exc:
             raise ValueError(f"obstacle map state is malformed: {exc!r}") from exc
         return om
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 def _unit(v) -> np.ndarray:

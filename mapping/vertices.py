@@ -18,6 +18,13 @@ From noisy, unordered boundary returns of one obstacle:
      for biarcs, which reproduce constant curvature exactly, so it follows the
      change of curvature (:func:`select_weighted`). Measured better than the paper's rule
      (bench/bench_mapping.py, tests/test_vertices.py).
+
+   How many: the vertex budget. The paper keeps 16-20 vertices, "depending
+   upon the size and the curved nature of the obstacle". Told the part of the
+   points' error that does not average away (``sigma``), the fit uses the
+   fewest vertices from 16 whose splinegon fits the ring within
+   DETAIL_FRACTION x sigma of the fit on ``max_vertices``: a vertex is not
+   spent on detail the data cannot place. Unknown sigma: ``max_vertices``;
 3. :func:`fit_splinegon`: the splinegon through those vertices, each vertex's
    tangent taken from the ring (the chord of the denoised mean curve across
    the vertex, :func:`ring_tangents`) rather than from the circle through it
@@ -64,6 +71,18 @@ FOLD_FRACTION = 0.01
 HULL_RATIO = 0.05
 #: phases of the vertex comb tried by select_weighted
 PHASES = 4
+#: the paper's vertex range (IV-B: "limited from sixteen to twenty"): a fit
+#: asked for at most PAPER_MAX_VERTICES uses no fewer than MIN_VERTICES
+MIN_VERTICES, PAPER_MAX_VERTICES = 16, 20
+#: vertex budget: a vertex is spent only on detail the data can see. The
+#: fewest vertices (from MIN_VERTICES up) are used whose splinegon fits the
+#: denoised ring within DETAIL_FRACTION x the data's 1-sigma (rms, in
+#: quadrature) of the fit on max_vertices: it adds at most
+#: sqrt(1 + DETAIL_FRACTION^2) - 1 = 0.5 % to the error budget. Measured
+#: (tests/test_vertices.py): with the 0.5 m navigation error all four test
+#: shapes take 16 vertices at the same mean error as 20 (0.33-0.41 m, the
+#: data's floor); with laser noise only they keep 17-20.
+DETAIL_FRACTION = 0.1
 #: vertex tangents from the ring: the chord between the ring points this
 #: fraction of the ring's length before and after the vertex (at least
 #: TANGENT_MIN_SPACINGS ring spacings). Measured on the test shapes (laser
@@ -203,14 +222,26 @@ def select_weighted(ring, max_vertices: int = 20, gain: float | None = None):
 
 def _weighted(ring, max_vertices, gain=None):
     """select_weighted's vertices (N, 2) and their arc lengths on the ring (N,)."""
+    return _comb(ring, _weights(ring, gain), max_vertices)[:2]
+
+
+def _weights(ring, gain=None):
+    """(s, w): arc length (M + 1,) m along the closed ring and the placement
+    weight's cumulative length w (M + 1,) at the same points."""
     gain = KP_GAIN if gain is None else gain
     s, seg = _cumlen(ring)
     total = s[-1]
     k = _smooth(ring_curvature(ring))
     kp = _smooth(np.abs(_roll(k, -1) - k) / np.maximum(seg, 1e-12 * total))
     dens = (1.0 + gain * kp * (total / (2 * np.pi)) ** 2) ** (1.0 / 3.0)
-    w = np.concatenate([[0.0], np.cumsum(dens * seg)])
-    n = min(max_vertices, len(ring))
+    return s, np.concatenate([[0.0], np.cumsum(dens * seg)])
+
+
+def _comb(ring, sw, n):
+    """(vertices (n, 2), their arc lengths (n,), mean squared residual m^2 of the
+    ring about their splinegon): n vertices uniform in the weighted length."""
+    s, w = sw
+    n = min(n, len(ring))
     best, best_cost = None, np.inf
     # the phase of the vertex comb matters (a vertex on or beside a bend):
     # try a few and keep the one whose splinegon fits the ring best
@@ -218,20 +249,28 @@ def _weighted(ring, max_vertices, gain=None):
         targets_w = np.mod(w[-1] * (np.arange(n) + j / PHASES) / n, w[-1])
         ts = np.interp(targets_w, w, s)
         v = _interp_ring(ring, s, ts)
-        try:
-            sg = _splinegon(v, ring_tangents(ring, ts))
-        except ValueError:
-            continue
-        if len(sg) != n:
-            continue             # merged duplicates: the edge lookup below needs all n
-        d = _edge_residuals(sg, ring, s[:-1], ts)
-        cost = float(np.mean(d * d))
+        cost = _fit_cost(ring, s, v, ts)
         if cost < best_cost:
             best, best_cost = (v, ts), cost
     if best is None:
         ts = np.interp(w[-1] * np.arange(n) / n, w, s)
         best = (_interp_ring(ring, s, ts), ts)
-    return best
+    return best[0], best[1], best_cost
+
+
+def _fit_cost(ring, s, v, ts):
+    """Mean squared distance (m^2) of the ring's points to the splinegon on
+    vertices v at ring arc lengths ts; inf if it cannot be built on all of them."""
+    if np.any(np.diff(ts) <= 0):
+        return np.inf            # not in ring order (a phase wrapped): the edge lookup needs it
+    try:
+        sg = _splinegon(v, ring_tangents(ring, ts))
+    except ValueError:
+        return np.inf
+    if len(sg) != len(v):
+        return np.inf            # merged duplicates: the edge lookup needs all n
+    d = _edge_residuals(sg, ring, s[:-1], ts)
+    return float(np.mean(d * d))
 
 
 def _edge_residuals(sg, ring, s_ring, s_vert):
@@ -287,18 +326,28 @@ def _paper_idx(ring, max_vertices):
     return idx
 
 
-def select_vertices(points, max_vertices: int = 20, method: str = DEFAULT_METHOD):
-    """(N, 2) vertices, N <= ``max_vertices``, ordered counter-clockwise round
-    the boundary, from noisy unordered boundary points (K, 2) ENU m of one obstacle.
+def select_vertices(points, max_vertices: int = 20, method: str = DEFAULT_METHOD, *,
+                    min_vertices: int | None = None, sigma: float | None = None):
+    """(N, 2) vertices, ordered counter-clockwise round the boundary, from noisy
+    unordered boundary points (K, 2) ENU m of one obstacle.
 
+    N is the fewest in [``min_vertices``, ``max_vertices``] whose splinegon
+    fits the data within DETAIL_FRACTION x ``sigma`` (rms, in quadrature) of
+    the fit on ``max_vertices`` (the vertex budget: no vertex is spent on
+    detail finer than the data can place). ``sigma`` (m): the 1-sigma of the
+    part of the points' position error that their number does not average
+    away (an EKF's slowly varying error); None: unknown, ``max_vertices`` are
+    used. ``min_vertices`` None: the paper's 16 when ``max_vertices`` is at
+    most 20, else ``max_vertices`` (a dense fit stays dense).
     ``method``: "curvature" (default, curvature-weighted placement) or "paper"
     (the paper's elimination rule). Raises ValueError for NaN/inf, a wrong
     shape, fewer than 3 points or ``max_vertices`` < 3.
     """
-    return select_from_ring(_ring_of(points, max_vertices), int(max_vertices), method)
+    return _fit_points(points, max_vertices, method, min_vertices, sigma)[0]
 
 
 def _ring_of(points, max_vertices):
+    """Ordered denoised ring (M, 2) of boundary points."""
     p = _as_points("points", points, min_rows=3)
     if int(max_vertices) != max_vertices or max_vertices < 3:
         raise ValueError(f"max_vertices must be an integer >= 3, got {max_vertices!r}")
@@ -313,29 +362,76 @@ def _ring_of(points, max_vertices):
     return ring
 
 
-def _select(ring, max_vertices, method):
-    """Vertices (N, 2) on the ring and their arc lengths along it (N,) m."""
+def _vertex_range(max_vertices, min_vertices):
+    nmax = int(max_vertices)
+    if min_vertices is None:
+        nmin = min(MIN_VERTICES, nmax) if nmax <= PAPER_MAX_VERTICES else nmax
+    else:
+        if int(min_vertices) != min_vertices or not 3 <= min_vertices <= nmax:
+            raise ValueError(f"min_vertices must be an integer in [3, max_vertices={nmax}], "
+                             f"got {min_vertices!r}")
+        nmin = int(min_vertices)
+    return nmin, nmax
+
+
+def _select_n(ring, sw, n, method):
+    """(vertices, arc lengths, mean squared residual m^2) for exactly n (at most)."""
     if method == "curvature":
-        return _weighted(ring, max_vertices)
+        return _comb(ring, sw, n)
     if method == "paper":
-        idx = _paper_idx(ring, max_vertices)
-        return ring[idx], _cumlen(ring)[0][idx]
+        idx = _paper_idx(ring, n)
+        v, ts = ring[idx], sw[0][idx]
+        return v, ts, _fit_cost(ring, sw[0], v, ts)
     raise ValueError(f"method must be 'curvature' or 'paper', got {method!r}")
 
 
-def select_from_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD):
-    """Vertices (N, 2) from an already ordered, denoised ring (M, 2)."""
-    return _select(ring, max_vertices, method)[0]
+def _select(ring, max_vertices, method, min_vertices=None, detail_m=None):
+    """Vertices (N, 2) on the ring and their arc lengths along it (N,) m, N
+    chosen by the vertex budget (see select_vertices; ``detail_m`` =
+    DETAIL_FRACTION x sigma, None: always ``max_vertices``)."""
+    if method not in ("curvature", "paper"):
+        raise ValueError(f"method must be 'curvature' or 'paper', got {method!r}")
+    nmin, nmax = _vertex_range(max_vertices, min_vertices)
+    sw = _weights(ring)
+    v, ts, cost = _select_n(ring, sw, nmax, method)
+    if detail_m is None or not np.isfinite(cost) or nmin >= min(nmax, len(ring)):
+        return v, ts
+    limit = cost + float(detail_m) ** 2
+    for n in range(nmin, nmax):
+        cv, cts, c = _select_n(ring, sw, n, method)
+        if c <= limit:
+            return cv, cts
+    return v, ts
 
 
-def fit_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD) -> Splinegon:
+def select_from_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD, *,
+                     min_vertices: int | None = None, detail_m: float | None = None):
+    """Vertices (N, 2) from an already ordered, denoised ring (M, 2) ENU m;
+    ``detail_m``: DETAIL_FRACTION x the ring's 1-sigma (None: ``max_vertices``)."""
+    return _select(ring, max_vertices, method, min_vertices, detail_m)[0]
+
+
+def fit_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD, *,
+             min_vertices: int | None = None, detail_m: float | None = None) -> Splinegon:
     """Splinegon on the vertices :func:`select_from_ring` picks from an ordered,
     denoised ring (M, 2) ENU m, with the ring's tangents at them."""
-    v, sv = _select(ring, max_vertices, method)
+    v, sv = _select(ring, max_vertices, method, min_vertices, detail_m)
     return _splinegon(v, ring_tangents(ring, sv))
 
 
-def fit_splinegon(points, max_vertices: int = 20, method: str = DEFAULT_METHOD) -> Splinegon:
+def _fit_points(points, max_vertices, method, min_vertices, sigma):
+    ring = _ring_of(points, max_vertices)
+    if sigma is not None and not (isinstance(sigma, (int, float)) and np.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"sigma must be a finite number >= 0 (m), got {sigma!r}")
+    detail = None if sigma is None else DETAIL_FRACTION * float(sigma)
+    v, sv = _select(ring, int(max_vertices), method, min_vertices, detail)
+    return v, sv, ring
+
+
+def fit_splinegon(points, max_vertices: int = 20, method: str = DEFAULT_METHOD, *,
+                  min_vertices: int | None = None, sigma: float | None = None) -> Splinegon:
     """Splinegon (ENU m) fitted to noisy unordered boundary points (K, 2) of one
-    obstacle: the vertices of :func:`select_vertices`, the ring's tangents."""
-    return fit_ring(_ring_of(points, max_vertices), int(max_vertices), method)
+    obstacle: the vertices of :func:`select_vertices` (same arguments), the
+    ring's tangents."""
+    v, sv, ring = _fit_points(points, max_vertices, method, min_vertices, sigma)
+    return _splinegon(v, ring_tangents(ring, sv))

@@ -62,6 +62,21 @@ TRAJECTORY_INTERVAL_S = 0.1
 ROW_TIME_TOL_S = 1e-3
 
 
+def service_map_config():
+    """The obstacle map's tuning behind the service: ``MapConfig`` with scan
+    registration off. Registration (mapping.registration) removes a slowly
+    varying, translation-like navigation error; the EKF's error here is small
+    and fast (GPS-aided at 5 Hz: 0.1-0.3 m), and on the replay logs
+    (tests/loggen.py, seeds 5-8) registration's own drift along weakly seen
+    directions during a first lap cost more than it removed on the ellipse
+    (mean error 0.07-0.21 m without, 0.16-0.23 m with) while it helped the
+    superellipse (0.07-0.19 -> 0.06-0.09) and the bean (3 of 4 flights):
+    off until it closes loops."""
+    from mapping import MapConfig
+
+    return MapConfig(register=False)
+
+
 class Pipeline:
     """Estimation and mapping over telemetry samples (see the module docstring).
 
@@ -84,7 +99,7 @@ class Pipeline:
         if mapping:
             from mapping import MapConfig, ObstacleMap
 
-            self.map = ObstacleMap(config=map_config if map_config is not None else MapConfig())
+            self.map = ObstacleMap(config=map_config if map_config is not None else service_map_config())
         self.counters: Counter = Counter()
         self._n_imu = 0
         self.all_events: list[dict] = []

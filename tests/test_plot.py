@@ -9,6 +9,7 @@ one-line error, exit 2, and no output file.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -92,4 +93,5 @@ def test_sample_module_runs_as_a_command(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mapping.sample", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=120, cwd=Path(__file__).parents[1])
     assert r.returncode == 0, r.stderr
-    assert "20 vertices" in r.stdout and (tmp_path / "o" / "map.png").exists()
+    # 16-20: the map spends vertices only on detail above the navigation error
+    assert re.search(r"\b(1[6-9]|20) vertices", r.stdout) and (tmp_path / "o" / "map.png").exists()

@@ -45,6 +45,16 @@ NOISY_MEAN_RATIO_MAX = 0.97
 #: tangents gave worst 0.99.
 NOISY_HAUSDORFF_FLIGHTS_MET_MIN = 0.8
 NOISY_HAUSDORFF_RATIO_MAX = 0.85
+#: with the vertex budget told sigma = 0.5 m (seeds 0-9): 16 vertices on 36
+#: of 40 flights (17-19 on the rest), mean error within 1.02-1.09x that of 20
+#: vertices; splinegon / polygon mean error median 0.51 ellipse, 0.53
+#: superellipse, 0.34 bean, 0.32 peanut, worst 0.77; Hausdorff worst 0.60.
+#: (On the map, which also registers the scans, the figures are better:
+#: tests/test_obstacle_map.py.)
+BUDGET_VS_MAX_VERTICES_MAX = 1.12
+BUDGET_MEAN_RATIO_MEDIAN_MAX = 0.56
+BUDGET_MEAN_RATIO_MAX = 0.8
+BUDGET_HAUSDORFF_RATIO_MAX = 0.62
 #: splinegon mean error / the data's floor (synth.data_floor: the navigation
 #: error left in a perfectly denoised mean curve), measured 0.97-1.07 over
 #: seeds 0-9: the fit is at the floor, there is nothing left to gain by fitting
@@ -88,6 +98,40 @@ def test_fit_with_position_error_is_near_the_dense_fit(name):
     assert mean_ratio.max() <= NOISY_MEAN_RATIO_MAX, mean_ratio
     assert np.mean(haus_ratio <= HAUSDORFF_RATIO_MAX) >= NOISY_HAUSDORFF_FLIGHTS_MET_MIN, haus_ratio
     assert haus_ratio.max() <= NOISY_HAUSDORFF_RATIO_MAX, haus_ratio
+
+
+@pytest.mark.parametrize("name", SHAPES)
+def test_vertex_budget_spends_no_vertex_below_the_navigation_error(name):
+    # told the navigation error (sigma, as the map tells it), the fit uses the
+    # fewest vertices from 16 whose fit is as good within 0.1 sigma: at the
+    # same accuracy as 20 (the data's floor), so the polygon on them is worse
+    rows = []
+    for seed in NOISY_SEEDS:
+        sh, pts, _, sg20, dense = _fit_all(name, seed=seed)
+        sg = fit_splinegon(pts, N_VERTICES, sigma=0.5)
+        assert np.allclose(sg.vertices, select_vertices(pts, N_VERTICES, sigma=0.5))
+        ms, hs = synth.splinegon_errors(sh, sg)
+        mp, hp = synth.polygon_errors(sh, sg.vertices)
+        md = synth.boundary_errors(sh, dense.distance, n=1000)[0]
+        rows.append((len(sg), ms / synth.splinegon_errors(sh, sg20)[0], ms / mp, hs / hp, ms / md))
+    nv, vs20, mean_r, haus_r, dense_r = np.array(rows).T
+    assert np.all((16 <= nv) & (nv <= 19)) and np.median(nv) == 16, nv
+    assert vs20.max() <= BUDGET_VS_MAX_VERTICES_MAX, vs20
+    assert dense_r.max() <= DENSE_RATIO_MAX, dense_r
+    assert np.median(mean_r) <= BUDGET_MEAN_RATIO_MEDIAN_MAX, mean_r
+    assert mean_r.max() <= BUDGET_MEAN_RATIO_MAX, mean_r
+    assert haus_r.max() <= BUDGET_HAUSDORFF_RATIO_MAX, haus_r
+
+
+def test_vertex_budget_keeps_every_vertex_when_the_noise_is_unknown_or_nil():
+    sh = synth.shape_by_name("superellipse")
+    pts = synth.all_points(synth.orbit_scans([sh], seed=0, pos_sigma=0.0))
+    assert len(fit_splinegon(pts, 20)) == 20
+    assert len(fit_splinegon(pts, 20, sigma=0.0)) == 20
+    # a dense fit stays dense, a small one is not padded
+    assert len(fit_splinegon(pts, 200, sigma=0.5)) == 200
+    assert len(fit_splinegon(pts, 12, sigma=0.5)) == 12
+    assert len(fit_splinegon(pts, 20, sigma=5.0, min_vertices=10)) == 10
 
 
 @pytest.mark.parametrize("name", SHAPES)
@@ -138,6 +182,9 @@ def test_vertices_are_ordered_round_the_boundary_whatever_the_input_order():
     (np.zeros((5, 3)), {}, "shape"),
     (np.random.default_rng(0).normal(size=(50, 2)), {"max_vertices": 2}, "max_vertices"),
     (np.random.default_rng(0).normal(size=(50, 2)), {"method": "magic"}, "method"),
+    (np.random.default_rng(0).normal(size=(50, 2)), {"sigma": -1.0}, "sigma"),
+    (np.random.default_rng(0).normal(size=(50, 2)), {"sigma": float("nan")}, "sigma"),
+    (np.random.default_rng(0).normal(size=(50, 2)), {"min_vertices": 25}, "min_vertices"),
 ])
 def test_bad_points_raise_a_value_error_that_names_the_problem(points, kw, message):
     with pytest.raises(ValueError, match=message):
