@@ -21,9 +21,10 @@ binned a scan is aligned (a translation, Kalman-filtered through time) with
 the part of the track it overlaps. That removes the deformation a slowly
 varying navigation error writes into the bins (each holding the error of the
 moments it was seen); the track keeps one translation, its frame's, and is
-reported at its frame plus the mean registered offset, which leaves the
-navigation error averaged over the whole observation span. Measured on the
-issue's scenario (tests/test_obstacle_map.py): mean error 0.40 -> 0.33 m.
+reported at its frame plus the estimated mean of the registered offsets,
+which leaves the navigation error averaged over the whole observation span.
+Measured on the issue's scenario (tests/test_obstacle_map.py): mean error
+0.40 -> 0.31 m.
 
 Data association (per scan): returns are split into clusters where
 consecutive returns (by bearing from the sensor) jump further than a gap that
@@ -39,17 +40,18 @@ peanut); a deeply folded boundary would need the batch
 ``bound_m`` (CONTRACT: the true boundary within it of the polyline along
 99 % of its length) on all but 1 - ``bound_confidence`` of flights. With
 registration the navigation error left is one 2-D translation, the error
-averaged over the span T (variance sigma^2 (2/x - 2 (1 - e^-x) / x^2),
-x = T / ``pos_corr_time_s``, per axis), whose length bounds the error along
-the whole boundary: the bound is its Rayleigh quantile sqrt(-2 ln(1 -
-confidence)) times the root sum of that variance, what the registration
-itself left (its mean covariance), the laser noise left in the bin means and
-the fit residual. The data cannot reveal the translation's realized size, so
-per flight the bound is 1.7-35x the realized mean error (a flight whose
-average error happens to be near zero); against the mean over flights a
-translation bound at 99.5 % can be no tighter than 4.08x, measured 3.8-4.0
-(seeds 0-9) and 4.2-4.4 (seeds 10-39), covering 99 % of the length on 159
-of 160 flights (the other 97.4 %). Without registration the error left is a
+averaged over the span T (variance at most that of the plain mean, sigma^2
+(2/x - 2 (1 - e^-x) / x^2), x = T / ``pos_corr_time_s``, per axis), whose
+length bounds the error along the whole boundary: the bound is its Rayleigh
+quantile sqrt(-2 ln(1 - confidence)) times the root sum of that variance,
+what the registration itself left (its mean covariance), the laser noise
+left in the bin means and the fit residual. The data cannot reveal the
+translation's realized size, so per flight the bound is 1.4-22x the
+realized mean error (a flight whose average error happens to be near zero);
+against the mean over flights a translation bound at 99.5 % can be no
+tighter than 4.08x (4.35x with the plain mean's variance), measured 4.1-4.3
+(seeds 0-9) and 4.2-4.5 (seeds 10-39), covering 99 % of the length on all
+160 flights. Without registration the error left is a
 field along the boundary with one independent 2-D draw per correlation time
 of the span, k = 1 + span / correlation time, and the bound is its sup at
 ``bound_confidence``: sigma sqrt(2 ln(k / (1 - confidence))) (a union over k
@@ -101,9 +103,10 @@ ASSOC_PROBE_STRIDE = 8
 REBIN_SPLIT = 8
 #: floor of a return's claimed variance (m^2) in its weight 1 / sigma^2
 MIN_SIGMA2 = 1e-4
-#: floats of a track's registration state: offset, covariance, time, and the
-#: sums that place its frame (mean offset, mean covariance, count)
-REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 4 + 1
+#: floats of a track's registration state: offset, covariance, time, and what
+#: places its frame (first offset and weight, last weight, interior sums,
+#: count, summed covariance)
+REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4
 #: 1-sigma of a return about the map's bin means in registration, as a
 #: multiple of the laser's (the bin means and the tangents between them add some)
 REG_SIGMA_FACTOR = 1.5
@@ -235,13 +238,19 @@ class _Track:
         self._ring_r = None          # (ring, its bounding box) for association
         # registration (mapping.registration): the current scans' offset from
         # the track's frame, its covariance, and the running mean that places
-        # the frame (the obstacle is reported at bins + reg_sum / reg_n)
+        # the frame (the obstacle is reported at bins + offset(): the best linear
+        # unbiased estimate of the offsets' mean, see offset())
         self.reg_d = np.zeros(2)
         self.reg_P = np.zeros((2, 2))
         self.reg_t = None
-        self.reg_sum = np.zeros(2)
+        self.reg_first = np.zeros(2)
+        self.reg_first_w = 0.0
+        self.reg_last = np.zeros(2)
+        self.reg_last_w = 0.0
+        self.reg_sum = np.zeros(2)   # weighted sum of the offsets between the first and the last
+        self.reg_n = 0.0             # ... and of their weights
+        self.reg_count = 0
         self.reg_Psum = np.zeros((2, 2))
-        self.reg_n = 0.0             # sum of the scans' weights (1 / sigma^2)
 
     # -- bins --------------------------------------------------------------
     def bin_of(self, pts):
@@ -283,6 +292,7 @@ class _Track:
         by the offset registration estimates (ENU m); ``sig`` (K,) their claimed
         1-sigma, ``t`` s the scan's time."""
         s = float(np.median(sig))
+        dt = 0.0
         if self.reg_t is not None:
             dt = max(float(t) - self.reg_t, 0.0)
             self.reg_P = self.reg_P + (2.0 * s * s * dt / cfg.pos_corr_time_s) * np.eye(2)
@@ -295,14 +305,35 @@ class _Track:
                                                       REG_SIGMA_FACTOR * max(cfg.laser_sigma_m, 0.01))
         # the frame's placement weighs each scan as its returns weigh in the bins
         wt = 1.0 / max(s * s, MIN_SIGMA2)
-        self.reg_sum += wt * self.reg_d
-        self.reg_Psum += wt * self.reg_P
-        self.reg_n += wt
+        if self.reg_count == 0:
+            self.reg_first, self.reg_first_w = self.reg_d.copy(), wt
+        elif self.reg_count >= 2:
+            # the previous last offset is now an interior one: weight 1 - a
+            # (AR(1) coefficient a over the spacing), see offset()
+            u = self.reg_last_w * -np.expm1(-dt / cfg.pos_corr_time_s)
+            self.reg_sum += u * self.reg_last
+            self.reg_n += u
+        self.reg_last, self.reg_last_w = self.reg_d.copy(), wt
+        self.reg_count += 1
+        self.reg_Psum += self.reg_P
         return pts - self.reg_d
 
     def offset(self) -> np.ndarray:
-        """(2,) m from the track's frame to the world: the mean registered offset."""
-        return self.reg_sum / self.reg_n if self.reg_n else np.zeros(2)
+        """(2,) m from the track's frame to the world.
+
+        The navigation error is zero-mean and first-order Gauss-Markov; the
+        registered offsets are it less the frame's own, so their mean places
+        the frame. The best linear unbiased estimate of a Gauss-Markov mean
+        weighs the first and the last sample 1 and each one between 1 - a
+        (a = exp(-dt / tau), continuous limit (x(0) + x(T) + integral x dt /
+        tau) / (2 + T / tau), variance 2 sigma^2 / (2 + T / tau)), each also
+        times its scan's weight."""
+        if self.reg_count == 0:
+            return np.zeros(2)
+        if self.reg_count == 1:
+            return self.reg_first.copy()
+        num = self.reg_first_w * self.reg_first + self.reg_last_w * self.reg_last + self.reg_sum
+        return num / (self.reg_first_w + self.reg_last_w + self.reg_n)
 
     def scatter_var(self):
         """Variance (m^2) of single returns across the boundary about their bin's
@@ -476,14 +507,15 @@ class _Track:
         self.splinegon = sg
         w = self.n[ok]
         resid2 = float(np.sum(w * sg.distance(ring) ** 2) / w.sum())
-        if cfg.register and self.reg_n:
+        if cfg.register and self.reg_count:
             # registered: the map holds one translation, the navigation error
             # averaged over the span (mapping.registration), one 2-D draw whose
             # length bounds the error along the whole boundary; plus what the
             # registration itself left (its mean offset covariance) and the fit
             span = 0.0 if self.t_first is None else max(self.t_last - self.t_first, 0.0)
             nav = placement_variance(np.sqrt(sig2 - cfg.laser_sigma_m ** 2), span, cfg.pos_corr_time_s)
-            rest = 0.5 * float(np.trace(self.reg_Psum)) / self.reg_n + cfg.laser_sigma_m ** 2 / max(w.mean(), 1.0)
+            rest = (0.5 * float(np.trace(self.reg_Psum)) / self.reg_count
+                    + cfg.laser_sigma_m ** 2 / max(w.mean(), 1.0))
             z = np.sqrt(-2.0 * np.log(1.0 - cfg.bound_confidence))
             b = z * np.sqrt(nav + rest + resid2)
         else:
@@ -696,7 +728,9 @@ class ObstacleMap:
                 "last_seen": tr.last_seen,
                 "t_first": tr.t_first, "t_last": tr.t_last,
                 "reg": {"d": tr.reg_d.tolist(), "P": tr.reg_P.tolist(), "t": tr.reg_t,
-                        "sum": tr.reg_sum.tolist(), "Psum": tr.reg_Psum.tolist(), "n": tr.reg_n},
+                        "first": tr.reg_first.tolist(), "first_w": tr.reg_first_w,
+                        "last_w": tr.reg_last_w, "sum": tr.reg_sum.tolist(), "n": tr.reg_n,
+                        "count": tr.reg_count, "Psum": tr.reg_Psum.tolist()},
             } for tr in self._tracks.values()],
         }
 
@@ -727,9 +761,14 @@ class ObstacleMap:
                     tr.reg_d = np.asarray(reg["d"], float).reshape(2)
                     tr.reg_P = np.asarray(reg["P"], float).reshape(2, 2)
                     tr.reg_t = None if reg["t"] is None else float(reg["t"])
+                    tr.reg_first = np.asarray(reg["first"], float).reshape(2)
+                    tr.reg_first_w = float(reg["first_w"])
+                    tr.reg_last = tr.reg_d.copy()
+                    tr.reg_last_w = float(reg["last_w"])
                     tr.reg_sum = np.asarray(reg["sum"], float).reshape(2)
-                    tr.reg_Psum = np.asarray(reg["Psum"], float).reshape(2, 2)
                     tr.reg_n = float(reg["n"])
+                    tr.reg_count = int(reg["count"])
+                    tr.reg_Psum = np.asarray(reg["Psum"], float).reshape(2, 2)
                 tr._ring = None
                 mom = np.asarray(td.get("mom", np.zeros((6, cfg.n_bins))), float)
                 if mom.shape != (6, cfg.n_bins):

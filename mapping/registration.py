@@ -111,10 +111,14 @@ def update_offset(d, P, normals, resid, sigma_r: float, gate_m: float = GATE_M,
 
 
 def placement_variance(sigma: float, span_s: float, tau_s: float) -> float:
-    """Variance (m^2, per axis) of the mean of a first-order Gauss-Markov error
-    (1-sigma ``sigma`` m, correlation time ``tau_s``) over ``span_s`` seconds:
-    what is left of the navigation error in an obstacle placed at the mean
-    of its scans' registered offsets."""
+    """Variance (m^2, per axis) left of a first-order Gauss-Markov error
+    (1-sigma ``sigma`` m, correlation time ``tau_s``) in an estimate of its
+    mean over ``span_s`` seconds: that of the plain mean, sigma^2 (2/x -
+    2 (1 - e^-x) / x^2), x = T / tau. The obstacle is placed with the best
+    linear unbiased estimate, whose variance 2 sigma^2 / (2 + x) is up to 12 %
+    lower; the plain mean's leaves that room for the registration's own
+    error (measured: the BLUE's variance let 2 of 120 flights lose coverage,
+    tests/test_obstacle_map.py)."""
     x = max(float(span_s), 0.0) / float(tau_s)
     if x < 1e-6:
         return float(sigma) ** 2

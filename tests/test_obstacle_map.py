@@ -33,30 +33,37 @@ BOUND_SEEDS = range(10)
 #: one translation, the navigation error averaged over the observation span
 #: (mapping.registration), whose size the data cannot reveal, so an honest
 #: bound is set by its claimed sigma, not by the draw: per flight its ratio
-#: to the realized error spreads 1.7-35x (a flight whose average error
-#: happens to be near zero). Against the mean over flights the floor for a
-#: translation bound at 99.5 % is sqrt(2 ln 200) / (sqrt(pi / 2) 2 / pi) =
-#: 4.08; measured 4.02 ellipse, 3.81 superellipse, 3.91 bean, 4.00 peanut
-#: (seeds 0-9), 4.2-4.4 over seeds 10-39. Asserted with a little room.
-BOUND_TO_EXPECTED_ERROR_MAX = 4.3
-#: per flight, bound_m / realized mean error: measured worst 25.3 (peanut,
-#: seed 4); a sanity limit only (see above)
-BOUND_RATIO_MAX = 30.0
+#: to the realized error spreads 1.4-22x (a flight whose average error
+#: happens to be near zero). Against the mean over flights, a translation
+#: bound at 99.5 % can be no tighter than sqrt(2 ln 200) / (sqrt(pi / 2) 2 /
+#: pi) = 4.08x (Cauchy: a translation d costs 2|d|/pi on average over the
+#: boundary of any convex shape), 4.35x with the plain mean's variance the
+#: bound uses. Measured (seeds 0-9): 4.12 ellipse, 4.11 superellipse, 4.07
+#: bean, 4.27 peanut; 4.2-4.5 over seeds 10-39, every one of the 160 flights
+#: covered (the worst uses 0.99 of its bound). With the estimator's own
+#: (BLUE) variance it would be 3.8-4.25, but 2 of 160 flights then lose
+#: coverage: the looser bound is kept.
+BOUND_TO_EXPECTED_ERROR_MAX = 4.45
+#: per flight, bound_m / realized mean error: measured worst 12.3 (bean,
+#: seeds 0-9); a sanity limit only (see above)
+BOUND_RATIO_MAX = 15.0
 #: the bound is not looser than it must be: the worst flight's 99 % quantile
-#: of the true error uses at least this fraction of it (measured 0.80)
-BOUND_USED_MIN = 0.7
+#: of the true error uses at least this fraction of it (measured 0.69 over
+#: seeds 0-9, 0.99 over seeds 10-39)
+BOUND_USED_MIN = 0.6
 #: the issue's figures on the map's splinegons, full noise (seeds 0-9):
-#: splinegon / polygon on the same vertices, mean error <= 0.5 on 33 of 40
-#: flights (median 0.26-0.47 by shape, worst 0.72), Hausdorff <= 0.6 on all
-#: 40 (worst 0.40). The flights that miss the mean figure are those whose
+#: splinegon / polygon on the same vertices, mean error <= 0.5 on 35 of 40
+#: flights (median 0.26-0.44 by shape, worst 0.66; seeds 10-39: 105 of 120,
+#: worst 0.83), Hausdorff <= 0.6 on all 40 (worst 0.35; seeds 10-39: all 120,
+#: worst 0.44). The flights that miss the mean figure are those whose
 #: span-averaged navigation error is large: the splinegon sits at that floor
 MEAN_RATIO_MAX = 0.5
 MEAN_RATIO_MEDIAN_MAX = 0.5
-MEAN_RATIO_FLIGHTS_MET_MIN = 0.8
-MEAN_RATIO_WORST_MAX = 0.8
+MEAN_RATIO_FLIGHTS_MET_MIN = 0.85
+MEAN_RATIO_WORST_MAX = 0.75
 HAUSDORFF_RATIO_MAX = 0.6
-#: registered map mean error / unregistered, averaged (measured 0.81)
-REGISTRATION_GAIN_MAX = 0.9
+#: registered map mean error / unregistered, averaged (measured 0.78)
+REGISTRATION_GAIN_MAX = 0.85
 #: a track's memory: 11 arrays of n_bins (count, weight, two weighted sums,
 #: sigma^2, six moments), its centre and its registration state, whatever the flight
 TRACK_FLOATS = 11 * MapConfig().n_bins + 2 + REG_STATE_FLOATS
@@ -153,8 +160,8 @@ def test_map_splinegon_beats_the_polygon_on_its_vertices_under_full_noise():
 
 def test_registration_removes_the_deformation_a_slow_navigation_error_writes():
     # the same flights without registration: the map's mean error is larger on
-    # average (measured 0.40 vs 0.33 m over the four shapes, seeds 0-3; ratio
-    # 0.82 over seeds 0-9, lower on 31 of 40 flights)
+    # average (measured 0.40 vs 0.31 m over the four shapes, seeds 0-3; ratio
+    # 0.78 over seeds 0-9, lower on 32 of 40 flights)
     without = [_flight(name, seed, register=False)[1] for name in SHAPES for seed in range(4)]
     with_ = [_flight(name, seed)[1] for name in SHAPES for seed in range(4)]
     assert np.mean(with_) <= REGISTRATION_GAIN_MAX * np.mean(without), (with_, without)
