@@ -291,11 +291,12 @@ class _Track:
         """The returns ``pts`` (K, 2) of one scan moved into the track's frame
         by the offset registration estimates (ENU m); ``sig`` (K,) their claimed
         1-sigma, ``t`` s the scan's time."""
-        s = float(np.median(sig))
+        s = float(np.sqrt(np.mean(sig * sig)))
         dt = 0.0
         if self.reg_t is not None:
             dt = max(float(t) - self.reg_t, 0.0)
-            self.reg_P = self.reg_P + (2.0 * s * s * dt / cfg.pos_corr_time_s) * np.eye(2)
+            q = 2.0 * s * s * dt / cfg.pos_corr_time_s
+            self.reg_P = self.reg_P + np.array([[q, 0.0], [0.0, q]])
         self.reg_t = float(t)
         lim2 = (MAX_BIN_SIGMA_RATIO * s) ** 2
         usable = self.n <= lim2 * self.w          # the bins' harmonic-mean variance

@@ -59,23 +59,25 @@ def bin_normals(points, center, n, w, sx, sy, min_count: int = MIN_BIN_COUNT, us
     rel = np.asarray(points, float) - center
     th = np.arctan2(rel[:, 1], rel[:, 0])
     b = np.minimum(((th + np.pi) * (nb / (2 * np.pi))).astype(int), nb - 1)
-    bp, bn = (b - 1) % nb, (b + 1) % nb
-    good_bin = n >= min_count
+    good = n >= min_count
     if usable is not None:
-        good_bin = good_bin & usable
-    ok = good_bin[b] & good_bin[bp] & good_bin[bn]
-    idx = np.flatnonzero(ok)
+        good &= usable
+    bp, bn = b - 1, b + 1                  # b - 1 = -1 wraps by numpy indexing
+    bn[bn == nb] = 0
+    idx = np.flatnonzero(good[b] & good[bp] & good[bn])
     if len(idx) == 0:
         return idx, np.zeros((0, 2)), np.zeros(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mx, my = sx / w, sy / w
     b, bp, bn = b[idx], bp[idx], bn[idx]
-    mean = np.stack([sx[b] / w[b], sy[b] / w[b]], 1)
-    tan = np.stack([sx[bn] / w[bn] - sx[bp] / w[bp], sy[bn] / w[bn] - sy[bp] / w[bp]], 1)
-    ln = np.hypot(tan[:, 0], tan[:, 1])
-    good = ln > 1e-9
-    idx, mean, tan, ln = idx[good], mean[good], tan[good], ln[good]
-    normals = np.stack([tan[:, 1], -tan[:, 0]], 1) / ln[:, None]
-    resid = np.einsum("ij,ij->i", rel[idx] - mean, normals)
-    return idx, normals, resid
+    tx, ty = mx[bn] - mx[bp], my[bn] - my[bp]
+    ln = np.hypot(tx, ty)
+    ok = ln > 1e-9
+    if not ok.all():
+        idx, b, tx, ty, ln = idx[ok], b[ok], tx[ok], ty[ok], ln[ok]
+    nx, ny = ty / ln, -tx / ln
+    resid = (rel[idx, 0] - mx[b]) * nx + (rel[idx, 1] - my[b]) * ny
+    return idx, np.stack([nx, ny], 1), resid
 
 
 def update_offset(d, P, normals, resid, sigma_r: float, gate_m: float = GATE_M,
@@ -84,30 +86,48 @@ def update_offset(d, P, normals, resid, sigma_r: float, gate_m: float = GATE_M,
     from matched returns (``normals`` (J, 2), ``resid`` (J,) m, each with
     1-sigma at least ``sigma_r`` m about the map). Returns (d, P, number of
     returns used); unchanged when fewer than ``min_matched`` pass the gate or
-    the scan disagrees with the prediction beyond INNOVATION_GATE."""
-    pred = resid - normals @ d
-    spread = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", normals, P, normals), 0.0))
+    the scan disagrees with the prediction beyond INNOVATION_GATE.
+    (2 x 2 algebra written out: numpy's linalg costs more than the update.)"""
+    nx, ny = normals[:, 0], normals[:, 1]
+    p00, p01, p11 = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
+    pred = resid - (nx * d[0] + ny * d[1])
+    spread = np.sqrt(np.maximum(nx * nx * p00 + 2.0 * nx * ny * p01 + ny * ny * p11, 0.0))
     use = np.abs(pred) <= gate_m + 4.0 * spread
     k = int(np.count_nonzero(use))
     if k < min_matched:
         return d, P, 0
-    nrm, r = normals[use], pred[use]
-    A = nrm.T @ nrm
-    if np.linalg.cond(A) > 1e8:
+    nx, ny, r = nx[use], ny[use], pred[use]
+    a, b, c = float(nx @ nx), float(nx @ ny), float(ny @ ny)
+    gx, gy = float(nx @ r), float(ny @ r)
+    tr = a + c
+    det = a * c - b * b
+    if det <= 1e-8 * tr * tr:
         # all normals parallel: keep to the one direction the scan sees
-        A = A + 1e-6 * np.trace(A) * np.eye(2)
-    x = np.linalg.solve(A, nrm.T @ r)           # the scan alone: least squares
+        a, c = a + 1e-6 * tr, c + 1e-6 * tr
+        det = a * c - b * b
+    # the scan alone: least squares x = A^-1 g
+    x0, x1 = (c * gx - b * gy) / det, (a * gy - b * gx) / det
     # a posteriori scale: a scan that does not fit the map's shape (seen from a
     # new side, at long range, through an occlusion) measures less than its
     # laser noise says
-    dof = max(k - 2, 1)
-    s2 = max(sigma_r * sigma_r, float(np.sum((r - nrm @ x) ** 2)) / dof)
-    R = s2 * np.linalg.inv(A)
-    S = P + R
-    if float(x @ np.linalg.solve(S, x)) > INNOVATION_GATE:
+    e = r - (nx * x0 + ny * x1)
+    s2 = max(sigma_r * sigma_r, float(e @ e) / max(k - 2, 1))
+    # S = P + R, R = s2 A^-1
+    s00, s01, s11 = p00 + s2 * c / det, p01 - s2 * b / det, p11 + s2 * a / det
+    sdet = s00 * s11 - s01 * s01
+    if sdet <= 0:
         return d, P, 0
-    K = P @ np.linalg.inv(S)
-    return d + K @ x, (np.eye(2) - K) @ P, k
+    i00, i01, i11 = s11 / sdet, -s01 / sdet, s00 / sdet
+    if x0 * (i00 * x0 + i01 * x1) + x1 * (i01 * x0 + i11 * x1) > INNOVATION_GATE:
+        return d, P, 0
+    # K = P S^-1; d += K x; P = (I - K) P
+    k00, k01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
+    k10, k11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
+    dn = np.array([d[0] + k00 * x0 + k01 * x1, d[1] + k10 * x0 + k11 * x1])
+    q00 = (1 - k00) * p00 - k01 * p01
+    q01 = (1 - k00) * p01 - k01 * p11
+    q11 = -k10 * p01 + (1 - k11) * p11
+    return dn, np.array([[q00, q01], [q01, q11]]), k
 
 
 def placement_variance(sigma: float, span_s: float, tau_s: float) -> float:
