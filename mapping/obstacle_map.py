@@ -105,8 +105,8 @@ REBIN_SPLIT = 8
 MIN_SIGMA2 = 1e-4
 #: floats of a track's registration state: offset, covariance, time, and what
 #: places its frame (first offset and weight, last weight, interior sums,
-#: count, summed covariance)
-REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4
+#: count, summed covariance) and the span that placement averages
+REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4 + 1
 #: 1-sigma of a return about the map's bin means in registration, as a
 #: multiple of the laser's (the bin means and the tangents between them add some)
 REG_SIGMA_FACTOR = 1.5
@@ -251,6 +251,7 @@ class _Track:
         self.reg_n = 0.0             # ... and of their weights
         self.reg_count = 0
         self.reg_Psum = np.zeros((2, 2))
+        self.reg_span = 0.0          # s: the time those offsets average, see register()
 
     # -- bins --------------------------------------------------------------
     def bin_of(self, pts):
@@ -297,6 +298,15 @@ class _Track:
             dt = max(float(t) - self.reg_t, 0.0)
             q = 2.0 * s * s * dt / cfg.pos_corr_time_s
             self.reg_P = self.reg_P + np.array([[q, 0.0], [0.0, q]])
+        # the span the offsets' mean averages, as the continuous look with the
+        # same information (the BLUE's, 1 + sum tanh(dt / 2 tau)): dt while the
+        # track is in view, 2 tau (one more independent draw) for a gap much
+        # longer than tau, however long (t_last - t_first counted a revisit
+        # after 600 s as 30 draws: bound_m missed the truth on 10 of 16 flights);
+        # only time past the latest seen counts (a clock that steps back adds none)
+        seen = [x for x in (self.t_last, self.reg_t) if x is not None]
+        ds = max(float(t) - max(seen), 0.0) if seen else 0.0
+        self.reg_span += 2.0 * cfg.pos_corr_time_s * float(np.tanh(0.5 * ds / cfg.pos_corr_time_s))
         self.reg_t = float(t)
         lim2 = (MAX_BIN_SIGMA_RATIO * s) ** 2
         usable = self.n <= lim2 * self.w          # the bins' harmonic-mean variance
@@ -445,6 +455,7 @@ class _Track:
         ts = [t for t in (self.t_first, self.t_last, other.t_first, other.t_last) if t is not None]
         if ts:
             self.t_first, self.t_last = min(ts), max(ts)
+        self.reg_span = max(self.reg_span, other.reg_span)
         self.dirty = True
 
     def recentre(self, cfg: MapConfig):
@@ -513,8 +524,8 @@ class _Track:
             # averaged over the span (mapping.registration), one 2-D draw whose
             # length bounds the error along the whole boundary; plus what the
             # registration itself left (its mean offset covariance) and the fit
-            span = 0.0 if self.t_first is None else max(self.t_last - self.t_first, 0.0)
-            nav = placement_variance(np.sqrt(sig2 - cfg.laser_sigma_m ** 2), span, cfg.pos_corr_time_s)
+            nav = placement_variance(np.sqrt(sig2 - cfg.laser_sigma_m ** 2), self.reg_span,
+                                     cfg.pos_corr_time_s)
             rest = (0.5 * float(np.trace(self.reg_Psum)) / self.reg_count
                     + cfg.laser_sigma_m ** 2 / max(w.mean(), 1.0))
             z = np.sqrt(-2.0 * np.log(1.0 - cfg.bound_confidence))
@@ -727,7 +738,7 @@ class ObstacleMap:
                 "n_meas": tr.n_meas, "closed": tr.closed, "n_seen": tr.n_seen,
                 "look": tr.look.tolist(),
                 "last_seen": tr.last_seen,
-                "t_first": tr.t_first, "t_last": tr.t_last,
+                "t_first": tr.t_first, "t_last": tr.t_last, "reg_span": tr.reg_span,
                 "reg": {"d": tr.reg_d.tolist(), "P": tr.reg_P.tolist(), "t": tr.reg_t,
                         "first": tr.reg_first.tolist(), "first_w": tr.reg_first_w,
                         "last_w": tr.reg_last_w, "sum": tr.reg_sum.tolist(), "n": tr.reg_n,
@@ -783,6 +794,9 @@ class ObstacleMap:
                 tf, tl = td.get("t_first"), td.get("t_last")
                 tr.t_first = None if tf is None else float(tf)
                 tr.t_last = None if tl is None else float(tl)
+                # a state saved before the span was kept: the time between first and last
+                tr.reg_span = float(td.get("reg_span", 0.0 if tf is None or tl is None
+                                           else max(float(tl) - float(tf), 0.0)))
                 tr.fit(cfg)
                 om._tracks[tr.id] = tr
         except (KeyError, TypeError) as exc:
