@@ -511,9 +511,14 @@ class _Track:
         shared = sig2 if sc is None else max(sig2 - sc, SHARED_FLOOR * sig2)
         try:
             # the vertex budget: no vertex for detail finer than the shared
-            # error lets the bin means place (mapping.vertices.DETAIL_FRACTION)
+            # error lets the bin means place (mapping.vertices.DETAIL_FRACTION).
+            # Closed boundaries only: on an open one the edge across the unseen
+            # gap dominates the fit, and fewer vertices there pulled the
+            # service's orbit circles in (demo: min clearance 14-38 m with,
+            # 42-46 m without, margin 20 m)
+            detail = DETAIL_FRACTION * float(np.sqrt(shared)) if self.closed else None
             sg = fit_ring(ring, cfg.max_vertices, cfg.method, min_vertices=cfg.min_vertices,
-                          detail_m=DETAIL_FRACTION * float(np.sqrt(shared)))
+                          detail_m=detail)
         except ValueError:
             return           # e.g. all returns on one straight line so far
         self.splinegon = sg

@@ -113,6 +113,9 @@ RELEASE_COS = 0.7
 #: ... and no more than this far short of it along its heading, m (released
 #: early, the vehicle would cut the circle's chord towards the obstacle)
 RELEASE_AHEAD_M = 8.0
+#: sim s a set-current takes to land (at 20x, 100 ms of wall time): the vehicle
+#: is released onto the first route point still ahead of where it will be then
+RELEASE_LEAD_S = 2.0
 #: laps of the held orbit without a release before the rejoin is planned anew
 RELEASE_MAX_LAPS = 1.5
 #: STATUSTEXT severities (MAV_SEVERITY)
@@ -563,9 +566,10 @@ class Service:
         ahead = (ex - x) * math.cos(eh) + (ey - y) * math.sin(eh)
         near = (math.hypot(x - ex, y - ey) < RELEASE_RADIUS_M and ahead < RELEASE_AHEAD_M
                 and math.cos(heading - eh) > RELEASE_COS)
-        if near and self._first_leg_clear(rel["points"], rel["obstacles"], self.cfg.margin):
+        k = self._release_index(rel, pose) if near else None
+        if k is not None:
             rel["sending"] = True
-            asyncio.ensure_future(self._release_hold(rel))
+            asyncio.ensure_future(self._release_hold(rel, rel["seq"] + k - 1))
             return
         if self.t - rel["t"] > rel["max_wait"] and not self._planning:
             # missed it (or its first leg is no longer clear): plan the rejoin anew
@@ -573,9 +577,31 @@ class Service:
             self.plan_reason = "release_missed"
             self._replan.set()
 
-    async def _release_hold(self, rel: dict) -> None:
+    def _release_index(self, rel: dict, pose) -> int | None:
+        """Index into ``rel["points"]`` (points[0] is the planned start) of the
+        route point to release the vehicle onto: the first one still ahead of
+        where the vehicle will be when the set-current lands (RELEASE_LEAD_S),
+        with the legs from the vehicle to it and on clear of every obstacle;
+        None if there is none. Released onto a point it had already passed,
+        the autopilot turns back for it: measured once in the default world
+        at 20x, a full loop that cut through the circle obstacle."""
+        pts = rel["points"]
+        x, y, heading = float(pose[0]), float(pose[1]), float(pose[2])
+        ch, sh = math.cos(heading), math.sin(heading)
+        lead = RELEASE_LEAD_S * max(self._speed(), 1.0)
+        px, py = x + lead * ch, y + lead * sh
+        for k in range(1, len(pts)):
+            if (pts[k][0] - px) * ch + (pts[k][1] - py) * sh > 0.0:
+                legs = np.vstack([pts[:1], pts[k:]])
+                if self._first_leg_clear(legs, rel["obstacles"], self.cfg.margin):
+                    return k
+                return None
+        return None
+
+    async def _release_hold(self, rel: dict, seq: int | None = None) -> None:
+        seq = rel["seq"] if seq is None else int(seq)
         try:
-            await self.client.set_current(rel["seq"])
+            await self.client.set_current(seq)
         except Exception as exc:  # noqa: BLE001 - try again on the next pass
             rel["sending"] = False
             self._error(f"release onto the route failed: {exc}")
@@ -584,7 +610,7 @@ class Service:
             self._release = None
             self._orbit = None
             self.counts["releases"] = self.counts.get("releases", 0) + 1
-            self._event({"kind": "released", "seq": int(rel["seq"])})
+            self._event({"kind": "released", "seq": seq})
 
     def _obstacle(self, oid):
         return next((o for o in self.est.map.obstacles if o.id == oid), None)
