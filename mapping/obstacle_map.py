@@ -77,7 +77,8 @@ import numpy as np
 
 from mapping.biarc import roll as _roll
 from mapping.splinegon import Splinegon
-from mapping.registration import MAX_BIN_SIGMA_RATIO, bin_normals, placement_variance, update_offset
+from mapping.registration import (MAX_BIN_SIGMA_RATIO, RESET_AFTER_SCANS, RESET_SIGMAS, bin_normals,
+                                  placement_variance, update_offset)
 from mapping.vertices import DETAIL_FRACTION, fit_ring
 
 __all__ = ["MapConfig", "Obstacle", "MapEvent", "ObstacleMap"]
@@ -106,7 +107,7 @@ MIN_SIGMA2 = 1e-4
 #: floats of a track's registration state: offset, covariance, time, and what
 #: places its frame (first offset and weight, last weight, interior sums,
 #: count, summed covariance) and the span that placement averages
-REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4 + 1
+REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4 + 1 + 1
 #: 1-sigma of a return about the map's bin means in registration, as a
 #: multiple of the laser's (the bin means and the tangents between them add some)
 REG_SIGMA_FACTOR = 1.5
@@ -250,6 +251,7 @@ class _Track:
         self.reg_sum = np.zeros(2)   # weighted sum of the offsets between the first and the last
         self.reg_n = 0.0             # ... and of their weights
         self.reg_count = 0
+        self.reg_rejects = 0         # consecutive scans that contradicted the map
         self.reg_Psum = np.zeros((2, 2))
         self.reg_span = 0.0          # s: the time those offsets average, see register()
 
@@ -312,8 +314,24 @@ class _Track:
         usable = self.n <= lim2 * self.w          # the bins' harmonic-mean variance
         idx, nrm, res = bin_normals(pts, self.center, self.n, self.w, self.sx, self.sy, usable=usable)
         if len(idx):
-            self.reg_d, self.reg_P, _ = update_offset(self.reg_d, self.reg_P, nrm, res,
-                                                      REG_SIGMA_FACTOR * max(cfg.laser_sigma_m, 0.01))
+            sr = REG_SIGMA_FACTOR * max(cfg.laser_sigma_m, 0.01)
+            d, P, k = update_offset(self.reg_d, self.reg_P, nrm, res, sr)
+            if k < 0:
+                # the scan contradicts what the map holds: its returns are kept
+                # out of the bins (a glitch of a few scans leaves no trace) until
+                # RESET_AFTER_SCANS in a row say the same, then the offset is
+                # re-set to what they say
+                self.reg_rejects += 1
+                if self.reg_rejects < RESET_AFTER_SCANS:
+                    return None
+                # re-set within the navigation error's own size: along a face the
+                # scans cannot see (a straight wall) the prior still holds
+                P0 = self.reg_P + (RESET_SIGMAS * s) ** 2 * np.eye(2)
+                d, P, k = update_offset(self.reg_d, P0, nrm, res, sr, gate_m=np.inf,
+                                        innovation_gate=np.inf)
+            if k > 0:
+                self.reg_rejects = 0
+            self.reg_d, self.reg_P = d, P
         # the frame's placement weighs each scan as its returns weigh in the bins
         wt = 1.0 / max(s * s, MIN_SIGMA2)
         if self.reg_count == 0:
@@ -555,6 +573,8 @@ class ObstacleMap:
         self._next_id = 1
         self.version = 0
         self.n_scans = 0
+        #: returns kept out of the map because their scan contradicted it (registration)
+        self.rejected_returns = 0
         self._cache: tuple[int, list[Obstacle]] | None = None
 
     # -- input -------------------------------------------------------------
@@ -602,6 +622,9 @@ class ObstacleMap:
                     touched.discard(other)
                 if cfg.register:
                     cp = self._tracks[keep].register(cp, cs, t, cfg)
+                    if cp is None:
+                        self.rejected_returns += len(cs)
+                        continue
                 self._tracks[keep].add(cp, cs * cs)
                 self._tracks[keep].look += _unit(cp - s).sum(axis=0)
                 touched.add(keep)
@@ -747,7 +770,7 @@ class ObstacleMap:
                 "reg": {"d": tr.reg_d.tolist(), "P": tr.reg_P.tolist(), "t": tr.reg_t,
                         "first": tr.reg_first.tolist(), "first_w": tr.reg_first_w,
                         "last_w": tr.reg_last_w, "sum": tr.reg_sum.tolist(), "n": tr.reg_n,
-                        "count": tr.reg_count, "Psum": tr.reg_Psum.tolist()},
+                        "count": tr.reg_count, "Psum": tr.reg_Psum.tolist(), "rejects": tr.reg_rejects},
             } for tr in self._tracks.values()],
         }
 
@@ -785,6 +808,7 @@ class ObstacleMap:
                     tr.reg_sum = np.asarray(reg["sum"], float).reshape(2)
                     tr.reg_n = float(reg["n"])
                     tr.reg_count = int(reg["count"])
+                    tr.reg_rejects = int(reg.get("rejects", 0))
                     tr.reg_Psum = np.asarray(reg["Psum"], float).reshape(2, 2)
                 tr._ring = None
                 mom = np.asarray(td.get("mom", np.zeros((6, cfg.n_bins))), float)

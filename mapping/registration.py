@@ -38,6 +38,11 @@ GATE_M = 1.0
 MAX_BIN_SIGMA_RATIO = 1.5
 #: fewest matched returns for a scan to update the offset
 MIN_MATCHED = 5
+#: consecutive scans that contradict the map before the offset is re-set to
+#: what they say (a real, lasting change of the navigation error: an EKF reset)
+RESET_AFTER_SCANS = 10
+#: ... its covariance first widened by (RESET_SIGMAS x the scans' claimed 1-sigma)^2
+RESET_SIGMAS = 3.0
 #: chi-square (2 dof) beyond which a scan's offset contradicts the prediction
 #: (99.9 %): a mis-association or a map not yet fit to register against
 INNOVATION_GATE = 13.8
@@ -81,13 +86,18 @@ def bin_normals(points, center, n, w, sx, sy, min_count: int = MIN_BIN_COUNT, us
 
 
 def update_offset(d, P, normals, resid, sigma_r: float, gate_m: float = GATE_M,
-                  min_matched: int = MIN_MATCHED):
+                  min_matched: int = MIN_MATCHED, innovation_gate: float = None):
     """One Kalman update of the offset ``d`` (2,) m, covariance ``P`` (2, 2) m^2,
     from matched returns (``normals`` (J, 2), ``resid`` (J,) m, each with
-    1-sigma at least ``sigma_r`` m about the map). Returns (d, P, number of
-    returns used); unchanged when fewer than ``min_matched`` pass the gate or
-    the scan disagrees with the prediction beyond INNOVATION_GATE.
+    1-sigma at least ``sigma_r`` m about the map). Returns (d, P, k): k the
+    number of returns used; 0 (d, P unchanged) when fewer than ``min_matched``
+    returns were matched; -1 (unchanged) when enough were but the scan
+    contradicts the map: fewer than ``min_matched`` of them pass the gate, or
+    its offset disagrees with the prediction beyond INNOVATION_GATE (a
+    navigation glitch the EKF has not caught, or a wrong association).
     (2 x 2 algebra written out: numpy's linalg costs more than the update.)"""
+    if len(resid) < min_matched:
+        return d, P, 0
     nx, ny = normals[:, 0], normals[:, 1]
     p00, p01, p11 = float(P[0, 0]), float(P[0, 1]), float(P[1, 1])
     pred = resid - (nx * d[0] + ny * d[1])
@@ -95,7 +105,7 @@ def update_offset(d, P, normals, resid, sigma_r: float, gate_m: float = GATE_M,
     use = np.abs(pred) <= gate_m + 4.0 * spread
     k = int(np.count_nonzero(use))
     if k < min_matched:
-        return d, P, 0
+        return d, P, -1
     nx, ny, r = nx[use], ny[use], pred[use]
     a, b, c = float(nx @ nx), float(nx @ ny), float(ny @ ny)
     gx, gy = float(nx @ r), float(ny @ r)
@@ -118,8 +128,9 @@ def update_offset(d, P, normals, resid, sigma_r: float, gate_m: float = GATE_M,
     if sdet <= 0:
         return d, P, 0
     i00, i01, i11 = s11 / sdet, -s01 / sdet, s00 / sdet
-    if x0 * (i00 * x0 + i01 * x1) + x1 * (i01 * x0 + i11 * x1) > INNOVATION_GATE:
-        return d, P, 0
+    gate = INNOVATION_GATE if innovation_gate is None else innovation_gate
+    if x0 * (i00 * x0 + i01 * x1) + x1 * (i01 * x0 + i11 * x1) > gate:
+        return d, P, -1
     # K = P S^-1; d += K x; P = (I - K) P
     k00, k01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
     k10, k11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11

@@ -321,3 +321,27 @@ def test_a_revisit_after_a_long_gap_does_not_shrink_the_bound():
             scans = first[:h] + [synth.Scan(s.t + 600.0, s.sensor_xy, s.points, s.sigma) for s in later[h:]]
             (ob,) = _run(scans).obstacles
             assert _coverage(sh, ob) >= BOUND_COVERAGE_MIN, (name, seed, ob.bound_m)
+
+
+def test_an_unclaimed_glitch_is_kept_out_of_the_map():
+    # why: a jump of 15-30 m the EKF does not admit (0.5 m claimed) contradicts
+    # the map; its scans are kept out of the bins, so the map ends as if it had
+    # not happened. Measured (4 shapes x seeds 0-1 x 24 glitches): registered
+    # median 1.00x the clean map's error, worse than 1.2x on 29/192 (the
+    # glitch's returns started a phantom track that merged back), unregistered
+    # median 1.15x, 86/192
+    reg, unreg = [], []
+    for name in ("ellipse", "bean"):
+        sh = synth.shape_by_name(name)
+        scans = synth.orbit_scans([sh], seed=0)
+        base = {r: _mean_error(sh, _clean(name, 0, register=r)[1]) for r in (True, False)}
+        for start, k, shift in [(200, 3, (20.0, 0.0)), (200, 6, (0.0, -25.0)), (300, 3, (15.0, 15.0)),
+                                (300, 6, (-30.0, 0.0))]:
+            for r, out in ((True, reg), (False, unreg)):
+                om = _run(_glitch(scans, start, k, shift, POS_SIGMA), ObstacleMap(MapConfig(register=r)))
+                _assert_finite(om)
+                main = min(om.obstacles, key=lambda o: float(np.mean(sh.distance(o.samples))))
+                out.append(_mean_error(sh, main) / base[r])
+    reg, unreg = np.array(reg), np.array(unreg)
+    assert np.median(reg) <= 1.05, reg
+    assert (reg > 1.2).sum() <= (unreg > 1.2).sum(), (reg, unreg)
