@@ -453,13 +453,27 @@ class _Track:
         self.ss = np.bincount(bi, weights=ws, minlength=nb)
         self._ring = None
 
-    def absorb(self, other: "_Track"):
+    def absorb(self, other: "_Track", conflict_m: float = np.inf):
+        """Add another track's bins to these (a merge). Where both hold the
+        same direction at ranges more than ``conflict_m`` apart, the two cannot
+        both be the boundary (one is, say, a navigation glitch's copy of it):
+        the better supported (larger weight) is kept."""
         ok = other.n > 0
         # the other's bins are in its own frame
         pts = other.samples() + (other.offset() - self.offset())
         n, w, ss = other.n[ok], other.w[ok], other.ss[ok]
         b, rel = self.bin_of(pts)
         nb = len(self.n)
+        if np.isfinite(conflict_m):
+            have = self.n[b] > 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                mine = np.stack([self.sx[b] / self.w[b], self.sy[b] / self.w[b]], 1)
+            far = have & (np.hypot(*(rel - mine).T) > conflict_m)
+            theirs = far & (w > self.w[b])
+            for arr in (self.n, self.w, self.sx, self.sy, self.ss):
+                arr[b[theirs]] = 0.0          # their better-supported content replaces mine
+            keep = ~far | theirs
+            pts, n, w, ss, b, rel = pts[keep], n[keep], w[keep], ss[keep], b[keep], rel[keep]
         self.n += np.bincount(b, weights=n, minlength=nb)
         self.w += np.bincount(b, weights=w, minlength=nb)
         self.sx += np.bincount(b, weights=rel[:, 0] * w, minlength=nb)
@@ -686,7 +700,7 @@ class ObstacleMap:
         sa, sb = a.samples(), b.samples()
         c = np.vstack([sa, sb]).mean(axis=0)
         a.rebin(c)
-        a.absorb(b)
+        a.absorb(b, conflict_m=self.config.assoc_gate_m)
         a.closed = False
 
     def _update(self, tid: int, t: float) -> list[MapEvent]:
