@@ -107,7 +107,7 @@ MIN_SIGMA2 = 1e-4
 #: floats of a track's registration state: offset, covariance, time, and what
 #: places its frame (first offset and weight, last weight, interior sums,
 #: count, summed covariance) and the span that placement averages
-REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4 + 1 + 1
+REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4 + 1 + 1 + 1
 #: 1-sigma of a return about the map's bin means in registration, as a
 #: multiple of the laser's (the bin means and the tangents between them add some)
 REG_SIGMA_FACTOR = 1.5
@@ -252,6 +252,7 @@ class _Track:
         self.reg_n = 0.0             # ... and of their weights
         self.reg_count = 0
         self.reg_rejects = 0         # consecutive scans that contradicted the map
+        self.reg_d_sigma = 0.0       # m: claimed 1-sigma of the scan that last set reg_d
         self.reg_Psum = np.zeros((2, 2))
         self.reg_span = 0.0          # s: the time those offsets average, see register()
 
@@ -312,7 +313,7 @@ class _Track:
         self.reg_t = float(t)
         lim2 = (MAX_BIN_SIGMA_RATIO * s) ** 2
         usable = self.n <= lim2 * self.w          # the bins' harmonic-mean variance
-        idx, nrm, res = bin_normals(pts, self.center, self.n, self.w, self.sx, self.sy, usable=usable)
+        idx, nrm, res, bins = bin_normals(pts, self.center, self.n, self.w, self.sx, self.sy, usable=usable)
         if len(idx):
             sr = REG_SIGMA_FACTOR * max(cfg.laser_sigma_m, 0.01)
             d, P, k = update_offset(self.reg_d, self.reg_P, nrm, res, sr)
@@ -324,13 +325,31 @@ class _Track:
                 self.reg_rejects += 1
                 if self.reg_rejects < RESET_AFTER_SCANS:
                     return None
-                # re-set within the navigation error's own size: along a face the
-                # scans cannot see (a straight wall) the prior still holds
-                P0 = self.reg_P + (RESET_SIGMAS * s) ** 2 * np.eye(2)
-                d, P, k = update_offset(self.reg_d, P0, nrm, res, sr, gate_m=np.inf,
-                                        innovation_gate=np.inf)
+                hit = np.unique(bins)
+                # what the scans say alone (least squares, no prior)
+                d_ls, _, _ = update_offset(self.reg_d, 1e6 * np.eye(2), nrm, res, sr, gate_m=np.inf,
+                                           innovation_gate=np.inf)
+                if float(np.hypot(*(d_ls - self.reg_d))) > RESET_SIGMAS * np.hypot(s, self.reg_d_sigma):
+                    # a lasting change beyond what the navigation claims it can
+                    # err by, now and when the offset was last set: the bins are
+                    # what is wrong (filled by a glitch, or a glitch's copy merged
+                    # in); they are emptied and refilled
+                    for arr in (self.n, self.w, self.sx, self.sy, self.ss):
+                        arr[hit] = 0.0
+                    self.mom[:, hit] = 0.0
+                    self._ring = None
+                    self.reg_rejects = 0
+                    k = 0
+                else:
+                    # the navigation error changed for good, within its claimed
+                    # size: re-set the offset (along a face the scans cannot see,
+                    # a straight wall, the prior still holds)
+                    P0 = self.reg_P + (RESET_SIGMAS * s) ** 2 * np.eye(2)
+                    d, P, k = update_offset(self.reg_d, P0, nrm, res, sr, gate_m=np.inf,
+                                            innovation_gate=np.inf)
             if k > 0:
                 self.reg_rejects = 0
+                self.reg_d_sigma = s
             self.reg_d, self.reg_P = d, P
         # the frame's placement weighs each scan as its returns weigh in the bins
         wt = 1.0 / max(s * s, MIN_SIGMA2)
@@ -784,7 +803,8 @@ class ObstacleMap:
                 "reg": {"d": tr.reg_d.tolist(), "P": tr.reg_P.tolist(), "t": tr.reg_t,
                         "first": tr.reg_first.tolist(), "first_w": tr.reg_first_w,
                         "last_w": tr.reg_last_w, "sum": tr.reg_sum.tolist(), "n": tr.reg_n,
-                        "count": tr.reg_count, "Psum": tr.reg_Psum.tolist(), "rejects": tr.reg_rejects},
+                        "count": tr.reg_count, "Psum": tr.reg_Psum.tolist(), "rejects": tr.reg_rejects,
+                        "d_sigma": tr.reg_d_sigma},
             } for tr in self._tracks.values()],
         }
 
@@ -823,6 +843,7 @@ class ObstacleMap:
                     tr.reg_n = float(reg["n"])
                     tr.reg_count = int(reg["count"])
                     tr.reg_rejects = int(reg.get("rejects", 0))
+                    tr.reg_d_sigma = float(reg.get("d_sigma", 0.0))
                     tr.reg_Psum = np.asarray(reg["Psum"], float).reshape(2, 2)
                 tr._ring = None
                 mom = np.asarray(td.get("mom", np.zeros((6, cfg.n_bins))), float)

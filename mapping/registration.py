@@ -56,7 +56,7 @@ def bin_normals(points, center, n, w, sx, sy, min_count: int = MIN_BIN_COUNT, us
     positions relative to ``center``.
     Returns (idx (J,) the matched returns, normals (J, 2) unit boundary normals,
     resid (J,) m the signed distance of each return from its bin's mean point
-    along the normal). A return matches when its bin and both neighbours hold
+    along the normal, bins (J,) the bin of each). A return matches when its bin and both neighbours hold
     at least ``min_count`` returns (the neighbours give the tangent) and, if
     ``usable`` (B,) bool is given, all three are usable.
     """
@@ -71,7 +71,7 @@ def bin_normals(points, center, n, w, sx, sy, min_count: int = MIN_BIN_COUNT, us
     bn[bn == nb] = 0
     idx = np.flatnonzero(good[b] & good[bp] & good[bn])
     if len(idx) == 0:
-        return idx, np.zeros((0, 2)), np.zeros(0)
+        return idx, np.zeros((0, 2)), np.zeros(0), idx
     with np.errstate(divide="ignore", invalid="ignore"):
         mx, my = sx / w, sy / w
     b, bp, bn = b[idx], bp[idx], bn[idx]
@@ -82,7 +82,7 @@ def bin_normals(points, center, n, w, sx, sy, min_count: int = MIN_BIN_COUNT, us
         idx, b, tx, ty, ln = idx[ok], b[ok], tx[ok], ty[ok], ln[ok]
     nx, ny = ty / ln, -tx / ln
     resid = (rel[idx, 0] - mx[b]) * nx + (rel[idx, 1] - my[b]) * ny
-    return idx, np.stack([nx, ny], 1), resid
+    return idx, np.stack([nx, ny], 1), resid, b
 
 
 def update_offset(d, P, normals, resid, sigma_r: float, gate_m: float = GATE_M,

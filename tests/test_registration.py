@@ -327,9 +327,10 @@ def test_an_unclaimed_glitch_is_kept_out_of_the_map():
     # why: a jump of 15-30 m the EKF does not admit (0.5 m claimed) contradicts
     # the map; its scans are kept out of the bins, so the map ends as if it had
     # not happened. Measured (4 shapes x seeds 0-1 x 24 glitches): registered
-    # median 1.00x the clean map's error, worse than 1.2x on 29/192 (the
-    # glitch's returns started a phantom track that merged back), unregistered
-    # median 1.15x, 86/192
+    # median 1.00x the clean map's error, worse than 1.2x on 25/192, worst 7.5x
+    # (a glitch early in the flight, into directions not seen yet: its bins are
+    # emptied once later scans outweigh them); unregistered median 1.15x,
+    # 85/192, worst 3.2x. Claimed 10 m (the EKF admits it): 1.27x at worst
     reg, unreg = [], []
     for name in ("ellipse", "bean"):
         sh = synth.shape_by_name(name)
