@@ -202,7 +202,8 @@ def bound_rows(quick):
             _row(f"{name}: bound_m coverage of true boundary, worst flight", round(min(cov), 4),
                  "fraction", ">= 0.99", n),
             _row(f"{name}: bound_m / mean error over flights", round(float(b.mean() / m.mean()), 2),
-                 "ratio", "<= 4", f"{n}; bound_m {b.min():.2f}-{b.max():.2f} m; floor 4.08 at 99.5 %"),
+                 "ratio", "<= 4", f"{n}; bound_m {b.min():.2f}-{b.max():.2f} m; floor 4.08 (BLUE variance) "
+                 "- 4.35 (the plain mean's, used) at 99.5 %"),
             _row(f"{name}: bound_m / mean error, per flight", f"{np.min(b / m):.1f}-{np.max(b / m):.1f}",
                  "ratio", "<= 4", f"{n}; mean error {m.min():.2f}-{m.max():.2f} m"),
         ]

@@ -791,6 +791,8 @@ class Autopilot:
         if mtype not in self.missions:
             self._mack(link, m, M.MAV_MISSION_UNSUPPORTED, mtype)
             return
+        # the peer has moved on to another transfer: it had our final ACK
+        link.pending_acks = []
         link.send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(),
                                                 len(self.missions[mtype]), mtype))
 
@@ -871,7 +873,10 @@ class Autopilot:
         if mtype not in self.missions:
             self._mack(link, m, M.MAV_MISSION_UNSUPPORTED, mtype)
             return
-        link.pending_acks = [p for p in link.pending_acks if p[2] != mtype]
+        # a new transfer, of any type: the peer had our last final ACK (repeated
+        # into the next transfer, a mission ACK broke MAVSDK's geofence upload
+        # that followed it within 120 ms: PROTOCOL_ERROR, 1 run in 5)
+        link.pending_acks = []
         if m.count > CAPACITY[mtype]:
             self._mack(link, m, M.MAV_MISSION_NO_SPACE, mtype)
             return
@@ -902,7 +907,7 @@ class Autopilot:
         if not (0 <= m.start_index <= end < len(items)):
             self._mack(link, m, M.MAV_MISSION_ERROR, mtype)
             return
-        link.pending_acks = [p for p in link.pending_acks if p[2] != mtype]
+        link.pending_acks = []            # a new transfer: see _on_MISSION_COUNT
         now = self.now()
         up = MissionUpload(mtype, end - m.start_index + 1, m.start_index, {}, m.start_index,
                            link.prefers_int and not self.plain_requests, now, now, 0)
