@@ -389,8 +389,6 @@ def _select(ring, max_vertices, method, min_vertices=None, detail_m=None):
     """Vertices (N, 2) on the ring and their arc lengths along it (N,) m, N
     chosen by the vertex budget (see select_vertices; ``detail_m`` =
     DETAIL_FRACTION x sigma, None: always ``max_vertices``)."""
-    if method not in ("curvature", "paper"):
-        raise ValueError(f"method must be 'curvature' or 'paper', got {method!r}")
     nmin, nmax = _vertex_range(max_vertices, min_vertices)
     sw = _weights(ring)
     v, ts, cost = _select_n(ring, sw, nmax, method)

@@ -216,6 +216,11 @@ def _read_log_fast(path: Path, sink, progress) -> DecodeReport:
             next_progress = ofs + PROGRESS_BYTES
     if 0 < size - ofs <= TLOG_STAMP_BYTES:
         rep.tail_bytes = size - ofs
+    return _finish(rep, n, types, good_bytes, t0, progress)
+
+
+def _finish(rep, n, types, good_bytes, t0, progress):
+    """Fill in the report's totals at the end of a read (both readers)."""
     rep.messages = n
     rep.types = dict(types)
     rep.bytes_skipped = max(0, rep.file_bytes - good_bytes)
@@ -334,13 +339,7 @@ def _read_log_mavutil(path: Path, sink, progress=None) -> DecodeReport:
         rep.tail_bytes = max(0, len(mav.buf) - mav.buf_index) if hasattr(mav, "buf_index") else 0
     finally:
         mlog.close()
-    rep.messages = n
-    rep.types = dict(types)
-    rep.bytes_skipped = max(0, rep.file_bytes - good_bytes)
-    rep.wall_s = time.perf_counter() - t0
-    if progress is not None:
-        progress(rep.file_bytes, rep.file_bytes)
-    return rep
+    return _finish(rep, n, types, good_bytes, t0, progress)
 
 
 def _trajectory_csv(rows) -> str:

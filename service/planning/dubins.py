@@ -37,7 +37,7 @@ import math
 
 import numpy as np
 
-from .segments import Segment, propagate, sample_chain, wrap_angle
+from .segments import Segment, propagate, sample_path, wrap_angle
 
 __all__ = [
     "DubinsPath",
@@ -328,13 +328,7 @@ class DubinsPath:
         every junction between pieces is a sample; interior headings are
         wrapped to [-pi, pi).
         """
-        pts = sample_chain(self.pieces(), step)
-        pts[:, 2] = wrap_angle(pts[:, 2])
-        pts[0] = self.start
-        if len(pts) == 1:
-            pts = np.vstack([pts, [self.goal]])
-        pts[-1] = self.goal
-        return pts
+        return sample_path(self.pieces(), self.start, self.goal, step)
 
 
 def _coincident(dx, dy, dth, r):

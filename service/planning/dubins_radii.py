@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from .dubins import ANGLE_SNAP, _check_pose, _check_radius
-from .segments import Segment, sample_chain, wrap_angle
+from .segments import Segment, sample_path, wrap_angle
 
 __all__ = ["CLCPath", "clc_path", "shortest_clc", "CLC_WORDS"]
 
@@ -80,13 +80,7 @@ class CLCPath:
 
     def sample(self, step: float) -> np.ndarray:
         """(M, 3) poses, spacing <= ``step`` m, first = ``start``, last = ``goal``."""
-        pts = sample_chain(self.pieces(), step)
-        pts[:, 2] = wrap_angle(pts[:, 2])
-        pts[0] = self.start
-        if len(pts) == 1:
-            pts = np.vstack([pts, [self.goal]])
-        pts[-1] = self.goal
-        return pts
+        return sample_path(self.pieces(), self.start, self.goal, step)
 
 
 def clc_path(start, goal, rho_s, rho_f, word: str) -> CLCPath | None:

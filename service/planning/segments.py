@@ -120,3 +120,16 @@ def sample_chain(segments, step: float) -> np.ndarray:
         seg = list(segments)
         return np.array([seg[0].start], float)
     return np.vstack(out)
+
+
+def sample_path(segments, start, goal, step: float) -> np.ndarray:
+    """(M, 3) poses of a path from pose ``start`` to pose ``goal`` (ENU m, rad)
+    made of ``segments``: :func:`sample_chain` with headings wrapped and the
+    ends set exactly to ``start`` and ``goal`` (M >= 2)."""
+    pts = sample_chain(segments, step)
+    pts[:, 2] = wrap_angle(pts[:, 2])
+    pts[0] = start
+    if len(pts) == 1:
+        pts = np.vstack([pts, [goal]])
+    pts[-1] = goal
+    return pts
