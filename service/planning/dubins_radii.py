@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from .dubins import ANGLE_SNAP, _check_pose, _check_radius
-from .segments import Segment, sample_path, wrap_angle
+from .segments import Segment, sample_path
 
 __all__ = ["CLCPath", "clc_path", "shortest_clc", "CLC_WORDS"]
 
