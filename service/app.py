@@ -324,6 +324,9 @@ class Service:
             self.route_ll = np.asarray(saved_route, float).reshape(-1, 2)
             self.next_wp = int(doc.get("next_wp", 0))
             self.reached = list(doc.get("reached", []))
+            # every waypoint may have been passed during an orbit: complete only
+            # once it was reached while following the route
+            self.done = bool(doc.get("route_complete", False))
         if self.route_alt is None and doc.get("route_alt") is not None:
             self.route_alt = float(doc["route_alt"])
         self.orbit_done_ids = set(doc.get("orbit_done_ids", []))
@@ -1143,7 +1146,8 @@ class Service:
             except Exception:  # noqa: BLE001 - no estimate yet
                 st = None
             if st is not None:
-                st.update(mode=self.mode, next_wp=self.next_wp, link=self.link.connected,
+                st.update(mode=self.mode, next_wp=self.next_wp, route_complete=self.done,
+                          link=self.link.connected,
                           dropped=self.link.stats.dropped, bad_frames=self.link.stats.bad_frames)
                 self.bus.publish_state(st)
         now = time.monotonic()
@@ -1156,7 +1160,7 @@ class Service:
                 "map": self.est.map.to_dict(),
                 "route_ll": self.route_ll.tolist() if self.route_ll is not None else None,
                 "route_alt": self.route_alt, "next_wp": self.next_wp, "reached": self.reached,
-                "mode": self.mode, "orbit_id": self.orbit_id,
+                "route_complete": self.done, "mode": self.mode, "orbit_id": self.orbit_id,
                 "orbit_done_ids": sorted(self.orbit_done_ids), "counts": self.counts}
 
     def _persist(self, force: bool = False) -> None:

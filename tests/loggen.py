@@ -99,6 +99,8 @@ class FlightSpec:
     glitches: list = field(default_factory=list)
     #: (t_start, duration) no fix
     outages: list = field(default_factory=list)
+    #: (t_start, duration) the link is cut: no message of any kind is logged
+    link_cuts: list = field(default_factory=list)
     shapes: list = field(default_factory=list)
     laser_sectors: int = 72
     laser_increment_deg: float = 5.0
@@ -239,6 +241,8 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
 
     def emit(msg):
         nonlocal n_msgs
+        if any(s <= t < s + d for s, d in spec.link_cuts):
+            return
         out.extend(struct.pack(">Q", tlog_t))
         out.extend(msg.pack(mav))
         n_msgs += 1

@@ -177,13 +177,18 @@ def test_serve_against_sitl_cut_kill_restart(tmp_path):
         assert after["next_wp"] >= saved["next_wp"]
         assert after["counts"]["obstacles_found"] >= saved["counts"]["obstacles_found"]
         # 4. the route is finished
-        done = _wait(lambda: (s := _state(state)) and s["next_wp"] >= len(s["route_ll"]) and s,
+        # (all waypoints may be passed during an orbit; the route is complete
+        # once the last is reached while following it)
+        done = _wait(lambda: (s := _state(state)) and s.get("route_complete") and s,
                      FLIGHT_WALL_S, "the route complete")
+        assert done["next_wp"] >= len(done["route_ll"])
         # the world has two obstacles: both closed, each once. (The mapper may
         # also keep a small spurious track of a few dozen returns near a real
         # obstacle; a restart duplicate would be mapped as fully as the original.)
         closed = [t["id"] for t in done["map"]["tracks"] if t["closed"] and t["n_meas"] >= REAL_TRACK_RETURNS]
-        assert len(closed) == 2, [(t["id"], t["closed"], t["n_meas"]) for t in done["map"]["tracks"]]
+        assert len(closed) == 2, ([(t["id"], t["closed"], t["n_meas"]) for t in done["map"]["tracks"]],
+                                  [(e["kind"], e.get("obstacle_id"), round(e["t"])) for e in drain()],
+                                  saved["t"])
         # every saved obstacle is still there (or merged), none lost its returns
         meas_done = _meas(done)
         assert all(meas_done.get(i, 0) >= meas_saved[i] for i in kept if i in meas_done)

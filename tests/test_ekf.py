@@ -153,6 +153,29 @@ def test_30s_outage_with_biased_imu(logdir):
     assert bound[after].max() <= 2 * RECOVERED_ERR_M
 
 
+def test_link_cut_in_a_turn_is_an_outage_not_a_glitch(logdir):
+    """10 s with no message at all (a cut link) in the middle of an orbit: the
+    EKF must not integrate one IMU sample over the gap and then trust the
+    result. It widens its covariance, takes the first fix after the cut
+    (no glitch, no reset) and claims a region that holds the truth."""
+    c0, dur = 30.0, 10.0
+    log = cached("link_cut", turns_flight(seed=5, link_cuts=[(c0, dur)]), logdir)
+    r = navigate(log)
+    t, err, bound = r["t"], r["err"], r["bound"]
+    kinds = [(e["kind"], e["t"] - log.spec.boot_offset) for e in r["pipe"].events]
+    outages = [tt for k, tt in kinds if k == "imu_outage"]
+    assert len(outages) == 1 and abs(outages[0] - (c0 + dur)) < 0.5, kinds
+    assert not any(k in ("gps_glitch", "gps_reset") and tt > c0 for k, tt in kinds), kinds
+    after = t >= c0 + dur
+    assert np.all(err[after] <= bound[after]), "truth outside the 99 % region after the cut"
+    # at the cut's end the claim is wide (no scan may be mapped on it) ...
+    k = np.nonzero(after)[0][0]
+    assert bound[k] > 20.0 and err[k] > 5.0
+    # ... and the first fixes after it bring the filter back
+    settled = t >= c0 + dur + 2.0
+    assert err[settled].max() <= RECOVERED_ERR_M * 2
+
+
 def test_late_gps_is_fused_at_its_own_time(logdir):
     """A receiver's 0.2 s latency: each fix arrives 20 IMU samples after its time_usec."""
     log = cached("gps_late", turns_flight(seed=1, gps_latency=0.2), logdir)

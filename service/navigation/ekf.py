@@ -83,6 +83,15 @@ GATE_SIGMA = 5.0
 COV_STEPS = 10
 #: an IMU step longer than this is a gap (counted), s
 IMU_GAP_S = 0.1
+#: an IMU step longer than this is an outage (a link cut, a stalled autopilot):
+#: the motion over it is unknown, so it is not integrated from one sample, s
+IMU_OUTAGE_S = 1.0
+#: the fastest heading change a fixed wing makes during an outage, rad/s (the
+#: bank limit's g tan(35 deg) / 14 m/s); it sets how far the outage's covariance
+#: grows. Measured before: a 10 s cut in the e2e world integrated one gyro
+#: sample over 10 s, the EKF claimed 9 m while 100 m off, rejected the GPS
+#: as a glitch for 5 s and the scans of those 5 s made a phantom obstacle
+OUTAGE_TURN_RATE = 0.5
 #: no IMU sample this long before a GPS fix: the state coasts to it at constant velocity, s
 IMU_STALE_S = 0.25
 #: ATTITUDE older than this is not used to level the IMU, s
@@ -298,6 +307,9 @@ class GpsEkf:
             return
         if dt > IMU_GAP_S:
             self.counters["imu:gap"] += 1
+            if dt > IMU_OUTAGE_S:
+                self._outage(t)
+                return
         st = self._s
         psi = st[4]
         att = self._att
@@ -374,6 +386,34 @@ class GpsEkf:
         self._acc_n = 1
         self._flush()
         self.counters["imu:coast"] += 1
+
+    def _outage(self, t: float) -> None:
+        """No IMU from the state time to ``t``: coast there at constant velocity and
+        widen the covariance by what the vehicle may have done meanwhile.
+
+        A turn at up to OUTAGE_TURN_RATE for dt moves the vehicle up to
+        d = v dt min(1, w dt / 2) off the straight line and turns its velocity
+        and heading by up to min(1, w dt) and w dt. Each is added as the
+        variance of a uniform spread (x^2 / 3), so the next GPS fix passes its
+        gate and re-anchors the state, and no scan is mapped until it has.
+        """
+        dt = t - self._t
+        self._coast_to(t)
+        st = self._s
+        v = math.hypot(st[2], st[3])
+        wdt = OUTAGE_TURN_RATE * dt
+        d = v * dt * min(1.0, 0.5 * wdt)
+        dv = v * min(1.0, wdt)
+        P = self.f.P
+        P[IX, IX] += d * d / 3.0
+        P[IY, IY] += d * d / 3.0
+        P[IVX, IVX] += dv * dv / 3.0
+        P[IVY, IVY] += dv * dv / 3.0
+        P[IPSI, IPSI] = min(P[IPSI, IPSI] + wdt * wdt / 3.0, math.pi ** 2 / 3.0)
+        self._reject_since = None
+        self.counters["imu:outage"] += 1
+        self.events.append({"t": t, "kind": "imu_outage", "gap_s": dt})
+        self._record()
 
     def _flush(self) -> None:
         """Propagate the covariance over the accumulated IMU batch (filterpy predict).
@@ -557,7 +597,10 @@ class GpsEkf:
             return
         self._last_gps_t = t
         if t > self._t and self._imu_t < t - IMU_STALE_S:
-            self._coast_to(t)
+            if t - self._t > IMU_OUTAGE_S:
+                self._outage(t)
+            else:
+                self._coast_to(t)
         self._flush()
         lag = self._t - t          # the fix is this much older than the state
         st = self._s
