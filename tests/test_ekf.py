@@ -299,3 +299,21 @@ def test_without_attitude_the_gyro_still_turns_the_heading():
     p = ekf.pose()
     assert p.heading == pytest.approx(-0.5, abs=1e-6)
     assert ekf.counters["imu:unlevelled"] == 500
+
+
+def test_a_slow_imu_stream_has_no_outages():
+    """A log streamed at 1 Hz (RAW_IMU over a telemetry radio) has 1 s gaps of
+    its own: they are the stream's rate, not outages, and the EKF integrates them."""
+    ekf = GpsEkf()
+    samples = list(_level_turn_samples(0.0, 40, bank=0.0, airspeed=18.0, psi0=0.0))
+    # 1 Hz, with a little jitter either way
+    t = 0.0
+    for k, s in enumerate(samples):
+        t = float(k) + (0.03 if k % 2 else -0.03)
+        if k == 0:
+            ekf.gps(t, (0.0, 0.0), (18.0, 0.0), 1.0, 0.2)
+        ekf.imu(ImuSample(t, s.accel_frd, s.gyro_frd))
+    assert ekf.counters["imu:outage"] == 0
+    # ... while a stop of ten of its intervals is one
+    ekf.imu(ImuSample(t + 10.0, samples[0].accel_frd, samples[0].gyro_frd))
+    assert ekf.counters["imu:outage"] == 1

@@ -86,6 +86,12 @@ IMU_GAP_S = 0.1
 #: an IMU step longer than this is an outage (a link cut, a stalled autopilot):
 #: the motion over it is unknown, so it is not integrated from one sample, s
 IMU_OUTAGE_S = 1.0
+#: ... or this many of the IMU's own intervals, whichever is longer (a log
+#: streamed at a low rate, e.g. 1-2 Hz RAW_IMU over telemetry, has gaps of
+#: its own that are not outages)
+OUTAGE_INTERVALS = 5.0
+#: smoothing of the IMU interval behind OUTAGE_INTERVALS (per sample)
+IMU_INTERVAL_ALPHA = 0.05
 #: the fastest heading change a fixed wing makes during an outage, rad/s (the
 #: bank limit's g tan(35 deg) / 14 m/s); it sets how far the outage's covariance
 #: grows. Measured before: a 10 s cut in the e2e world integrated one gyro
@@ -251,6 +257,7 @@ class GpsEkf:
         self.last_test_ratio: dict[str, float] = {}
         self._t = -math.inf          # time of the mean
         self._imu_t = -math.inf      # time of the last IMU sample
+        self._imu_dt = 0.0           # the IMU's typical interval (smoothed), s
         self._s = [0.0] * NX         # the mean, as floats
         self._att: AttitudeSample | None = None
         #: batch sums for the covariance step: dt, u_x dt, u_y dt, levelling terms dt
@@ -300,6 +307,13 @@ class GpsEkf:
         ax, ay, az = s.accel_frd.tolist()
         gx, gy, gz = s.gyro_frd.tolist()
         self._imu_t = t
+        step = t - last          # inf for the first sample
+        d = self._imu_dt
+        if d == 0.0:
+            if step != math.inf:
+                self._imu_dt = step
+        elif step <= IMU_OUTAGE_S or step <= OUTAGE_INTERVALS * d:
+            self._imu_dt = d + IMU_INTERVAL_ALPHA * (step - d)
         if not self.initialized:
             return
         dt = t - self._t
@@ -307,7 +321,7 @@ class GpsEkf:
             return
         if dt > IMU_GAP_S:
             self.counters["imu:gap"] += 1
-            if dt > IMU_OUTAGE_S:
+            if dt > self._outage_s():
                 self._outage(t)
                 return
         st = self._s
@@ -386,6 +400,10 @@ class GpsEkf:
         self._acc_n = 1
         self._flush()
         self.counters["imu:coast"] += 1
+
+    def _outage_s(self) -> float:
+        """The IMU gap (s) beyond which the motion over it counts as unknown."""
+        return max(IMU_OUTAGE_S, OUTAGE_INTERVALS * self._imu_dt)
 
     def _outage(self, t: float) -> None:
         """No IMU from the state time to ``t``: coast there at constant velocity and
@@ -597,7 +615,8 @@ class GpsEkf:
             return
         self._last_gps_t = t
         if t > self._t and self._imu_t < t - IMU_STALE_S:
-            if t - self._t > IMU_OUTAGE_S:
+            # an IMU that stopped (not a GPS-only log) and stayed away: an outage
+            if math.isfinite(self._imu_t) and t - self._t > self._outage_s():
                 self._outage(t)
             else:
                 self._coast_to(t)
