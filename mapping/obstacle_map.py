@@ -106,11 +106,21 @@ REBIN_SPLIT = 8
 MIN_SIGMA2 = 1e-4
 #: floats of a track's registration state: offset, covariance, time, and what
 #: places its frame (first offset and weight, last weight, interior sums,
-#: count, summed covariance) and the span that placement averages
-REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4 + 1 + 1 + 1
+#: count, summed covariance), the span that placement averages, and the
+#: offsets' first and second moments
+REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4 + 1 + 1 + 1 + 1 + 2 + 3
 #: 1-sigma of a return about the map's bin means in registration, as a
 #: multiple of the laser's (the bin means and the tangents between them add some)
 REG_SIGMA_FACTOR = 1.5
+#: For any stationary navigation error, E[variance of the registered offsets
+#: about their mean] = sigma^2 - Var(their mean), and the model expects
+#: sigma^2 - placement_variance. Measured under the model (20 s error, 4
+#: shapes x 10 flights) the offsets varied 0.31-2.9 times that (median 0.86);
+#: under a constant bias -0.06-0, and 0.11-1.3 under a 60 s error. Below this
+#: ratio the map takes Var(mean) >= sigma^2 - variation / ratio (sigma^2 at
+#: none, the model's at this ratio): with the model alone a constant 0.5 m
+#: bias lost bound_m coverage on 4 of those 40 flights
+SLOW_ERROR_RATIO = 0.3
 
 
 @dataclass(frozen=True)
@@ -255,6 +265,11 @@ class _Track:
         self.reg_d_sigma = 0.0       # m: claimed 1-sigma of the scan that last set reg_d
         self.reg_Psum = np.zeros((2, 2))
         self.reg_span = 0.0          # s: the time those offsets average, see register()
+        # sums of the registered offsets and of their squares (xx, xy, yy): how
+        # much the navigation error varied while the obstacle was in view
+        self.reg_mc = 0
+        self.reg_m1 = np.zeros(2)
+        self.reg_m2 = np.zeros(3)
 
     # -- bins --------------------------------------------------------------
     def bin_of(self, pts):
@@ -364,6 +379,10 @@ class _Track:
         self.reg_last, self.reg_last_w = self.reg_d.copy(), wt
         self.reg_count += 1
         self.reg_Psum += self.reg_P
+        dx, dy = self.reg_d
+        self.reg_mc += 1
+        self.reg_m1 += self.reg_d
+        self.reg_m2 += (dx * dx, dx * dy, dy * dy)
         return pts - self.reg_d
 
     def offset(self) -> np.ndarray:
@@ -382,6 +401,17 @@ class _Track:
             return self.reg_first.copy()
         num = self.reg_first_w * self.reg_first + self.reg_last_w * self.reg_last + self.reg_sum
         return num / (self.reg_first_w + self.reg_last_w + self.reg_n)
+
+    def offset_variation(self) -> float:
+        """Per-axis variance (m^2) of the registered offsets about their mean,
+        less what the registration's own error adds to it: how much of the
+        navigation error varied while the obstacle was in view."""
+        c = self.reg_mc
+        if c < 2:
+            return 0.0
+        m = self.reg_m1 / c
+        var = 0.5 * (self.reg_m2[0] / c - m[0] ** 2 + self.reg_m2[2] / c - m[1] ** 2)
+        return max(var - 0.5 * float(np.trace(self.reg_Psum)) / max(self.reg_count, 1), 0.0)
 
     def scatter_var(self):
         """Variance (m^2) of single returns across the boundary about their bin's
@@ -580,8 +610,13 @@ class _Track:
             # averaged over the span (mapping.registration), one 2-D draw whose
             # length bounds the error along the whole boundary; plus what the
             # registration itself left (its mean offset covariance) and the fit
-            nav = placement_variance(np.sqrt(sig2 - cfg.laser_sigma_m ** 2), self.reg_span,
-                                     cfg.pos_corr_time_s)
+            # That average's variance is the Gauss-Markov model's (pos_corr_time_s)
+            # unless the offsets varied far less than the model expects (see
+            # SLOW_ERROR_RATIO): the error is then slower than modelled, at
+            # worst a constant bias, and more of it is left in the map
+            nav_sig2 = sig2 - cfg.laser_sigma_m ** 2
+            nav = placement_variance(np.sqrt(nav_sig2), self.reg_span, cfg.pos_corr_time_s)
+            nav = max(nav, nav_sig2 - self.offset_variation() / SLOW_ERROR_RATIO)
             rest = (0.5 * float(np.trace(self.reg_Psum)) / self.reg_count
                     + cfg.laser_sigma_m ** 2 / max(w.mean(), 1.0))
             z = np.sqrt(-2.0 * np.log(1.0 - cfg.bound_confidence))
@@ -804,7 +839,8 @@ class ObstacleMap:
                         "first": tr.reg_first.tolist(), "first_w": tr.reg_first_w,
                         "last_w": tr.reg_last_w, "sum": tr.reg_sum.tolist(), "n": tr.reg_n,
                         "count": tr.reg_count, "Psum": tr.reg_Psum.tolist(), "rejects": tr.reg_rejects,
-                        "d_sigma": tr.reg_d_sigma},
+                        "d_sigma": tr.reg_d_sigma, "mc": tr.reg_mc, "m1": tr.reg_m1.tolist(),
+                        "m2": tr.reg_m2.tolist()},
             } for tr in self._tracks.values()],
         }
 
@@ -845,6 +881,10 @@ class ObstacleMap:
                     tr.reg_rejects = int(reg.get("rejects", 0))
                     tr.reg_d_sigma = float(reg.get("d_sigma", 0.0))
                     tr.reg_Psum = np.asarray(reg["Psum"], float).reshape(2, 2)
+                    # a state saved before the moments were kept starts them afresh
+                    tr.reg_mc = int(reg.get("mc", 0))
+                    tr.reg_m1 = np.asarray(reg.get("m1", [0.0, 0.0]), float).reshape(2)
+                    tr.reg_m2 = np.asarray(reg.get("m2", [0.0, 0.0, 0.0]), float).reshape(3)
                 tr._ring = None
                 mom = np.asarray(td.get("mom", np.zeros((6, cfg.n_bins))), float)
                 if mom.shape != (6, cfg.n_bins):

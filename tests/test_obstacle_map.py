@@ -17,6 +17,7 @@ import pytest
 
 import synth
 from mapping import MapConfig, ObstacleMap, fit_splinegon
+import mapping.obstacle_map as obstacle_map
 from mapping.obstacle_map import REG_STATE_FLOATS
 from sitl_stub.shapes import make_bean, make_circle, make_ellipse, make_superellipse
 
@@ -156,6 +157,31 @@ def test_map_splinegon_beats_the_polygon_on_its_vertices_under_full_noise():
     assert np.mean(mean_r <= MEAN_RATIO_MAX) >= MEAN_RATIO_FLIGHTS_MET_MIN, mean_r
     assert mean_r.max() <= MEAN_RATIO_WORST_MAX, mean_r
     assert haus_r.max() <= HAUSDORFF_RATIO_MAX, haus_r
+
+
+def _bias_flight_coverage(name, seed):
+    """Coverage of bound_m on a flight whose navigation error is a constant
+    0.5 m (1-sigma) bias: slower than any correlation time the map assumes."""
+    import shapely
+
+    sh = synth.shape_by_name(name)
+    om, _ = _run(synth.orbit_scans([sh], seed=seed, pos_tau=1e9))
+    (ob,) = om.obstacles
+    lr = shapely.LinearRing(ob.ring(0.5))
+    _, _, err = synth.boundary_errors(sh, lambda p: shapely.distance(lr, shapely.points(p)))
+    return float(np.mean(err <= ob.bound_m))
+
+
+def test_bound_holds_when_the_navigation_error_is_a_constant_bias(monkeypatch):
+    # the map assumes a 20 s error (MapConfig.pos_corr_time_s); a bias shows
+    # itself by registered offsets that do not vary (SLOW_ERROR_RATIO).
+    # Seed 3 draws a 1.7 m bias (3.4 sigma, the 0.3 % tail): bean 97.6 %
+    cov = {(n, s): _bias_flight_coverage(n, s) for n in SHAPES for s in range(5)}
+    assert sum(c < BOUND_COVERAGE_MIN for c in cov.values()) <= 1, cov
+    assert min(cov.values()) >= 0.97, cov
+    # with the model alone, that draw is missed on every shape (27-73 %)
+    monkeypatch.setattr(obstacle_map._Track, "offset_variation", lambda self: np.inf)
+    assert all(_bias_flight_coverage(n, 3) < 0.9 for n in SHAPES)
 
 
 def test_registration_removes_the_deformation_a_slow_navigation_error_writes():
