@@ -121,6 +121,8 @@ REG_SIGMA_FACTOR = 1.5
 #: none, the model's at this ratio): with the model alone a constant 0.5 m
 #: bias lost bound_m coverage on 4 of those 40 flights
 SLOW_ERROR_RATIO = 0.3
+#: the fit residual's quantile, by length, that bound_m covers (the coverage asked)
+CORNER_QUANTILE = 0.99
 
 
 @dataclass(frozen=True)
@@ -314,8 +316,15 @@ class _Track:
         dt = 0.0
         if self.reg_t is not None:
             dt = max(float(t) - self.reg_t, 0.0)
-            q = 2.0 * s * s * dt / cfg.pos_corr_time_s
-            self.reg_P = self.reg_P + np.array([[q, 0.0], [0.0, q]])
+            # Gauss-Markov prediction: the offset reverts towards the placement
+            # (the offsets' mean) with the claimed sigma as its spread. As a
+            # random walk it slid along faces the scans could not pin: a
+            # 240 m bean drifted 2.9 m and bound_m covered 88 % of it (with
+            # this: 100 %; the issue's four shapes unchanged, 4.14x)
+            a = float(np.exp(-dt / cfg.pos_corr_time_s))
+            m = self.offset()
+            self.reg_d = m + a * (self.reg_d - m)
+            self.reg_P = a * a * self.reg_P + (s * s * (1.0 - a * a)) * np.eye(2)
         # the span the offsets' mean averages, as the continuous look with the
         # same information (the BLUE's, 1 + sum tanh(dt / 2 tau)): dt while the
         # track is in view, 2 tau (one more independent draw) for a gap much
@@ -604,7 +613,8 @@ class _Track:
             return           # e.g. all returns on one straight line so far
         self.splinegon = sg
         w = self.n[ok]
-        resid2 = float(np.sum(w * sg.distance(ring) ** 2) / w.sum())
+        rd = sg.distance(ring)
+        resid2 = float(np.sum(w * rd ** 2) / w.sum())
         if cfg.register and self.reg_count:
             # registered: the map holds one translation, the navigation error
             # averaged over the span (mapping.registration), one 2-D draw whose
@@ -620,7 +630,15 @@ class _Track:
             rest = (0.5 * float(np.trace(self.reg_Psum)) / self.reg_count
                     + cfg.laser_sigma_m ** 2 / max(w.mean(), 1.0))
             z = np.sqrt(-2.0 * np.log(1.0 - cfg.bound_confidence))
-            b = z * np.sqrt(nav + rest + resid2)
+            # The fit's residual is no noise that averages out: where the
+            # splinegon rounds a corner it is the error itself, along that
+            # stretch. It enters at its length quantile CORNER_QUANTILE when
+            # that beats z times its RMS. Measured (4 flights each, 45 m):
+            # worst coverage square 0.968 -> 0.989, 3:1 rectangle 0.973 ->
+            # 0.982, triangle 0.961 -> 0.977 (the bins round the corners too,
+            # which no residual shows); the issue's four shapes unchanged
+            b = float(np.sqrt(z * z * (nav + rest) + max(_length_quantile(rd, ring, CORNER_QUANTILE) ** 2,
+                                                          z * z * resid2)))
         else:
             # bound_m: the shared error and the fit residual, independent, at the
             # sup of the error field over the boundary at bound_confidence
@@ -906,6 +924,17 @@ class ObstacleMap:
         except (KeyError, TypeError) as exc:
             raise ValueError(f"obstacle map state is malformed: {exc!r}") from exc
         return om
+
+
+def _length_quantile(values, ring, q: float) -> float:
+    """The ``q`` quantile of ``values`` (K,) at the vertices of the closed
+    ``ring`` (K, 2) m, each weighted by the length of boundary it stands for."""
+    seg = np.hypot(*(np.roll(ring, -1, axis=0) - ring).T)
+    seg = 0.5 * (seg + np.roll(seg, 1))
+    order = np.argsort(values)
+    cum = np.cumsum(seg[order])
+    k = int(np.searchsorted(cum, q * cum[-1]))
+    return float(values[order][min(k, len(values) - 1)])
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

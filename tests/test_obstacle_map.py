@@ -184,6 +184,41 @@ def test_bound_holds_when_the_navigation_error_is_a_constant_bias(monkeypatch):
     assert all(_bias_flight_coverage(n, 3) < 0.9 for n in SHAPES)
 
 
+def _coverage(sh, seed):
+    import shapely
+
+    om, _ = _run(synth.orbit_scans([sh], seed=seed))
+    (ob,) = om.obstacles
+    assert ob.closed
+    lr = shapely.LinearRing(ob.ring(0.5))
+    _, _, err = synth.boundary_errors(sh, lambda p: shapely.distance(lr, shapely.points(p)))
+    return float(np.mean(err <= ob.bound_m))
+
+
+def test_bound_holds_on_a_large_obstacle_whose_faces_let_registration_slide():
+    # 240 m across: an orbit's scans pin few directions at a time. With the
+    # offset predicted as a random walk it slid 2.9 m on seed 2 (coverage 88 %)
+    big = make_bean((0.0, 0.0), 120.0, dent=0.4, width=0.6, rotation=1.0)
+    cov = [_coverage(big, seed) for seed in (1, 2, 3)]
+    assert min(cov) >= BOUND_COVERAGE_MIN, cov
+
+
+def test_bound_on_a_square_counts_the_rounded_corners():
+    # the splinegon is smooth, so it rounds a corner; the bound takes the fit
+    # residual at its 99 % length quantile. Measured worst 0.989 over seeds 0-3
+    # (0.968 with the residual's RMS): the bins round the corners too, and
+    # that no residual shows, so sharp corners sit just under the 99 %
+    from sitl_stub.shapes import make_polygon
+
+    side = np.linspace(-50.0, 50.0, 200, endpoint=False)
+    pts = np.concatenate([np.c_[side, np.full(200, -50.0)], np.c_[np.full(200, 50.0), side],
+                          np.c_[-side, np.full(200, 50.0)], np.c_[np.full(200, -50.0), -side]])
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    square = make_polygon(pts @ np.array([[c, s_], [-s_, c]]))
+    cov = [_coverage(square, seed) for seed in range(4)]
+    assert min(cov) >= 0.985, cov
+
+
 def test_registration_removes_the_deformation_a_slow_navigation_error_writes():
     # the same flights without registration: the map's mean error is larger on
     # average (measured 0.40 vs 0.31 m over the four shapes, seeds 0-3; ratio
