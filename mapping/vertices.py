@@ -90,6 +90,16 @@ DETAIL_FRACTION = 0.1
 #: is 40-60 % worse at the superellipse's corners and the peanut's waist.
 TANGENT_HALF_FRACTION = 0.01
 TANGENT_MIN_SPACINGS = 1.5
+#: a ring of fewer than this many points per vertex is sparse: the vertices
+#: are ring points themselves, not points on the chords between them (a
+#: chord's middle lies inside a convex boundary by its sagitta), and when
+#: there are no more ring points than max_vertices they all are, with the
+#: splinegon's own tangents (exact on a circle). Measured (fit_splinegon on
+#: n of the test shapes' boundary points, exact and with 0.1 m noise, mean
+#: error, by shape): n = 20: 1.5-3.3 m -> 0.28-1.6 m; n = 80 (40 ring
+#: points): 0.26-0.45 -> 0.12-0.24 m; n = 639 (79): 0.053-0.077 -> 0.027-0.054
+#: m; from 80 ring points on, as before. 5 exact points of a circle: 22 m -> 0
+SPARSE_POINTS_PER_VERTEX = 4
 
 
 def boundary_ring(points, nbins: int | None = None, center=None):
@@ -208,6 +218,8 @@ def ring_tangents(ring, s_vert):
 def _splinegon(v, tangents):
     """The splinegon on vertices v with the ring's tangents, or with estimated
     ones if those cannot be used."""
+    if tangents is None:
+        return Splinegon.from_vertices(v)
     try:
         return Splinegon.from_vertices(v, tangents)
     except ValueError:
@@ -390,6 +402,8 @@ def _select(ring, max_vertices, method, min_vertices=None, detail_m=None):
     chosen by the vertex budget (see select_vertices; ``detail_m`` =
     DETAIL_FRACTION x sigma, None: always ``max_vertices``)."""
     nmin, nmax = _vertex_range(max_vertices, min_vertices)
+    if _sparse(ring, nmax):
+        return _select_sparse(ring, max_vertices, method, min_vertices, detail_m)
     sw = _weights(ring)
     v, ts, cost = _select_n(ring, sw, nmax, method)
     if detail_m is None or not np.isfinite(cost) or nmin >= min(nmax, len(ring)):
@@ -400,6 +414,31 @@ def _select(ring, max_vertices, method, min_vertices=None, detail_m=None):
         if c <= limit:
             return cv, cts
     return v, ts
+
+
+def _sparse(ring, nmax) -> bool:
+    return len(ring) < SPARSE_POINTS_PER_VERTEX * nmax
+
+
+def _select_sparse(ring, max_vertices, method, min_vertices, detail_m):
+    """_select on a sparse ring: the vertices are ring points (see
+    SPARSE_POINTS_PER_VERTEX), those nearest to where the comb puts them."""
+    s, _seg = _cumlen(ring)
+    if len(ring) <= int(max_vertices):
+        return ring.copy(), s[:-1].copy()
+    sw = _weights(ring)
+    nmin, nmax = _vertex_range(max_vertices, min_vertices)
+    _v, ts, _c = _select_n(ring, sw, nmax, method)
+    # the nearest ring point along the ring to each placement, once each
+    d = np.abs(np.mod(ts[:, None] - s[None, :-1] + 0.5 * s[-1], s[-1]) - 0.5 * s[-1])
+    idx = np.unique(np.argmin(d, axis=1))
+    return ring[idx], s[idx]
+
+
+def _tangents(ring, sv, nmax):
+    """Vertex tangents from the ring, or None (the splinegon's own estimate)
+    when every ring point is a vertex (SPARSE_POINTS_PER_VERTEX)."""
+    return None if len(ring) <= nmax else ring_tangents(ring, sv)
 
 
 def select_from_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD, *,
@@ -414,7 +453,7 @@ def fit_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD, *,
     """Splinegon on the vertices :func:`select_from_ring` picks from an ordered,
     denoised ring (M, 2) ENU m, with the ring's tangents at them."""
     v, sv = _select(ring, max_vertices, method, min_vertices, detail_m)
-    return _splinegon(v, ring_tangents(ring, sv))
+    return _splinegon(v, _tangents(ring, sv, _vertex_range(max_vertices, min_vertices)[1]))
 
 
 def _fit_points(points, max_vertices, method, min_vertices, sigma):
@@ -432,4 +471,4 @@ def fit_splinegon(points, max_vertices: int = 20, method: str = DEFAULT_METHOD, 
     obstacle: the vertices of :func:`select_vertices` (same arguments), the
     ring's tangents."""
     v, sv, ring = _fit_points(points, max_vertices, method, min_vertices, sigma)
-    return _splinegon(v, ring_tangents(ring, sv))
+    return _splinegon(v, _tangents(ring, sv, _vertex_range(max_vertices, min_vertices)[1]))

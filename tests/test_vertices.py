@@ -227,3 +227,33 @@ def test_a_shape_that_folds_back_is_ordered_along_its_concave_hull():
     for name in SHAPES:
         p = synth.all_points(synth.orbit_scans([synth.shape_by_name(name)], seed=0))
         assert _fold_fraction(p, 360) == 0.0
+
+
+@pytest.mark.parametrize("n", [3, 4, 7, 12, 20])
+def test_few_exact_points_of_a_circle_give_the_circle(n):
+    # every point is a vertex (no more of them than max_vertices): the
+    # splinegon's own tangents make it the circle, whatever the spacing
+    rng = np.random.default_rng(n)
+    c, r = np.array([312.0, -87.0]), 41.0
+    a = 2 * np.pi * (np.arange(n) + rng.uniform(-0.2, 0.2, n)) / n
+    pts = c + r * np.c_[np.cos(a), np.sin(a)]
+    sg = fit_splinegon(rng.permutation(pts))
+    assert len(sg) == n
+    t = np.linspace(0, 2 * np.pi, 2000)
+    assert np.abs(sg.distance(c + r * np.c_[np.cos(t), np.sin(t)])).max() <= 1e-9 * r
+
+
+def test_sparse_points_are_fitted_on_the_points_not_on_their_chords():
+    # 80 points (40 ring points, 2 per vertex): vertices on the chords between
+    # them sat inside the boundary by the chords' sagitta. Measured mean error
+    # over the four shapes 0.32 m that way, 0.15 m on the points (exact and
+    # 0.1 m noise, 5 draws each)
+    rng = np.random.default_rng(1)
+    errs = []
+    for sh in synth.test_shapes().values():
+        b = sh.boundary
+        for _ in range(5):
+            idx = rng.choice(len(b), 80, replace=False)
+            for noise in (0.0, 0.1):
+                errs.append(synth.splinegon_errors(sh, fit_splinegon(b[idx] + rng.normal(0, noise, (80, 2))))[0])
+    assert np.mean(errs) <= 0.2, np.mean(errs)
