@@ -29,7 +29,10 @@ Measured on the issue's scenario (tests/test_obstacle_map.py): mean error
 Data association (per scan): returns are split into clusters where
 consecutive returns (by bearing from the sensor) jump further than a gap that
 grows with range; a cluster within the gate of a known obstacle joins it (one
-touching two obstacles merges them); any other cluster of enough returns starts
+touching two obstacles merges them, and so do two whose bin means came within
+the gate of each other: a 5-lobed star's lobes, seen apart across valleys no
+scan sees into, made two open tracks on all 4 flights tried, now one closed
+obstacle on 2 of them); any other cluster of enough returns starts
 a new obstacle, reported once ``confirm_scans`` scans have seen it (a stray
 return or a navigation glitch is not an obstacle; unconfirmed tracks are
 forgotten). Bins assume the boundary is star-shaped about the centre (true of
@@ -714,6 +717,7 @@ class ObstacleMap:
                 self._tracks[keep].add(cp, cs * cs)
                 self._tracks[keep].look += _unit(cp - s).sum(axis=0)
                 touched.add(keep)
+        events.extend(self._merge_neighbours(touched, t))
         for tid in sorted(touched):
             tr = self._tracks[tid]
             before = self._confirmed(tid)
@@ -766,6 +770,48 @@ class ObstacleMap:
             if d2 <= gate * gate or (len(s) >= 3 and _in_ring(cp, s).any()):
                 hits.append((d2, tr.id))
         return [tid for _, tid in hits]
+
+    def _merge_neighbours(self, touched: set, t: float) -> list[MapEvent]:
+        """Merge each touched track with any other whose bin means came within
+        the association gate of its own: two pieces of one obstacle seen apart
+        (a star's lobes across valleys no scan sees into) that grew together."""
+        gate = self.config.assoc_gate_m
+        events = []
+        for tid in sorted(touched):
+            if tid not in self._tracks:
+                continue
+            a = self._tracks[tid].samples()
+            if len(a) == 0:
+                continue
+            ax0, ay0 = a.min(axis=0)
+            ax1, ay1 = a.max(axis=0)
+            for oid in sorted(self._tracks):
+                if oid == tid or oid not in self._tracks or tid not in self._tracks:
+                    continue
+                b = self._tracks[oid].samples()
+                if len(b) == 0:
+                    continue
+                bx0, by0 = b.min(axis=0)
+                bx1, by1 = b.max(axis=0)
+                if ax0 - bx1 > gate or bx0 - ax1 > gate or ay0 - by1 > gate or by0 - ay1 > gate:
+                    continue
+                if _min_d2(a, b) > gate * gate:
+                    continue
+                known = [h for h in (tid, oid) if self._confirmed(h)]
+                keep = min(known) if known else min(tid, oid)
+                other = oid if keep == tid else tid
+                was_known = self._confirmed(other)
+                self._merge(keep, other)
+                if was_known:
+                    events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
+                touched.discard(other)
+                touched.add(keep)
+                if other == tid:
+                    break
+                a = self._tracks[keep].samples()
+                ax0, ay0 = a.min(axis=0)
+                ax1, ay1 = a.max(axis=0)
+        return events
 
     def _merge(self, keep: int, other: int):
         a, b = self._tracks[keep], self._tracks.pop(other)

@@ -288,6 +288,23 @@ def test_two_pieces_of_one_obstacle_merge_when_they_grow_together():
     assert circle.distance(ob.samples).max() < 1.5
 
 
+def test_pieces_that_no_one_cluster_joins_merge_when_their_bins_meet():
+    # a 5-lobed star: scans see the lobes apart (the valleys between them stay
+    # hidden), so no single cluster ever touches two pieces; they are merged
+    # when their bin means come within the gate. Before: two open tracks
+    from sitl_stub.shapes import make_polygon
+
+    t = np.linspace(0.0, 2 * np.pi, 2000, endpoint=False)
+    r = 40.0 + 30.0 * 0.5 * (1.0 + np.cos(5 * t))
+    star = make_polygon(np.c_[r * np.cos(t), r * np.sin(t)])
+    for seed in (0, 3):
+        om, events = _run(synth.orbit_scans([star], seed=seed))
+        (ob,) = om.obstacles
+        assert ob.closed
+        assert any(e.kind == "obstacle_merged" for e in events)
+        assert np.mean(star.distance(ob.ring(0.5))) < 1.5
+
+
 def test_a_half_seen_obstacle_is_open_with_a_generous_bound():
     sh = synth.shape_by_name("superellipse")
     om, events = _run(synth.orbit_scans([sh], seed=0, laps=0.4))
