@@ -778,24 +778,11 @@ class ObstacleMap:
         gate = self.config.assoc_gate_m
         events = []
         for tid in sorted(touched):
-            if tid not in self._tracks:
-                continue
-            a = self._tracks[tid].samples()
-            if len(a) == 0:
-                continue
-            ax0, ay0 = a.min(axis=0)
-            ax1, ay1 = a.max(axis=0)
             for oid in sorted(self._tracks):
-                if oid == tid or oid not in self._tracks or tid not in self._tracks:
-                    continue
-                b = self._tracks[oid].samples()
-                if len(b) == 0:
-                    continue
-                bx0, by0 = b.min(axis=0)
-                bx1, by1 = b.max(axis=0)
-                if ax0 - bx1 > gate or bx0 - ax1 > gate or ay0 - by1 > gate or by0 - ay1 > gate:
-                    continue
-                if _min_d2(a, b) > gate * gate:
+                if tid not in self._tracks:
+                    break
+                if oid == tid or oid not in self._tracks or not _within(
+                        self._tracks[tid].samples(), self._tracks[oid].samples(), gate):
                     continue
                 known = [h for h in (tid, oid) if self._confirmed(h)]
                 keep = min(known) if known else min(tid, oid)
@@ -806,11 +793,6 @@ class ObstacleMap:
                     events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
                 touched.discard(other)
                 touched.add(keep)
-                if other == tid:
-                    break
-                a = self._tracks[keep].samples()
-                ax0, ay0 = a.min(axis=0)
-                ax1, ay1 = a.max(axis=0)
         return events
 
     def _merge(self, keep: int, other: int):
@@ -990,6 +972,16 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 def _unit(v) -> np.ndarray:
     return v / np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-12)[:, None]
+
+
+def _within(a, b, gate: float) -> bool:
+    """Whether the point sets ``a`` and ``b`` (K, 2) m come within ``gate`` m."""
+    if len(a) == 0 or len(b) == 0:
+        return False
+    lo, hi = a.min(axis=0), a.max(axis=0)
+    if np.any(lo - b.max(axis=0) > gate) or np.any(b.min(axis=0) - hi > gate):
+        return False
+    return _min_d2(a, b) <= gate * gate
 
 
 def _min_d2(a, b) -> float:
