@@ -1011,8 +1011,6 @@ class Service:
 
     def fence_rings_enu(self) -> list:
         """Exclusion polygons: each closed obstacle's splinegon inflated by the margin, ENU m."""
-        from shapely.geometry import Polygon
-
         out = []
         for _o, ring in self._rings(closed_only=True):
             out.append(fence_polygon(ring, self.cfg.margin))

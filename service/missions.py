@@ -16,11 +16,11 @@ produced and consumed here and in ``service/planning/mission.py`` only.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 
 from service.link import MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4, AutopilotInfo
+from service.planning.mission import MissionItemInt
 
 __all__ = ["MissionClient", "RawItem", "mode_name", "mode_number", "route_from_items",
            "items_equal", "to_mavsdk", "from_mavsdk", "NAV_COMMANDS"]
@@ -59,23 +59,10 @@ PX4_MODES = {"AUTO": (4, 4), "MISSION": (4, 4), "LOITER": (4, 3), "RTL": (4, 5),
 _FIXED_WING_TYPES = {1, 16, 19, 20, 21, 22, 23, 24, 25}  # MAV_TYPE fixed wing and VTOLs
 
 
-@dataclasses.dataclass(frozen=True)
-class RawItem:
-    """One MISSION_ITEM_INT as plain values (x, y: 1e7 degrees; z: m)."""
-
-    seq: int
-    frame: int
-    command: int
-    current: int
-    autocontinue: int
-    param1: float
-    param2: float
-    param3: float
-    param4: float
-    x: int
-    y: int
-    z: float
-    mission_type: int = 0
+#: one MISSION_ITEM_INT as plain values (x, y: 1e7 degrees; z: m): the
+#: planner's own item type, so a downloaded mission and a planned one compare
+#: field by field (see :func:`items_equal`)
+RawItem = MissionItemInt
 
 
 def _ardu_table(info: AutopilotInfo) -> dict:
@@ -151,7 +138,7 @@ def to_mavsdk(items):
 
 
 def from_mavsdk(items) -> list[RawItem]:
-    """MAVSDK MissionItems -> :class:`RawItem` (plain, hashable)."""
+    """MAVSDK MissionItems -> :class:`RawItem` (plain values)."""
     return [RawItem(int(i.seq), int(i.frame), int(i.command), int(i.current), int(i.autocontinue),
                     float(i.param1), float(i.param2), float(i.param3), float(i.param4),
                     int(i.x), int(i.y), float(i.z), int(i.mission_type)) for i in items]

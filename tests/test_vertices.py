@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import synth
-from mapping import Splinegon, fit_splinegon, select_vertices
+from mapping import fit_splinegon, select_vertices
 from mapping.vertices import boundary_ring, fit_ring, select_paper
 
 SHAPES = ["ellipse", "superellipse", "bean", "peanut"]
