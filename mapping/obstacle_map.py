@@ -459,6 +459,18 @@ class _Track:
             self._ring = r
         return self._ring
 
+    def extent(self):
+        """(bin means (M, 2), x0, y0, x1, y1): the samples and their bounding box,
+        cached with the samples (association and the neighbour merge read it
+        for every track on every scan)."""
+        s = self.samples()
+        if self._ring_r is None or self._ring_r[0] is not s:
+            if len(s):
+                self._ring_r = (s, *s.min(axis=0).tolist(), *s.max(axis=0).tolist())
+            else:
+                self._ring_r = (s, np.inf, np.inf, -np.inf, -np.inf)
+        return self._ring_r
+
     def coverage(self):
         return float(np.count_nonzero(self.n) / len(self.n))
 
@@ -698,17 +710,11 @@ class ObstacleMap:
                     self._next_id += 1
                     self._tracks[tr.id] = tr
                     hits = [tr.id]
-                # the oldest reported id survives a merge: ids others know stay valid
-                known = [h for h in hits if self._confirmed(h)]
-                keep = min(known) if known else min(hits)
+                keep = self._survivor(hits)
                 for other in sorted(hits):
-                    if other == keep:
-                        continue
-                    was_known = self._confirmed(other)
-                    self._merge(keep, other)
-                    if was_known:
-                        events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
-                    touched.discard(other)
+                    if other != keep:
+                        events += self._merge(keep, other, t)
+                        touched.discard(other)
                 if cfg.register:
                     cp = self._tracks[keep].register(cp, cs, t, cfg)
                     if cp is None:
@@ -750,13 +756,10 @@ class ObstacleMap:
         x0, y0 = cp.min(axis=0).tolist()
         x1, y1 = cp.max(axis=0).tolist()
         for tr in self._tracks.values():
-            s = tr.samples()
+            s, sx0, sy0, sx1, sy1 = tr.extent()
             if len(s) == 0:
                 continue
             # cheap (and exact) reject: bounding boxes further apart than the gate
-            if tr._ring_r is None or tr._ring_r[0] is not s:
-                tr._ring_r = (s, *s.min(axis=0).tolist(), *s.max(axis=0).tolist())
-            _, sx0, sy0, sx1, sy1 = tr._ring_r
             if x0 - sx1 > gate or sx0 - x1 > gate or y0 - sy1 > gate or sy0 - y1 > gate:
                 continue
             # a probe of every few returns settles most hits at a fraction of
@@ -782,26 +785,31 @@ class ObstacleMap:
                 if tid not in self._tracks:
                     break
                 if oid == tid or oid not in self._tracks or not _within(
-                        self._tracks[tid].samples(), self._tracks[oid].samples(), gate):
+                        self._tracks[tid].extent(), self._tracks[oid].extent(), gate):
                     continue
-                known = [h for h in (tid, oid) if self._confirmed(h)]
-                keep = min(known) if known else min(tid, oid)
+                keep = self._survivor((tid, oid))
                 other = oid if keep == tid else tid
-                was_known = self._confirmed(other)
-                self._merge(keep, other)
-                if was_known:
-                    events.append(MapEvent("obstacle_merged", keep, t, merged_id=other))
+                events += self._merge(keep, other, t)
                 touched.discard(other)
                 touched.add(keep)
         return events
 
-    def _merge(self, keep: int, other: int):
+    def _survivor(self, ids) -> int:
+        """Which of the track ``ids`` a merge keeps: the oldest reported one, so
+        that ids others know stay valid."""
+        known = [h for h in ids if self._confirmed(h)]
+        return min(known) if known else min(ids)
+
+    def _merge(self, keep: int, other: int, t: float) -> list[MapEvent]:
+        """Track ``other`` into ``keep``; the merge event if ``other`` had been reported."""
+        was_known = self._confirmed(other)
         a, b = self._tracks[keep], self._tracks.pop(other)
         sa, sb = a.samples(), b.samples()
         c = np.vstack([sa, sb]).mean(axis=0)
         a.rebin(c)
         a.absorb(b, conflict_m=self.config.assoc_gate_m)
         a.closed = False
+        return [MapEvent("obstacle_merged", keep, t, merged_id=other)] if was_known else []
 
     def _update(self, tid: int, t: float) -> list[MapEvent]:
         cfg = self.config
@@ -974,12 +982,14 @@ def _unit(v) -> np.ndarray:
     return v / np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-12)[:, None]
 
 
-def _within(a, b, gate: float) -> bool:
-    """Whether the point sets ``a`` and ``b`` (K, 2) m come within ``gate`` m."""
+def _within(ea, eb, gate: float) -> bool:
+    """Whether two tracks' bin means come within ``gate`` m (``ea``, ``eb``: their
+    ``_Track.extent()``)."""
+    a, ax0, ay0, ax1, ay1 = ea
+    b, bx0, by0, bx1, by1 = eb
     if len(a) == 0 or len(b) == 0:
         return False
-    lo, hi = a.min(axis=0), a.max(axis=0)
-    if np.any(lo - b.max(axis=0) > gate) or np.any(b.min(axis=0) - hi > gate):
+    if ax0 - bx1 > gate or bx0 - ax1 > gate or ay0 - by1 > gate or by0 - ay1 > gate:
         return False
     return _min_d2(a, b) <= gate * gate
 

@@ -453,7 +453,7 @@ def fit_ring(ring, max_vertices: int = 20, method: str = DEFAULT_METHOD, *,
     """Splinegon on the vertices :func:`select_from_ring` picks from an ordered,
     denoised ring (M, 2) ENU m, with the ring's tangents at them."""
     v, sv = _select(ring, max_vertices, method, min_vertices, detail_m)
-    return _splinegon(v, _tangents(ring, sv, _vertex_range(max_vertices, min_vertices)[1]))
+    return _splinegon(v, _tangents(ring, sv, int(max_vertices)))
 
 
 def _fit_points(points, max_vertices, method, min_vertices, sigma):
@@ -471,4 +471,4 @@ def fit_splinegon(points, max_vertices: int = 20, method: str = DEFAULT_METHOD, 
     obstacle: the vertices of :func:`select_vertices` (same arguments), the
     ring's tangents."""
     v, sv, ring = _fit_points(points, max_vertices, method, min_vertices, sigma)
-    return _splinegon(v, _tangents(ring, sv, _vertex_range(max_vertices, min_vertices)[1]))
+    return _splinegon(v, _tangents(ring, sv, int(max_vertices)))
