@@ -19,7 +19,9 @@ What a world holds:
   radius 30-60 m (from airspeed and max bank: r = v^2 / (g tan bank)).
 
 The vehicle starts well outside every obstacle (at least the margin plus
-three turn radii), pointing at its first waypoint.
+three turn radii), pointing at its first waypoint. The first and last legs
+are stretched where needed so that the time goal (3x the route's Dubins time)
+leaves room for a lap round every obstacle, in the world's wind.
 
     python tests/worldgen.py OUTDIR [--n 40] [--first 0]
 """
@@ -44,6 +46,8 @@ SHAPES = ("circle", "ellipse", "superellipse", "rounded_triangle", "rounded_rect
 RING_SPACING_M = 0.5
 #: a gap is "tight" with this probability: 1.5-2.5 turn radii
 TIGHT_GAP_P = 0.35
+#: the demo's orbit standoff (``splinegon demo --standoff`` default), m: for the route's length
+STANDOFF_M = 50.0
 #: a world has a waypoint inside an obstacle with this probability
 WAYPOINT_INSIDE_P = 0.25
 ORIGIN = {"lat": 51.6044, "lon": -1.6375, "alt": 100.0}
@@ -233,7 +237,32 @@ def _shifted(tbl: dict, ring: np.ndarray, shift: np.ndarray):
     return tbl, ring + shift
 
 
-def _route(rng, placed, turn_r, laser):
+def _lengthen(start, wps, placed, turn_r, airspeed, wind):
+    """Start and waypoints with the first leg and the last leg stretched so the time goal can be met.
+
+    The goal (issue 10) is a flight within 3x the route's Dubins time at
+    airspeed; the flight also laps every obstacle. A lap is estimated as the
+    obstacle's outline at the demo's 50 m standoff plus a full turn to enter
+    and leave it, slowed by the wind (a round trip at wind w takes
+    1/(1 - (w/v)^2) as long). The route is stretched until 3x its length
+    leaves 30 % over that estimate.
+    """
+    fw = 1.0 / (1.0 - (wind / airspeed) ** 2)
+    extra = sum(p[2].buffer(STANDOFF_M).exterior.length + 2 * math.pi * 1.3 * turn_r for p in placed)
+    length = float(np.sum(np.hypot(*np.diff(np.vstack([start, wps]), axis=0).T)))
+    need = 1.3 * fw * extra / (3.0 - 1.3 * fw)
+    if length >= need:
+        return start, wps
+    d = 0.5 * (need - length)
+    a = wps[0] - start
+    start = start - a / np.hypot(*a) * d
+    b = wps[-1] - (wps[-2] if len(wps) > 1 else start)
+    wps = wps.copy()
+    wps[-1] = wps[-1] + b / np.hypot(*b) * d
+    return start, wps
+
+
+def _route(rng, placed, turn_r, laser, airspeed, wind):
     """Start and 2-4 waypoints whose legs pass beside the obstacles, or None if this draw fails."""
     from shapely.geometry import LineString, Point
 
@@ -260,6 +289,7 @@ def _route(rng, placed, turn_r, laser):
     start = u * (near - MARGIN_M - rng.uniform(3.0, 5.0) * turn_r) \
         + n * (float(cents[order[0]] @ n) + rng.uniform(-0.5, 0.5) * laser)
     wps = np.array(wps)
+    start, wps = _lengthen(start, wps, placed, turn_r, airspeed, wind)
 
     def fits(wps, inside):
         line = LineString(np.vstack([start, wps]))
@@ -298,19 +328,19 @@ def generate(seed: int) -> dict:
             continue
         laser = float(rng.uniform(90.0, 150.0))
         n_obs = int(rng.integers(1, 6))
+        wind = float(rng.uniform(0.0, 7.0))
         kinds = [SHAPES[int(rng.integers(len(SHAPES)))] for _ in range(n_obs)]
         sizes = rng.uniform(20.0, 150.0, n_obs)
         placed = _place(rng, kinds, sizes, turn_r)
         if len(placed) < n_obs:
             continue
         for _try in range(40):
-            route = _route(rng, placed, turn_r, laser)
+            route = _route(rng, placed, turn_r, laser, airspeed, wind)
             if route is not None:
                 break
         if route is None:
             continue
         start, wps, inside = route
-        wind = float(rng.uniform(0.0, 7.0))
         first = wps[0] - start
         heading = (math.degrees(math.atan2(first[0], first[1])) + 360.0) % 360.0
         return {
