@@ -216,6 +216,8 @@ class MavLink:
         self.statustexts: collections.deque = collections.deque(maxlen=50)
         self._target: tuple[int, int] | None = None
         self._backoff = BACKOFF_MIN_S
+        #: message type -> asyncio queues fed from the reader (see :meth:`watch`)
+        self._watchers: dict[str, list[asyncio.Queue]] = {}
 
     # -- life cycle ---------------------------------------------------------
 
@@ -310,7 +312,54 @@ class MavLink:
         except asyncio.TimeoutError:
             pass
 
+    def watch(self, *types: str, maxsize: int = 256) -> asyncio.Queue:
+        """A queue that receives every message of ``types`` from now on (the
+        oldest dropped when it is full); :meth:`unwatch` it when done."""
+        q: asyncio.Queue = asyncio.Queue(maxsize)
+        for t in types:
+            self._watchers.setdefault(t, []).append(q)
+        return q
+
+    def unwatch(self, q: asyncio.Queue) -> None:
+        for lst in self._watchers.values():
+            if q in lst:
+                lst.remove(q)
+
+    def _feed_watchers(self, m, queues) -> None:
+        def put():
+            for q in list(queues):
+                if q.full():
+                    try:
+                        q.get_nowait()
+                    except asyncio.QueueEmpty:
+                        pass
+                q.put_nowait(m)
+        try:
+            self._loop.call_soon_threadsafe(put)
+        except RuntimeError:  # loop closed during shutdown
+            pass
+
     # -- sending ----------------------------------------------------------------
+
+    def target(self) -> tuple[int, int]:
+        """(system, component) of the autopilot (1, 1 before its first heartbeat)."""
+        hb = self.heartbeat
+        return (hb.system_id, hb.component_id) if hb is not None else (1, 1)
+
+    def send(self, name: str, *args) -> bool:
+        """Send one message with pymavlink's ``<name>_send(*args)`` (e.g.
+        ``"command_long"``); False if the transport is down."""
+        with self._write_lock:
+            conn = self._conn
+            if conn is None:
+                return False
+            try:
+                getattr(conn.mav, name + "_send")(*args)
+                return True
+            except OSError as exc:
+                self.stats.transport_errors += 1
+                log.debug("%s not sent: %s", name, exc)
+                return False
 
     def statustext(self, text: str, severity: int = 6) -> None:
         """Send STATUSTEXT (severity MAV_SEVERITY, 6 = INFO) to the ground station."""
@@ -439,6 +488,9 @@ class MavLink:
                 self.stats.bad_frames += 1
                 continue
             self.stats.messages += 1
+            watchers = self._watchers.get(mtype)
+            if watchers:
+                self._feed_watchers(m, watchers)
             if mtype in TELEMETRY_TYPES:
                 if mtype in _STAMPED:
                     m._rx_wall = now  # for the scan -> map latency figure

@@ -95,6 +95,8 @@ MAV_FRAME_BODY_FRD = 12
 MAV_AUTOPILOT_INVALID = 8
 #: MAV_SENSOR_ORIENTATION 0..7: yaw 0, 45, ..., 315 deg (clockwise from forward)
 HORIZONTAL_ORIENTATIONS = 8
+#: stream rates are measured over windows of this much autopilot time (s)
+RATE_WINDOW_S = 5.0
 
 
 def _finite(*vals) -> bool:
@@ -140,8 +142,12 @@ class TelemetryDecoder:
     ``events``: list of dicts ``{t, kind, ...}`` (``autopilot_reboot``).
     """
 
-    def __init__(self, system_id: int | None = None) -> None:
+    def __init__(self, system_id: int | None = None, gps_latency_s: float = 0.0) -> None:
         self.system_id = system_id
+        #: how much older a GPS_RAW_INT position is than its time stamp (s); see
+        #: service.streams.gps_latency. GPS samples are stamped with the
+        #: position's own time: ``time_usec - gps_latency_s``
+        self.gps_latency_s = float(gps_latency_s)
         self.counters: Counter = Counter()
         self.events: list[dict] = []
         self._clock = _Clock()
@@ -149,6 +155,10 @@ class TelemetryDecoder:
         self._imu_primary: str | None = None
         self._imu_primary_t = -math.inf
         self._scan_geom: dict[tuple, np.ndarray] = {}
+        self._rate_n: Counter = Counter()
+        self._rate_t0: float | None = None
+        self._rate_tmax = -math.inf
+        self._rates: dict[str, float] = {}
         self._handlers = {
             "HIGHRES_IMU": self._highres_imu,
             "SCALED_IMU": self._scaled_imu,
@@ -215,7 +225,29 @@ class TelemetryDecoder:
             self.counters[mtype + ":duplicate"] += 1
             return None
         self._last_t[mtype] = t
+        self._count_rate(mtype, t)
         return t
+
+    def _count_rate(self, mtype: str, t: float) -> None:
+        if t > self._rate_tmax:
+            self._rate_tmax = t
+        t0 = self._rate_t0
+        if t0 is None or t < t0 - REBOOT_BACKJUMP_S:
+            self._rate_t0 = t
+            self._rate_tmax = t
+            self._rate_n.clear()
+        elif self._rate_tmax - t0 >= RATE_WINDOW_S:
+            span = self._rate_tmax - t0
+            self._rates = {k: round(n / span, 2) for k, n in sorted(self._rate_n.items())}
+            self._rate_n.clear()
+            self._rate_t0 = self._rate_tmax
+        self._rate_n[mtype] += 1
+
+    def rates(self) -> dict[str, float]:
+        """Message type -> Hz of the autopilot's clock at which new samples of it
+        arrived over the last complete window of RATE_WINDOW_S (duplicates, such
+        as a GPS fix sent again unchanged, not counted); {} before one window."""
+        return dict(self._rates)
 
     def _usec_time(self, mtype: str, usec: int):
         if usec >= EPOCH_USEC_MIN:
@@ -321,6 +353,8 @@ class TelemetryDecoder:
             self.counters[mtype + ":absurd"] += 1
             return None
         sats = m.satellites_visible
+        if self.gps_latency_s:
+            t -= self.gps_latency_s
         return GpsSample(t, lat, lon, alt, fix, h_acc, v_acc, speed, course,
                          -1 if sats == UINT8_MAX else int(sats))
 

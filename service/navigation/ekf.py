@@ -106,8 +106,12 @@ ATTITUDE_STALE_S = 1.0
 GPS_MAX_AGE_S = 0.5
 #: a run of position rejections this long resets the position to GPS, s (EKF3)
 GPS_RESET_AFTER_S = 5.0
-#: no GPS fused for this long: dead reckoning (event), s
+#: no GPS fused for this long: dead reckoning (event), s ...
 GPS_LOST_S = 1.0
+#: ... or this many of the GPS's own intervals, whichever is longer: a 1 Hz
+#: GPS_RAW_INT (ArduPilot's default stream rate) is not lost between fixes
+#: (measured before: gps_lost and gps_recovered alternated every second)
+GPS_LOST_INTERVALS = 2.5
 #: fuse the autopilot's yaw at most this often, s
 YAW_FUSE_INTERVAL_S = 0.5
 #: an ATTITUDE this close to the state time may ride along a GPS update, s
@@ -116,8 +120,12 @@ ATTITUDE_FRESH_S = 0.1
 MIN_COURSE_SPEED = 1.0
 #: pose history kept for pose_at, s
 HISTORY_S = 20.0
-#: pose_at may extrapolate this far beyond the newest state, s
+#: pose_at may extrapolate this far beyond the newest state, s, or two of the
+#: IMU's intervals when that is longer: a scan may arrive just before the IMU
+#: sample of its own instant (ArduPilot sends ATTITUDE, then the proxy's scan,
+#: then RAW_IMU), one IMU interval ahead of the state
 MAX_EXTRAPOLATE_S = 0.25
+MAX_EXTRAPOLATE_INTERVALS = 2.0
 #: GPS quality thresholds for the flags (m, count)
 GOOD_H_ACC_M = 5.0
 GOOD_SATELLITES = 6
@@ -271,6 +279,7 @@ class GpsEkf:
         self._hist_t: list[float] = []
         self._hist: list[tuple] = []
         self._last_gps_t = -math.inf
+        self._gps_dt = 0.0           # the GPS's typical interval (smoothed), s
         self._last_pos_fused_t = -math.inf
         self._reject_since: float | None = None
         self._vel_reject_since: float | None = None
@@ -401,6 +410,9 @@ class GpsEkf:
         self._flush()
         self.counters["imu:coast"] += 1
 
+    def _gps_lost_s(self) -> float:
+        return max(GPS_LOST_S, GPS_LOST_INTERVALS * self._gps_dt)
+
     def _outage_s(self) -> float:
         """The IMU gap (s) beyond which the motion over it counts as unknown."""
         return max(IMU_OUTAGE_S, OUTAGE_INTERVALS * self._imu_dt)
@@ -498,7 +510,7 @@ class GpsEkf:
         self._acc_unlevelled = 0.0
         self._acc_n = 0
         self._record()
-        if not self._dead_reckoning and self._t - self._last_pos_fused_t > GPS_LOST_S:
+        if not self._dead_reckoning and self._t - self._last_pos_fused_t > self._gps_lost_s():
             self._dead_reckoning = True
             self.events.append({"t": self._t, "kind": "gps_lost",
                                 "since": self._last_pos_fused_t})
@@ -613,6 +625,10 @@ class GpsEkf:
         if t < self._t - GPS_MAX_AGE_S:
             self.counters["gps:late"] += 1
             return
+        step = t - self._last_gps_t
+        if step < 10.0:
+            g = self._gps_dt
+            self._gps_dt = step if g == 0.0 else g + IMU_INTERVAL_ALPHA * 4 * (step - g)
         self._last_gps_t = t
         if t > self._t and self._imu_t < t - IMU_STALE_S:
             # an IMU that stopped (not a GPS-only log) and stayed away: an outage
@@ -796,7 +812,7 @@ class GpsEkf:
             self._flush()
         if t >= ht[-1]:
             dt = t - ht[-1]
-            if dt > MAX_EXTRAPOLATE_S:
+            if dt > max(MAX_EXTRAPOLATE_S, MAX_EXTRAPOLATE_INTERVALS * self._imu_dt):
                 return None
             h = self._hist[-1]
             if dt == 0.0:
