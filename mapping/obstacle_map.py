@@ -101,10 +101,25 @@ RECENTRE_EVERY = 5
 #: returns whose spread across their main line is below this fraction of the
 #: spread along it are "on a line": the bins' centre is moved behind them
 THIN_RATIO = 0.15
+#: the layer gate's multiple of the returns' claimed 1-sigma (MapConfig.layer_gate_m)
+LAYER_SIGMAS = 2.0
+#: summed look directions shorter than this fraction of their count come from
+#: all sides: the returns' mean is then inside what they saw
+LOOK_COHERENCE = 0.5
 #: association first tries every this many returns of a cluster against a ring
 ASSOC_PROBE_STRIDE = 8
 #: pieces each bin's content is split into when the bins are re-centred
 REBIN_SPLIT = 8
+#: a track with this fraction of its bin means inside another's closed ring is part of it
+OVERLAP_FRACTION = 0.2
+#: second-layer bins with this many returns count in bound_m
+LAYER2_MIN_RETURNS = 3
+#: ... but not along a chord to a neighbour longer than this multiple of the
+#: ring's median half-spacing
+REBIN_MAX_STRETCH = 2.0
+#: when re-binned, pieces from old bins this many occupied bins apart along
+#: the old ring count as one run of it (one part of the boundary)
+REBIN_RUN = 2
 #: floor of a return's claimed variance (m^2) in its weight 1 / sigma^2
 MIN_SIGMA2 = 1e-4
 #: floats of a track's registration state: offset, covariance, time, and what
@@ -152,6 +167,7 @@ class MapConfig:
     pos_corr_time_s: float = 20.0     # correlation time of the navigation error (enters bound_m)
     bound_confidence: float = 0.995   # fraction of flights whose bound_m covers 99 % of the length
     register: bool = True             # register each scan against the map (mapping.registration)
+    layer_gate_m: float = 3.0         # a return this far (+ 2 sigma) from what its bin holds is another part
 
     def __post_init__(self):
         if int(self.n_bins) != self.n_bins or self.n_bins < 16:
@@ -165,7 +181,7 @@ class MapConfig:
         if self.method not in ("curvature", "paper"):
             raise ValueError(f"MapConfig.method must be 'curvature' or 'paper', got {self.method!r}")
         for k in ("assoc_gate_m", "cluster_gap_m", "laser_sigma_m", "cluster_gap_per_m", "rebin_shift",
-                  "refit_coverage_step"):
+                  "refit_coverage_step", "layer_gate_m"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"MapConfig.{k} must be a finite number >= 0, got {v!r}")
@@ -237,6 +253,15 @@ class _Track:
         # error varied between the scans of one bin (and so averaged out)
         # (reset when the bins move: they describe the current bins only)
         self.mom = np.zeros((6, nb))  # count, su, suu, sr, srr, sur
+        # the second layer: returns that fell in a bin holding another part of
+        # the boundary (a ray from the centre that crosses it twice: a kidney's
+        # hollow, a peanut's neck seen before the centre settled). Averaged into
+        # the bin they would pull its mean across the hollow (a kidney mapped
+        # 12 m off along its hollow, bound_m covering 79 %); kept apart they are
+        # re-binned with the rest when the centre moves, join association, and
+        # whatever no centre can represent enters bound_m (count, weight, two
+        # weighted sums relative to the centre, sigma^2)
+        self.layer2 = np.zeros((5, nb))
         self.n_meas = 0
         self.look = np.zeros(2)      # sum of unit vectors sensor -> return
         self.n_seen = 0              # scans that contributed returns
@@ -252,6 +277,7 @@ class _Track:
         self.fit_due = False         # a refit was called for; done when the map is read
         self._ring = None            # cached samples(); None when the bins changed
         self._ring_r = None          # (ring, its bounding box) for association
+        self._l2_version = 0         # bumped when the second layer changes
         # registration (mapping.registration): the current scans' offset from
         # the track's frame, its covariance, and the running mean that places
         # the frame (the obstacle is reported at bins + offset(): the best linear
@@ -283,11 +309,17 @@ class _Track:
         th = np.arctan2(rel[:, 1], rel[:, 0])
         return np.minimum(((th + np.pi) * (nb / (2 * np.pi))).astype(int), nb - 1), rel
 
-    def add(self, pts, sig2):
+    def add(self, pts, sig2, gate_m: float = np.inf):
         nb = len(self.n)
         rel = pts - self.center
         th = np.arctan2(rel[:, 1], rel[:, 0])
         b = np.minimum(((th + np.pi) * (nb / (2 * np.pi))).astype(int), nb - 1)
+        if np.isfinite(gate_m) and self.n.any():
+            other = self.off_layer(rel, b, gate_m)
+            if other.any():
+                self.add_layer2(rel[other], b[other], sig2[other])
+                keep = ~other
+                pts, sig2, rel, th, b = pts[keep], sig2[keep], rel[keep], th[keep], b[keep]
         u = th - (-np.pi + (b + 0.5) * (2 * np.pi / nb))
         r = np.hypot(rel[:, 0], rel[:, 1])
         k = len(b)
@@ -310,6 +342,102 @@ class _Track:
         self.n_meas += len(pts)
         self.dirty = True
         self._ring = None
+
+    def off_layer(self, rel, b, gate_m: float) -> np.ndarray:
+        """Which returns (``rel`` (K, 2) relative to the centre, in bins ``b``)
+        lie further than ``gate_m`` from the part of the boundary their bin
+        holds: the polyline through its mean and its occupied neighbours'
+        (a face seen edge-on from the centre spans many metres of range in
+        one bin, so a range test would split it), or the mean alone."""
+        nb = len(self.n)
+        occ = self.n > 0
+        hit = occ[b]
+        if not hit.any():
+            return hit
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mx, my = self.sx / self.w, self.sy / self.w
+        bi = b[hit]
+        p = rel[hit]
+        m = np.stack([mx[bi], my[bi]], 1)
+        d = np.hypot(*(p - m).T)
+        cap = self.stretch_cap()
+        for nbr in ((bi - 1) % nb, (bi + 1) % nb):
+            ok = occ[nbr]
+            if ok.any():
+                # the bin's own stretch: half way to the neighbour, and no
+                # further than the ring's usual spacing allows (see rebin)
+                q = 0.5 * (np.stack([mx[nbr[ok]], my[nbr[ok]]], 1) - m[ok])
+                ln = np.hypot(*q.T)
+                q *= np.minimum(1.0, cap / np.maximum(ln, 1e-12))[:, None]
+                d[ok] = np.minimum(d[ok], _seg_dist(p[ok], m[ok], m[ok] + q))
+        out = np.zeros(len(b), bool)
+        out[np.flatnonzero(hit)] = d > gate_m
+        return out
+
+    def stretch_cap(self) -> float:
+        """m: the longest half-chord to a neighbouring bin that counts as one
+        stretch of boundary (REBIN_MAX_STRETCH times the ring's median)."""
+        s = self.samples()
+        if len(s) < 3:
+            return np.inf
+        nb = len(self.n)
+        idx = np.flatnonzero(self.n > 0)
+        adj = (np.roll(idx, -1) - idx) % nb == 1
+        if not adj.any():
+            return np.inf
+        half = 0.5 * np.hypot(*(np.roll(s, -1, axis=0) - s)[adj].T)
+        return REBIN_MAX_STRETCH * float(np.median(half))
+
+    def add_layer2(self, rel, b, sig2):
+        nb = len(self.n)
+        wt = 1.0 / np.maximum(sig2, MIN_SIGMA2)
+        for row, val in enumerate((np.ones(len(b)), wt, rel[:, 0] * wt, rel[:, 1] * wt, sig2)):
+            self.layer2[row] += np.bincount(b, weights=val, minlength=nb)
+        self.n_meas += len(b)
+        self._l2_version += 1
+
+    def layer_gate(self, cfg: MapConfig) -> float:
+        """m: how far content may lie from what a bin holds and still be the
+        same part of the boundary (the gate plus 3 sigma of the returns the
+        bins hold, their harmonic mean)."""
+        sig2 = float(self.n.sum() / max(self.w.sum(), 1e-12)) if self.w.any() else 0.0
+        return cfg.layer_gate_m + LAYER_SIGMAS * float(np.sqrt(sig2))
+
+    def layer2_bound(self, sg: Splinegon, spare: float) -> float:
+        """m: how far the splinegon ``sg`` (world frame) may be from the
+        boundary the second layer saw and the ring leaves out (a part no
+        centre represents, or a glitch's copy), counting each of its bins
+        with ``LAYER2_MIN_RETURNS`` returns as one bin of boundary: the
+        distance that all but a ``spare`` fraction of the bins lie within."""
+        sup = self.layer2[0] >= LAYER2_MIN_RETURNS
+        if not sup.any():
+            return 0.0
+        n, w, sx, sy, _ = self.layer2[:, sup]
+        d = np.sort(sg.distance(self.center + self.offset() + np.stack([sx / w, sy / w], 1)))[::-1]
+        allowed = int(spare * max(int(np.count_nonzero(self.n)) + len(d), 1))
+        return float(d[allowed]) if allowed < len(d) else 0.0
+
+    def add_layer2_content(self, rel, b, cnt, w, ss):
+        nb = len(self.n)
+        for row, val in enumerate((cnt, w, rel[:, 0] * w, rel[:, 1] * w, ss)):
+            self.layer2[row] += np.bincount(b, weights=val, minlength=nb)
+        self._l2_version += 1
+
+    def layer2_from_bins(self, bins) -> np.ndarray:
+        """(5, nb) the main content of ``bins``, removed from them, as second-layer sums."""
+        out = np.zeros((5, len(self.n)))
+        for row, arr in enumerate((self.n, self.w, self.sx, self.sy, self.ss)):
+            out[row, bins] = arr[bins]
+            arr[bins] = 0.0
+        self._ring = None
+        self._l2_version += 1
+        return out
+
+    def layer2_points(self) -> np.ndarray:
+        """(L, 2) the second layer's weighted mean points (track frame, ENU m)."""
+        ok = self.layer2[0] > 0
+        n, w, sx, sy, _ = self.layer2[:, ok]
+        return self.center + np.stack([sx / w, sy / w], 1)
 
     def register(self, pts, sig, t, cfg: MapConfig):
         """The returns ``pts`` (K, 2) of one scan moved into the track's frame
@@ -460,16 +588,17 @@ class _Track:
         return self._ring
 
     def extent(self):
-        """(bin means (M, 2), x0, y0, x1, y1): the samples and their bounding box,
-        cached with the samples (association and the neighbour merge read it
-        for every track on every scan)."""
+        """(points (M, 2), x0, y0, x1, y1): the bin means of both layers and
+        their bounding box, cached with the samples (association and the
+        neighbour merge read it for every track on every scan)."""
         s = self.samples()
-        if self._ring_r is None or self._ring_r[0] is not s:
-            if len(s):
-                self._ring_r = (s, *s.min(axis=0).tolist(), *s.max(axis=0).tolist())
+        if self._ring_r is None or self._ring_r[0] is not s or self._ring_r[5] != self._l2_version:
+            a = np.vstack([s, self.layer2_points()]) if self.layer2[0].any() else s
+            if len(a):
+                self._ring_r = (s, *a.min(axis=0).tolist(), *a.max(axis=0).tolist(), self._l2_version, a)
             else:
-                self._ring_r = (s, np.inf, np.inf, -np.inf, -np.inf)
-        return self._ring_r
+                self._ring_r = (s, np.inf, np.inf, -np.inf, -np.inf, self._l2_version, a)
+        return self._ring_r[6], *self._ring_r[1:5]
 
     def coverage(self):
         return float(np.count_nonzero(self.n) / len(self.n))
@@ -485,20 +614,31 @@ class _Track:
         gaps = np.diff(np.concatenate([idx, [idx[0] + len(o)]])) - 1
         return int(gaps.max())
 
-    def rebin(self, new_center):
+    def rebin(self, new_center, gate_m: float = np.inf):
         """Move the bins' reference centre in O(n_bins).
 
         A bin's returns are not kept, only their mean; to keep the angular
         resolution, each occupied bin's content is spread over the ring between
         the midpoints to its occupied neighbours (REBIN_SPLIT pieces) before it
         is binned about the new centre. Unobserved gaps stay unobserved.
+        Pieces of parts of the ring that are not neighbours along it but share
+        a bin about the new centre (a ray from it crosses the boundary twice)
+        are not averaged: the best supported part keeps the bin, the others
+        (unless within ``gate_m`` of it) go to the second layer, and the
+        second layer's points rejoin the bins wherever they now fit.
         """
         nb = len(self.n)
         self.mom[:] = 0.0
         occ = self.n > 0
+        l2 = self.layer2[:, self.layer2[0] > 0]
+        l2_pts = self.layer2_points()
+        self.layer2 = np.zeros((5, nb))
+        self._l2_version += 1
         if not occ.any():
             self.center = np.asarray(new_center, float).copy()
             self._ring = None
+            if len(l2_pts):
+                self._place(l2_pts, l2[0], l2[1], l2[4], gate_m)
             return
         pos = np.full((nb, 2), np.nan)
         pos[occ] = self.samples()
@@ -507,6 +647,17 @@ class _Track:
         a = np.where(np.isfinite(prev), 0.5 * (prev + pos), pos)[occ]
         b = np.where(np.isfinite(nxt), 0.5 * (nxt + pos), pos)[occ]
         p = pos[occ]
+        # no spreading along a chord much longer than the ring's usual spacing:
+        # neighbours about the old centre that are far apart (a face seen
+        # edge-on from it, a hollow's bottom next to its horn) are no one
+        # stretch of boundary, and pieces on the chord between them were
+        # boundary nobody saw (a dent mapped 12 m off after a re-centring)
+        la, lb = np.hypot(*(a - p).T), np.hypot(*(b - p).T)
+        both = np.concatenate([la[la > 0], lb[lb > 0]])
+        if len(both):
+            cap = REBIN_MAX_STRETCH * float(np.median(both))
+            a[la > cap] = p[la > cap]
+            b[lb > cap] = p[lb > cap]
         h = REBIN_SPLIT // 2
         f = (np.arange(h) + 0.5) / h
         sub = np.concatenate([a[:, None, :] + (p - a)[:, None, :] * f[None, :, None],
@@ -517,34 +668,71 @@ class _Track:
         w = np.repeat(self.w[occ] / (2 * h), 2 * h)
         ws = np.repeat(self.ss[occ] / (2 * h), 2 * h)
         sub = sub.reshape(-1, 2)
+        m = int(np.count_nonzero(occ))
+        rank = np.repeat(np.arange(m), 2 * h)
         self.center = np.asarray(new_center, float).copy()
         bi, rel = self.bin_of(sub)
-        self.n = np.bincount(bi, weights=cnt, minlength=nb)
-        self.w = np.bincount(bi, weights=w, minlength=nb)
-        self.sx = np.bincount(bi, weights=rel[:, 0] * w, minlength=nb)
-        self.sy = np.bincount(bi, weights=rel[:, 1] * w, minlength=nb)
-        self.ss = np.bincount(bi, weights=ws, minlength=nb)
+        # each new bin keeps the run of the old ring that weighs most in it
+        per = np.bincount(bi * m + rank, weights=w, minlength=nb * m).reshape(nb, m)
+        dom = np.argmax(per, axis=1)[bi]
+        dr = np.abs(rank - dom)
+        main = np.minimum(dr, m - dr) <= REBIN_RUN
+        if main.all() and not len(l2_pts):
+            bi_m, rel_m, cnt_m, w_m, ws_m = bi, rel, cnt, w, ws
+        else:
+            bi_m, rel_m, cnt_m, w_m, ws_m = bi[main], rel[main], cnt[main], w[main], ws[main]
+        self.n = np.bincount(bi_m, weights=cnt_m, minlength=nb)
+        self.w = np.bincount(bi_m, weights=w_m, minlength=nb)
+        self.sx = np.bincount(bi_m, weights=rel_m[:, 0] * w_m, minlength=nb)
+        self.sy = np.bincount(bi_m, weights=rel_m[:, 1] * w_m, minlength=nb)
+        self.ss = np.bincount(bi_m, weights=ws_m, minlength=nb)
         self._ring = None
+        rest = ~main
+        if rest.any() or len(l2_pts):
+            self._place(np.vstack([sub[rest], l2_pts]), np.concatenate([cnt[rest], l2[0]]),
+                        np.concatenate([w[rest], l2[1]]), np.concatenate([ws[rest], l2[4]]), gate_m)
+
+    def _place(self, pts, cnt, w, ws, gate_m: float):
+        """Pieces of content (world points ``pts`` (K, 2) m with their counts,
+        weights and sigma^2 sums) into the bins where they fit the boundary
+        the bin holds (or it holds none), else into the second layer."""
+        nb = len(self.n)
+        bi, rel = self.bin_of(pts)
+        other = self.off_layer(rel, bi, gate_m) if np.isfinite(gate_m) else np.zeros(len(bi), bool)
+        for sel, arrs in ((~other, (self.n, self.w, self.sx, self.sy, self.ss)), (other, self.layer2)):
+            if not sel.any():
+                continue
+            b, r, ww = bi[sel], rel[sel], w[sel]
+            for arr, val in zip(arrs, (cnt[sel], ww, r[:, 0] * ww, r[:, 1] * ww, ws[sel])):
+                arr += np.bincount(b, weights=val, minlength=nb)
+        self._ring = None
+        self._l2_version += 1
 
     def absorb(self, other: "_Track", conflict_m: float = np.inf):
         """Add another track's bins to these (a merge). Where both hold the
-        same direction at ranges more than ``conflict_m`` apart, the two cannot
-        both be the boundary (one is, say, a navigation glitch's copy of it):
-        the better supported (larger weight) is kept."""
+        same direction more than ``conflict_m`` apart, the two cannot both be
+        this bin's boundary (one is, say, a navigation glitch's copy of it, or
+        the far side of a hollow): the better supported (larger weight) keeps
+        the bin and the other goes to the second layer (bound_m answers for
+        it wherever the fit leaves it out)."""
         ok = other.n > 0
         # the other's bins are in its own frame
-        pts = other.samples() + (other.offset() - self.offset())
+        shift = other.offset() - self.offset()
+        pts = other.samples() + shift
         n, w, ss = other.n[ok], other.w[ok], other.ss[ok]
         b, rel = self.bin_of(pts)
         nb = len(self.n)
         if np.isfinite(conflict_m):
-            have = self.n[b] > 0
-            with np.errstate(divide="ignore", invalid="ignore"):
-                mine = np.stack([self.sx[b] / self.w[b], self.sy[b] / self.w[b]], 1)
-            far = have & (np.hypot(*(rel - mine).T) > conflict_m)
+            far = self.off_layer(rel, b, conflict_m)
             theirs = far & (w > self.w[b])
-            for arr in (self.n, self.w, self.sx, self.sy, self.ss):
-                arr[b[theirs]] = 0.0          # their better-supported content replaces mine
+            if theirs.any():
+                # their better-supported content replaces mine, which is kept apart
+                tb = np.unique(b[theirs])
+                mine = self.layer2_from_bins(tb)
+                self.layer2 += mine
+            lose = far & ~theirs
+            if lose.any():
+                self.add_layer2_content(rel[lose], b[lose], n[lose], w[lose], ss[lose])
             keep = ~far | theirs
             pts, n, w, ss, b, rel = pts[keep], n[keep], w[keep], ss[keep], b[keep], rel[keep]
         self.n += np.bincount(b, weights=n, minlength=nb)
@@ -552,6 +740,9 @@ class _Track:
         self.sx += np.bincount(b, weights=rel[:, 0] * w, minlength=nb)
         self.sy += np.bincount(b, weights=rel[:, 1] * w, minlength=nb)
         self.ss += np.bincount(b, weights=ss, minlength=nb)
+        l2 = other.layer2[:, other.layer2[0] > 0]
+        if l2.shape[1]:
+            self._place(other.layer2_points() + shift, l2[0], l2[1], l2[4], conflict_m)
         self.mom[:] = 0.0
         self._ring = None
         self.n_meas += other.n_meas
@@ -568,7 +759,7 @@ class _Track:
         if len(s) < 3:
             return
         if self.coverage() <= 0.5:
-            c = _behind(s, self.look)
+            c = _behind(s, self.look, deepest=False)
         else:
             # area centroid of the ring: the mean of the bin points leans
             # towards the side the bins crowd on
@@ -581,7 +772,7 @@ class _Track:
                                   ((y + _roll(y, -1)) * cr).sum()]) / (6 * a)
         r = float(np.mean(np.hypot(*(s - c).T)))
         if np.hypot(*(c - self.center)) > cfg.rebin_shift * max(r, 1e-9):
-            self.rebin(c)
+            self.rebin(c, self.layer_gate(cfg))
 
     def bound_factor(self, cfg: MapConfig) -> float:
         """Multiple of the bin means' 1-sigma (per axis) that bounds their error
@@ -658,6 +849,7 @@ class _Track:
             # bound_m: the shared error and the fit residual, independent, at the
             # sup of the error field over the boundary at bound_confidence
             b = self.bound_factor(cfg) * np.sqrt(shared + resid2)
+        b = max(b, self.layer2_bound(sg, 1.0 - CORNER_QUANTILE))
         if not self.closed:
             # the unseen side is only the chord across the gap: claim no more
             # than the obstacle's own size
@@ -720,7 +912,7 @@ class ObstacleMap:
                     if cp is None:
                         self.rejected_returns += len(cs)
                         continue
-                self._tracks[keep].add(cp, cs * cs)
+                self._tracks[keep].add(cp, cs * cs, cfg.layer_gate_m + LAYER_SIGMAS * float(np.sqrt(np.mean(cs * cs))))
                 self._tracks[keep].look += _unit(cp - s).sum(axis=0)
                 touched.add(keep)
         events.extend(self._merge_neighbours(touched, t))
@@ -770,7 +962,8 @@ class ObstacleMap:
             # returns inside the ring of bin means belong to it however far from it
             # (the ring, not the splinegon: association must not depend on when
             # the map was last read, see ``fit_due``)
-            if d2 <= gate * gate or (len(s) >= 3 and _in_ring(cp, s).any()):
+            ring = tr.samples()
+            if d2 <= gate * gate or (len(ring) >= 3 and _in_ring(cp, ring).any()):
                 hits.append((d2, tr.id))
         return [tid for _, tid in hits]
 
@@ -784,8 +977,8 @@ class ObstacleMap:
             for oid in sorted(self._tracks):
                 if tid not in self._tracks:
                     break
-                if oid == tid or oid not in self._tracks or not _within(
-                        self._tracks[tid].extent(), self._tracks[oid].extent(), gate):
+                if oid == tid or oid not in self._tracks or not _overlap(
+                        self._tracks[tid], self._tracks[oid], gate):
                     continue
                 keep = self._survivor((tid, oid))
                 other = oid if keep == tid else tid
@@ -806,7 +999,7 @@ class ObstacleMap:
         a, b = self._tracks[keep], self._tracks.pop(other)
         sa, sb = a.samples(), b.samples()
         c = np.vstack([sa, sb]).mean(axis=0)
-        a.rebin(c)
+        a.rebin(c, a.layer_gate(self.config))
         a.absorb(b, conflict_m=self.config.assoc_gate_m)
         a.closed = False
         return [MapEvent("obstacle_merged", keep, t, merged_id=other)] if was_known else []
@@ -870,8 +1063,9 @@ class ObstacleMap:
 
     def memory_floats(self) -> int:
         """Number of floats held by all tracks, reported or not (bounded:
-        10 n_bins + 2 per obstacle)."""
-        return sum(5 * len(tr.n) + tr.mom.size + 2 + REG_STATE_FLOATS for tr in self._tracks.values())
+        16 n_bins + 2 + the registration state per obstacle)."""
+        return sum(5 * len(tr.n) + tr.mom.size + tr.layer2.size + 2 + REG_STATE_FLOATS
+                   for tr in self._tracks.values())
 
     def to_dict(self) -> dict:
         """JSON-able state (restores with :meth:`from_dict`)."""
@@ -884,7 +1078,7 @@ class ObstacleMap:
             "tracks": [{
                 "id": tr.id, "center": tr.center.tolist(), "n": tr.n.tolist(), "w": tr.w.tolist(),
                 "sx": tr.sx.tolist(), "sy": tr.sy.tolist(), "ss": tr.ss.tolist(),
-                "mom": tr.mom.tolist(),
+                "mom": tr.mom.tolist(), "layer2": tr.layer2.tolist(),
                 "n_meas": tr.n_meas, "closed": tr.closed, "n_seen": tr.n_seen,
                 "look": tr.look.tolist(),
                 "last_seen": tr.last_seen,
@@ -944,6 +1138,11 @@ class ObstacleMap:
                 if mom.shape != (6, cfg.n_bins):
                     raise ValueError(f"track {tr.id}: 'mom' must be 6 x {cfg.n_bins} bins")
                 tr.mom = mom
+                # a state saved before the second layer was kept has none
+                l2 = np.asarray(td.get("layer2", np.zeros((5, cfg.n_bins))), float)
+                if l2.shape != (5, cfg.n_bins):
+                    raise ValueError(f"track {tr.id}: 'layer2' must be 5 x {cfg.n_bins} bins")
+                tr.layer2 = l2
                 tr.n_meas = int(td["n_meas"])
                 tr.closed = bool(td["closed"])
                 tr.n_seen = int(td.get("n_seen", cfg.confirm_scans))
@@ -994,6 +1193,36 @@ def _within(ea, eb, gate: float) -> bool:
     return _min_d2(a, b) <= gate * gate
 
 
+def _overlap(ta: "_Track", tb: "_Track", gate: float) -> bool:
+    """Whether two tracks are one obstacle: their bin means (either layer)
+    come within ``gate`` m, or bin means of one lie inside the other's closed
+    ring (two overlapping tracks of one concave obstacle, each seen from a
+    side, whose bins never came that close; an open ring's chord may enclose
+    a neighbour in its hollow, so only a closed one counts)."""
+    ea, eb = ta.extent(), tb.extent()
+    if _within(ea, eb, gate):
+        return True
+    _, ax0, ay0, ax1, ay1 = ea
+    _, bx0, by0, bx1, by1 = eb
+    if ax0 > bx1 or bx0 > ax1 or ay0 > by1 or by0 > ay1:
+        return False
+    for inner, outer in ((ta, tb), (tb, ta)):
+        ring = outer.samples()
+        if outer.closed and len(ring) >= 3 and len(inner.samples()):
+            pts = inner.samples() + (inner.offset() - outer.offset())
+            if np.mean(_in_ring(pts, ring)) >= OVERLAP_FRACTION:
+                return True
+    return False
+
+
+def _seg_dist(p, a, b) -> np.ndarray:
+    """(K,) distance (m) from points ``p`` (K, 2) to the segments ``a`` -> ``b`` (K, 2)."""
+    ab = b - a
+    l2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / l2, 0.0, 1.0)
+    return np.hypot(*(p - a - t[:, None] * ab).T)
+
+
 def _min_d2(a, b) -> float:
     """Smallest squared distance (m^2) between rows of ``a`` (K, 2) and ``b`` (M, 2)."""
     dx = a[:, 0, None] - b[None, :, 0]
@@ -1012,25 +1241,39 @@ def _in_ring(pts, ring) -> np.ndarray:
     return np.count_nonzero(up & (px < xc), axis=1) % 2 == 1
 
 
-def _behind(pts, look) -> np.ndarray:
+def _behind(pts, look, deepest: bool = True) -> np.ndarray:
     """Reference centre for the angular bins of returns ``pts`` (K, 2).
 
-    Their mean, unless they lie nearly on a line (a wall, or a gently curved
-    face seen from one side): the mean is then on the boundary itself and the
-    bins would see it edge-on, so the centre moves behind the returns, away
-    from the sensor (``look``: summed sensor -> return directions), by half
-    their spread along the line.
+    Behind the returns, away from the sensor (``look``: summed sensor ->
+    return directions): where the rays from the centre meet each part of
+    what was seen once. Returns nearly on a line (a wall, or a gently curved
+    face seen from one side) have their mean on the boundary itself: the
+    centre moves behind them by half their spread along the line. With
+    ``deepest`` (a new track: one scan's view), others move behind the
+    deepest of them by as much: a hollow seen from its mouth has its mean
+    outside the obstacle, in the hollow, and bins about it saw the hollow's
+    bottom and its horns along the same rays and averaged them. A view from
+    all round (the looks cancel), or without ``deepest`` (a track's many
+    views, which recentre() reads once half the obstacle is not yet seen),
+    their mean.
     """
     c = pts.mean(axis=0)
     if len(pts) < 3:
         return c
     w, v = np.linalg.eigh(np.cov((pts - c).T))
-    if w[1] <= 0 or np.sqrt(max(w[0], 0.0) / w[1]) > THIN_RATIO:
+    if w[1] <= 0:
         return c
-    n = v[:, 0]
-    if np.dot(n, look) < 0:
-        n = -n
-    return c + n * 0.5 * np.sqrt(w[1])
+    half = 0.5 * np.sqrt(w[1])
+    if np.sqrt(max(w[0], 0.0) / w[1]) <= THIN_RATIO:
+        n = v[:, 0]
+        if np.dot(n, look) < 0:
+            n = -n
+        return c + n * half
+    ln = float(np.hypot(*look))
+    if not deepest or ln < LOOK_COHERENCE * len(pts):
+        return c
+    u = np.asarray(look, float) / ln
+    return c + u * (float(np.max((pts - c) @ u)) + half)
 
 
 def _clusters(pts, sensor, cfg: MapConfig) -> list[np.ndarray]:

@@ -243,3 +243,177 @@ def data_floor(shape, seed=0, n=2000, **kw):
     ok = cnt > 0
     en = np.abs(ex * nor[:, 0] + ey * nor[:, 1])[ok] / cnt[ok]
     return float(en.mean()), en
+
+
+# -- concave shapes and flight patterns (tests/test_concave_map.py) ----------
+
+CONCAVE_KINDS = ("kidney", "peanut", "dented", "lobed")
+
+
+def _polar_shape(center, radius_fn, rotation):
+    from sitl_stub.shapes import make_polygon
+
+    t = np.linspace(0.0, 2 * np.pi, 4096, endpoint=False)
+    r = radius_fn(t)
+    c = np.asarray(center, float)
+    return make_polygon(c + np.stack([r * np.cos(t + rotation), r * np.sin(t + rotation)], 1))
+
+
+def make_kidney(center, size: float, bend: float = 3.0, rotation: float = 0.0):
+    """A kidney: an ellipse bent round an arc (``bend`` rad of arc along its
+    long axis), ``size`` m across. Its hollow is not star-shaped about the
+    centroid for bends over about a radian: rays from the centre leave
+    through the hollow and meet the horns."""
+    from sitl_stub.shapes import make_polygon
+
+    t = np.linspace(0.0, 2 * np.pi, 4096, endpoint=False)
+    a, b = 1.0, 0.42
+    x, y = a * np.cos(t), b * np.sin(t)
+    rb = a / (0.5 * bend)                 # bend radius: the long axis spans ``bend`` rad
+    phi = x / rb
+    px, py = (rb - y) * np.sin(phi), rb - (rb - y) * np.cos(phi)
+    p = np.stack([px, py], 1)
+    p -= p.mean(axis=0)
+    p *= size / float(np.ptp(p, axis=0).max())
+    c, s = np.cos(rotation), np.sin(rotation)
+    return make_polygon(np.asarray(center, float) + p @ np.array([[c, s], [-s, c]]))
+
+
+def make_dented(center, size: float, dent: float = 0.45, width: float = 0.3, rotation: float = 0.0):
+    """A round blob ``size`` m across with one deep, narrow dent."""
+    def r(t):
+        u = np.angle(np.exp(1j * (t - np.pi / 2)))
+        return 0.5 * size * (1.0 - dent * np.exp(-((u / width) ** 2)))
+
+    return _polar_shape(center, r, rotation)
+
+
+def make_lobed(center, size: float, lobes: int = 3, depth: float = 0.3, rotation: float = 0.0):
+    """A blob ``size`` m across with ``lobes`` rounded lobes and valleys between."""
+    def r(t):
+        return 0.5 * size * (1.0 + depth * np.cos(lobes * t)) / (1.0 + depth)
+
+    return _polar_shape(center, r, rotation)
+
+
+def concave_shape(kind: str, size: float, center=(0.0, 0.0), rotation: float = 0.0):
+    """One of CONCAVE_KINDS, about ``size`` m across."""
+    from sitl_stub.shapes import make_peanut
+
+    if kind == "kidney":
+        return make_kidney(center, size, rotation=rotation)
+    if kind == "peanut":
+        # two lobes of radius R, 1.5 R apart: size = 3.5 R; a deep neck
+        r = size / 3.5
+        return make_peanut(center, r, 1.5 * r, rotation=rotation, fillet=0.3 * r)
+    if kind == "dented":
+        return make_dented(center, size, rotation=rotation)
+    if kind == "lobed":
+        return make_lobed(center, size, rotation=rotation)
+    raise ValueError(f"unknown concave shape {kind!r}")
+
+
+def circle_path(shape, standoff: float, n: int = 720):
+    """(n, 2) closed path: a circle about the shape's centre, ``standoff`` m
+    outside its farthest point (the loiter circle about the centre)."""
+    b = shape.boundary
+    c = b.mean(axis=0)
+    r = float(np.hypot(*(b - c).T).max()) + standoff
+    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    return c + r * np.stack([np.cos(t), np.sin(t)], 1)
+
+
+def contour_path(shape, standoff: float):
+    """(n, 2) closed path: the shape's offset curve at ``standoff`` m."""
+    ring, _ = _orbit_path([shape], standoff, 1.0)
+    return ring[:-1]
+
+
+def passes_path(shape, offset: float, sides: int = 3, length_factor: float = 3.0, rotation: float = 0.3):
+    """(n, 2) open path: ``sides`` straight passes beside the shape, from
+    evenly spread directions, each ``offset`` m outside its farthest point
+    from the centre, joined end to start."""
+    b = shape.boundary
+    c = b.mean(axis=0)
+    r = float(np.hypot(*(b - c).T).max())
+    half = length_factor * r
+    legs = []
+    for k in range(sides):
+        a = rotation + 2 * np.pi * k / sides
+        nrm = np.array([np.cos(a), np.sin(a)])
+        tan = np.array([-nrm[1], nrm[0]])
+        base = c + (r + offset) * nrm
+        legs.append(np.stack([base - half * tan, base + half * tan]))
+    return np.vstack(legs)
+
+
+def path_scans(shapes, path, *, closed: bool = True, laps: float = 1.1, speed=18.0, rate_hz=10.0,
+               sectors=72, increment_deg=5.0, max_range=120.0, range_sigma=0.1,
+               pos_sigma=0.5, pos_tau=20.0, seed=0):
+    """Scans (list of :class:`Scan`) of a vehicle flying the polyline ``path``
+    (closed: ``laps`` times round; open: once, end to end) past ``shapes``."""
+    shapes = tuple(shapes)
+    p = np.asarray(path, float)
+    key = ("path", tuple(hash(s.boundary.tobytes()) for s in shapes), hash(p.tobytes()), closed, laps,
+           speed, rate_hz, sectors, increment_deg, max_range, range_sigma, pos_sigma, pos_tau, seed)
+    if key in _CACHE:
+        return list(_CACHE[key])
+    ring = np.vstack([p, p[:1]]) if closed else p
+    s = np.concatenate([[0], np.cumsum(np.hypot(*np.diff(ring, axis=0).T))])
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / rate_hz
+    total = laps * s[-1] if closed else s[-1]
+    n = int(total / (speed * dt))
+    si = np.arange(n) * speed * dt
+    si = np.mod(si, s[-1]) if closed else np.minimum(si, s[-1])
+    at = lambda q: np.stack([np.interp(q, s, ring[:, 0]), np.interp(q, s, ring[:, 1])], 1)  # noqa: E731
+    xy = at(si)
+    ahead = at(np.mod(si + 1.0, s[-1]) if closed else np.minimum(si + 1.0, s[-1]))
+    d = ahead - xy
+    back = at(np.maximum(si - 1.0, 0.0))
+    d = np.where(np.hypot(*d.T)[:, None] > 1e-9, d, xy - back)
+    heading = np.arctan2(d[:, 1], d[:, 0])
+    err = _gauss_markov(n, dt, pos_sigma, pos_tau, rng)
+    bearings = -np.deg2rad(increment_deg) * np.arange(sectors)
+    out = []
+    for i in range(n):
+        ang = heading[i] + bearings
+        r = fan_raycast(shapes, xy[i], heading[i], np.deg2rad(increment_deg), sectors, max_range)
+        ok = np.isfinite(r)
+        rm = r[ok] + rng.normal(0, range_sigma, ok.sum())
+        est = xy[i] + err[i]
+        pts = est + rm[:, None] * np.stack([np.cos(ang[ok]), np.sin(ang[ok])], 1)
+        out.append(Scan(i * dt, est, pts, np.full(ok.sum(), float(np.hypot(pos_sigma, range_sigma)))))
+    _CACHE[key] = tuple(out)
+    return out
+
+
+def map_figures(shapes, obstacles):
+    """Per true shape, what the map made of it: dict with ``tracks`` (the
+    obstacles whose ring lies mostly within 10 m of it), and for the best of
+    them ``closed``, ``mean`` / ``hausdorff`` m (along the true boundary; both
+    ways), ``coverage`` (fraction of the true boundary's length within bound_m
+    of the ring), ``bound``; plus the list of obstacles near no shape
+    (``spurious``)."""
+    import shapely
+
+    out, used = [], set()
+    for sh in shapes:
+        mine = []
+        for ob in obstacles:
+            ring = ob.ring(0.5)
+            if np.mean(sh.distance(ring) <= 10.0) >= 0.5:
+                mine.append(ob)
+                used.add(ob.id)
+        row = {"tracks": len(mine), "closed": False, "mean": np.inf, "hausdorff": np.inf,
+               "coverage": 0.0, "bound": np.inf}
+        if mine:
+            ob = max(mine, key=lambda o: o.n_measurements)
+            lr = shapely.LinearRing(ob.ring(0.5))
+            m, h, err = boundary_errors(sh, lambda p: shapely.distance(lr, shapely.points(p)))
+            h = max(h, float(sh.distance(ob.ring(0.5)).max()))
+            row.update(closed=ob.closed, mean=m, hausdorff=h, coverage=float(np.mean(err <= ob.bound_m)),
+                       bound=ob.bound_m, id=ob.id)
+        out.append(row)
+    spurious = [ob for ob in obstacles if ob.id not in used]
+    return out, spurious

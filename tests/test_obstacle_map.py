@@ -65,9 +65,9 @@ MEAN_RATIO_WORST_MAX = 0.75
 HAUSDORFF_RATIO_MAX = 0.6
 #: registered map mean error / unregistered, averaged (measured 0.78)
 REGISTRATION_GAIN_MAX = 0.85
-#: a track's memory: 11 arrays of n_bins (count, weight, two weighted sums,
-#: sigma^2, six moments), its centre and its registration state, whatever the flight
-TRACK_FLOATS = 11 * MapConfig().n_bins + 2 + REG_STATE_FLOATS
+#: a track's memory: 16 arrays of n_bins (count, weight, two weighted sums,
+#: sigma^2, six moments, the second layer's five), its centre and its registration state, whatever the flight
+TRACK_FLOATS = 16 * MapConfig().n_bins + 2 + REG_STATE_FLOATS
 #: a mapped obstacle's mean error in the multi-obstacle scene (m)
 SCENE_MEAN_MAX_M = 0.6
 
