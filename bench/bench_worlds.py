@@ -36,11 +36,32 @@ COLUMNS = ("seed", "shapes", "clear m", "mapped", "closed", "err<=1", "cover", "
            "exc", "sim s", "wall s", "fails")
 
 
+def code_version() -> str:
+    """The commit the flights ran on, with ``+dirty`` if service/, mapping/ or sitl_stub/ had changes."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "service", "mapping", "sitl_stub"],
+                               cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
 def fly(seed: int, work: Path, speedup=None) -> dict:
     """Generate world ``seed``, fly it, score it."""
     wpath = worldgen.write(seed, work / f"gen{seed:03d}.toml")
     out = work / f"out{seed:03d}"
+    version = code_version()
     run = world_score.run_demo(wpath, out, speedup=speedup)
+    run["code"] = version
+    (out / "run.json").write_text(json.dumps(run) + "\n")
+    return _scored(seed, wpath, out, run)
+
+
+def _scored(seed: int, wpath: Path, out: Path, run: dict) -> dict:
     r = world_score.score_world(wpath, out)
     r["seed"] = seed
     r["run"] = run
@@ -133,6 +154,31 @@ def _atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def rescore(work: Path, seeds=None) -> list[dict]:
+    """Score again the flights kept in ``work`` (``--keep``), without flying them."""
+    out = []
+    for wpath in sorted(Path(work).glob("gen*.toml")):
+        seed = int(wpath.stem[3:])
+        o = Path(work) / f"out{seed:03d}"
+        if (seeds and seed not in seeds) or not o.is_dir():
+            continue
+        if not (o / "summary.json").exists() and not (o / "run.json").exists():
+            continue   # still flying
+        run = {"returncode": 0, "wall_s": float("nan"), "timed_out": False, "max_sim_s": None, "code": "unknown"}
+        if (o / "run.json").exists():
+            run.update(json.loads((o / "run.json").read_text()))
+        elif (o / "summary.json").exists():
+            run["wall_s"] = json.loads((o / "summary.json").read_text()).get("wall_time_s", float("nan"))
+        out.append(_scored(seed, wpath, o, run))
+    return out
+
+
+def _write_results(results, t, note: str) -> None:
+    slim = [{k: v for k, v in r.items() if k != "service_waypoint_events"} for r in results]
+    _atomic(RESULT_JSON, json.dumps(world_score.jsonable({"totals": t, "worlds": slim}), indent=1) + "\n")
+    _atomic(RESULT_MD, markdown(results, t, note))
+
+
 def suite(seeds, speedup=None, keep: Path | None = None, write: bool = True, verbose: bool = True) -> tuple:
     """Fly every seed; returns (results, totals). ``keep``: leave worlds and outputs there."""
     tmp = None
@@ -162,9 +208,8 @@ def suite(seeds, speedup=None, keep: Path | None = None, write: bool = True, ver
                 f"{time.monotonic() - t0:.0f} s wall. Columns in laser range only; spur/dup = spurious/duplicate "
                 f"map obstacles; wp = reachable waypoints reached; flight/budget = time from mission start to "
                 f"the end of the flight / 3x the route's Dubins time at airspeed.")
-        slim = [{k: v for k, v in r.items() if k != "service_waypoint_events"} for r in results]
-        _atomic(RESULT_JSON, json.dumps(world_score.jsonable({"totals": t, "worlds": slim}), indent=1) + "\n")
-        _atomic(RESULT_MD, markdown(results, t, note))
+        codes = sorted({r["run"].get("code", "unknown") for r in results})
+        _write_results(results, t, note + f" Code: {', '.join(codes)}.")
     return results, t
 
 
@@ -186,8 +231,22 @@ def main(argv=None) -> int:
     ap.add_argument("--speedup", type=float, default=None, help="demo speedup (default: the demo's)")
     ap.add_argument("--keep", metavar="DIR", help="keep worlds and demo outputs in DIR")
     ap.add_argument("--no-write", action="store_true", help="do not write bench/worlds_result.*")
+    ap.add_argument("--rescore", metavar="DIR", help="score the flights kept in DIR again (no flying)")
     a = ap.parse_args(argv)
     seeds = a.seeds if a.seeds else list(range(a.n))
+    if a.rescore:
+        results = rescore(Path(a.rescore), set(a.seeds) if a.seeds else None)
+        t = world_score.totals(results)
+        if not a.no_write:
+            codes = sorted({r["run"].get("code", "unknown") for r in results})
+            _write_results(results, t, f"`python bench/bench_worlds.py --rescore {a.rescore}` (flights kept from "
+                           f"an earlier run), {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. "
+                           f"Code: {', '.join(codes)}.")
+        _print([row(r) for r in results], t)
+        for r in results:
+            for f in r["failures"]:
+                print(f"seed {r['seed']}: {f}")
+        return 0
     print(" | ".join(COLUMNS), flush=True)
     results, t = suite(seeds, a.speedup, Path(a.keep) if a.keep else None, write=not a.no_write)
     _print([row(r) for r in results], t)

@@ -41,11 +41,13 @@ _flights: dict = {}
 def _sim_cap(world_path) -> float:
     """Sim-time cap of a test flight: the time goal twice over plus the service's start-up.
 
-    A flight not done by then has failed its time goal already; the cap keeps
-    eight worlds within a few minutes.
+    The stub's clock runs from the demo's start; the service's start-up (a
+    wall-time cost) took up to ~350 s of it at 20x on a loaded machine. A
+    flight not done by the cap has failed its time goal already; the cap
+    keeps eight worlds within a few minutes.
     """
     _length, budget = world_score.route_budget_s(world_score._world(world_path))
-    return min(900.0, 2.0 * budget + 200.0)
+    return min(1200.0, 2.0 * budget + 500.0)
 
 
 def _flight(seed: int, root) -> dict:

@@ -221,6 +221,7 @@ def score_world(world_path, out_dir, log_path=None, margin: float | None = None)
     res["min_clearance_obstacle"] = worst.get("obstacle")
     res["min_clearance_t"] = worst["t"]
     res["min_clearance_after_event"] = _last_event(events, worst["t"])
+    res["mission_started_t"] = next((e.get("t") for e in events if e.get("kind") == "mission_started"), None)
     res["keeps_margin"] = bool(len(track)) and worst["clearance_m"] >= margin
     res["above_half_margin"] = bool(len(track)) and worst["clearance_m"] >= margin / 2
 
@@ -234,7 +235,12 @@ def score_world(world_path, out_dir, log_path=None, margin: float | None = None)
                            "ring": _to_world_enu(ob.get("polyline", []), origin, world.origin)})
     else:
         res["problems"].append("no map.json")
+    # home is the map's origin (where the service's navigation started), else the start
+    res["home_xy"] = np.asarray(world.vehicle.start, float)
+    if (out / "map.json").exists():
+        res["home_xy"] = _to_world_enu([[0.0, 0.0]], origin, world.origin)[0]
     match = _match(true_polys, mapped)
+    res["map_to_true"] = {str(mapped[j]["id"]): i for j, i in match.items()}
     res["spurious"] = [mapped[j]["id"] for j, i in match.items() if i is None]
     per = []
     dup = 0
@@ -288,7 +294,7 @@ def score_world(world_path, out_dir, log_path=None, margin: float | None = None)
     else:
         gave = next((e for e in events if GIVE_UP.search(str(e.get("kind", "")))), None)
         if gave is not None and isinstance(gave.get("t"), (int, float)) and len(track):
-            home = np.hypot(*(track - np.asarray(world.vehicle.start)).T) <= HOME_M
+            home = np.hypot(*(track - res["home_xy"]).T) <= HOME_M
             after = np.nonzero(home & (ts >= float(gave["t"])))[0]
             if len(after):
                 end, how = float(ts[after[0]]), f"home after {gave['kind']}"
@@ -302,6 +308,14 @@ def score_world(world_path, out_dir, log_path=None, margin: float | None = None)
     # -- exceptions
     res["exceptions"] = _log_exceptions(out, log_path, summary)
     res["events_count"] = _event_counts(events)
+    # what guidance was doing at the closest approach: the last orbit's target, as a true obstacle
+    orb = [e for e in events if e.get("kind") in ("orbit", "orbit_joint") and isinstance(e.get("t"), (int, float))
+           and worst["t"] is not None and e["t"] <= worst["t"]]
+    res["orbit_target_at_min_clearance"] = None
+    if orb:
+        oid = orb[-1].get("obstacle_id")
+        res["orbit_target_at_min_clearance"] = {"map_id": oid, "t": orb[-1]["t"],
+                                                "true_obstacle": res["map_to_true"].get(str(oid))}
     res["failures"] = world_failures(res)
     return res
 
@@ -329,8 +343,19 @@ def world_failures(r: dict) -> list[str]:
     f = []
     if not r["keeps_margin"]:
         half = "" if r["above_half_margin"] else ", UNDER HALF"
+        ctx = ""
+        orb = r.get("orbit_target_at_min_clearance")
+        if orb is not None:
+            tgt = orb["true_obstacle"]
+            ctx = (f", last orbit (t={orb['t']:.0f}) round " +
+                   ("this obstacle" if tgt == r["min_clearance_obstacle"] else f"obstacle {tgt}"))
+        ev = r.get("min_clearance_after_event")
+        if ev:
+            ctx += f", last event {ev.get('kind')}" + (f"/{ev['reason']}" if ev.get("reason") else "") \
+                + f" at t={ev['t']:.0f}"
         f.append(f"clearance {r['min_clearance_m']:.1f} m < margin {r['margin_m']:.0f} m{half} "
-                 f"(obstacle {r['min_clearance_obstacle']} at t={r['min_clearance_t']}s)")
+                 + (f"(obstacle {r['min_clearance_obstacle']} at t={r['min_clearance_t']:.0f} s{ctx})"
+                    if r["min_clearance_t"] is not None else "(no true track)"))
     for o in r["obstacles"]:
         if not o["in_range"]:
             continue
@@ -495,7 +520,9 @@ def _jsonable(x):
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     if isinstance(x, np.generic):
-        return x.item()
+        return _jsonable(x.item())
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
     return x
 
 
