@@ -430,13 +430,15 @@ def totals(results: list[dict]) -> dict:
 
 
 def sim_cap_s(world_path) -> float:
-    """The sim-time cap for one flight: twice the time goal, 900-2400 s.
+    """The sim-time cap for one flight: twice the time goal plus the start-up, 900-2400 s.
 
-    Long enough to see whether a late flight still ends; short enough that
-    a vehicle stuck in a hold cannot hold up a suite of 40 worlds.
+    The stub's clock starts with the demo; the service's start-up (wall
+    time) took up to ~350 s of it at 20x on a loaded machine. Long enough to
+    see whether a late flight still ends; short enough that a vehicle stuck
+    in a hold cannot hold up a suite of 40 worlds.
     """
     _length, budget = route_budget_s(_world(world_path))
-    return float(min(2400.0, max(900.0, 2.0 * budget)))
+    return float(min(2400.0, max(900.0, 2.0 * budget + 500.0)))
 
 
 def run_demo(world_path, out_dir, speedup: float | None = None, max_sim_s: float | None = None,
