@@ -305,6 +305,11 @@ def score_world(world_path, out_dir, log_path=None, margin: float | None = None)
     res["ends_in_time"] = end is not None and end - t0 <= budget
     res["route_complete_flag"] = summary.get("route_complete") if summary else None
 
+    # how far behind the service ran (wall ms from scan to map, the speedup the stub kept)
+    lat = (summary or {}).get("scan_to_map_latency_ms") or {}
+    res["latency_p50_ms"], res["latency_p99_ms"] = lat.get("p50"), lat.get("p99")
+    res["speedup_achieved"] = (summary or {}).get("speedup_achieved")
+
     # -- exceptions
     res["exceptions"] = _log_exceptions(out, log_path, summary)
     res["events_count"] = _event_counts(events)
