@@ -488,9 +488,9 @@ def _jsonable(d):
 
 
 def _write_plan(path: Path, svc) -> None:
-    from service.app import PLANNING as planning
+    from service import planning
 
-    if not svc.last_items or not hasattr(planning, "write_plan"):
+    if not svc.last_items:
         return
     fences = [np.asarray(r) for r in svc.last_fences]
     planning.write_plan(path, svc.last_items, svc.est.origin, fences)

@@ -43,6 +43,9 @@ MAV_FRAME_GLOBAL_INT = 5
 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 MAV_CMD_NAV_WAYPOINT = 16
 MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_LOITER_UNLIM = 17
+MAV_CMD_DO_JUMP = 177
+MAV_FRAME_MISSION = 2
 MAV_MISSION_TYPE_MISSION = 0
 
 #: default largest chord sagitta (m) when cutting arcs into items
@@ -321,6 +324,23 @@ def mission_items(points_enu, origin, altitude: float,
     if items:
         items[0].current = 1
     return items
+
+
+def do_jump(seq: int, target_seq: int, repeats: int) -> MissionItemInt:
+    """MAV_CMD_DO_JUMP item ``seq``: jump to item ``target_seq``, ``repeats`` times (-1: forever)."""
+    return MissionItemInt(int(seq), MAV_FRAME_MISSION, MAV_CMD_DO_JUMP, 0, 1, float(target_seq), float(repeats),
+                          0.0, 0.0, 0, 0, 0.0)
+
+
+def loiter_unlim(seq: int, lat: float, lon: float, altitude: float, radius: float,
+                 clockwise: bool) -> MissionItemInt:
+    """MAV_CMD_NAV_LOITER_UNLIM item ``seq`` about (lat, lon) degrees at ``altitude``
+    m relative to home; ``radius`` m; param3's sign is the sense (ArduPilot and
+    PX4: positive clockwise)."""
+    r = abs(float(radius))
+    return MissionItemInt(int(seq), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_LOITER_UNLIM, 0, 1, 0.0, 0.0,
+                          r if clockwise else -r, 0.0, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                          float(altitude))
 
 
 def items_as_dicts(items) -> list[dict]:

@@ -1,0 +1,730 @@
+"""The guidance state machine (paper section II): follow the route, circle each
+obstacle found until its boundary closes, rejoin, hold when no safe path
+exists, and stop steering when the autopilot is taken elsewhere.
+
+Modes and their transitions, all in :class:`Guidance`:
+
+- RouteMode --obstacle found (open, not given up)--> OrbitMode
+- OrbitMode --every target closed, ``orbit_after_close_s`` later--> RejoinMode
+- OrbitMode --``max_laps`` laps, or no lap possible--> RejoinMode (given up, event)
+- RejoinMode --the rejoin uploaded--> RouteMode
+- Route/Rejoin --no safe path--> HoldMode (a checked loiter, or the orbit's lap
+  already looping); HoldMode escalates by laps: wider options, skip the next
+  waypoint, HomeMode (to the map origin; RTL if even that fails)
+- HoldMode --a safe route uploaded--> RouteMode
+- any --the autopilot leaves AUTO once steered--> PausedMode --AUTO again--> RouteMode
+- RouteMode --every reachable waypoint reached--> DoneMode
+
+The core is pure: :meth:`Guidance.tick` takes an :class:`Observation` and
+returns actions (plan this, upload that, send a command, report an event);
+:meth:`planned` and :meth:`uploaded` take the shell's outcomes. Every mission
+passes :func:`service.guidance.gate.gate` before it is handed out. ENU m, rad,
+sim s.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .gate import _polygon, first_conflict, gate
+from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
+                    Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
+                    RouteMode, UploadAction, replace)
+
+__all__ = ["Guidance", "AUTO_MODES"]
+
+#: autopilot mode names in which the mission is flown (ArduPilot AUTO, PX4 AUTO.MISSION)
+AUTO_MODES = frozenset({"AUTO", "MISSION", "AUTO.MISSION", "AUTO_MISSION"})
+#: STATUSTEXT severities (MAV_SEVERITY) carried with events that a pilot should see
+SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
+#: a waypoint moved by less than this (m) since its last move is not reported again
+MOVE_REPORT_M = 5.0
+#: the vehicle counts as on its flown path within this many turn radii of it
+ON_PATH_RADII = 2.0
+#: a conflict on the flown path closer than this many sim s of flight (or 3x the
+#: plan latency) is evaded at once with a loiter computed here, not in the worker
+EVADE_HORIZON_S = 20.0
+EVADE_LATENCY_FACTOR = 3.0
+#: the unseen side of an open obstacle is assumed to fit in a disc of this
+#: fraction of the laser range (or half the seen extent, if larger)
+UNSEEN_CAP_FRACTION = 0.5
+#: orbit plans with no safe entry tried (from a hold loiter between) before giving up
+ORBIT_TRIES = 3
+#: the evasion loiter starts this far ahead of the vehicle (sim s): a 2-item upload
+EVADE_LEAD_S = 1.5
+EVADE_LEAD_MAX_S = 4.0
+#: the evasion loiter turns tighter than planned paths: the planning radius
+#: carries a wind allowance over the vehicle's minimum (about 1.3x) that the
+#: autopilot's own loiter controller does not need
+EVADE_RADIUS_FACTOR = 0.85
+
+
+class Guidance:
+    """What to fly next, from the map and the vehicle's state.
+
+    ``route``: (N, 2) the operator's waypoints, ENU m; ``home``: (x, y) ENU m
+    of home (the map origin). Public state the shell reports: ``mode``,
+    ``next_wp``, ``wp_state`` (per waypoint "pending", "reached" or
+    "dropped"), ``wp_moved`` (the position a waypoint was moved to, or None),
+    ``route_complete``, ``orbit_done`` (ids circled or given up), ``flown``
+    (the last uploaded mission), ``counts``.
+    """
+
+    def __init__(self, cfg: GuidanceConfig, route, home=(0.0, 0.0)):
+        self.cfg = cfg
+        self.route = np.asarray(route, float).reshape(-1, 2)
+        self.targets = self.route.copy()
+        self.home = (float(home[0]), float(home[1]))
+        self.wp_state = ["pending"] * len(self.route)
+        self.wp_moved: list = [None] * len(self.route)
+        self.wp_reached_t: list = [None] * len(self.route)
+        self.mode = RouteMode()
+        self.flown: MissionPlan | None = None
+        self.pending: PlanRequest | None = None
+        #: a mission handed out and not yet confirmed (no new plan meanwhile)
+        self.uploading: MissionPlan | None = None
+        self.orbit_done: set = set()
+        self.counts = {"plans": 0, "refused": 0, "no_safe_path": 0, "orbits": 0, "holds": 0,
+                       "escalations": 0}
+        self._seq = 0
+        self._steered = False
+        self._last_path_check = -math.inf
+        self._last_orbit_check = -math.inf
+        self._retry_at: float | None = None
+        self._refusals = 0
+        self._invalid_reason: str | None = None
+        self._known_ids: frozenset = frozenset()
+        self._last_guard = -math.inf
+        self._evading = False
+        self._orbit_tries: dict = {}
+        #: (mission, observation) of the last refused plan, for reports
+        self.last_refusal = None
+        self._unseen: dict = {}
+        self.t = 0.0
+
+    # -- reading the route ---------------------------------------------------------
+
+    @property
+    def next_wp(self) -> int:
+        """Index of the first waypoint still pending (len(route) when none)."""
+        return next((i for i, s in enumerate(self.wp_state) if s == "pending"), len(self.route))
+
+    @property
+    def route_complete(self) -> bool:
+        return isinstance(self.mode, DoneMode)
+
+    def pending_waypoints(self) -> tuple[np.ndarray, list[int]]:
+        idx = [i for i, s in enumerate(self.wp_state) if s == "pending"]
+        return self.targets[idx], idx
+
+    def waypoint_report(self) -> list[dict]:
+        """Every waypoint: its state, where it was moved to, when it was reached."""
+        out = []
+        for i, s in enumerate(self.wp_state):
+            moved = self.wp_moved[i]
+            out.append({"index": i, "state": s, "moved": moved is not None,
+                        "moved_to": None if moved is None else [float(moved[0]), float(moved[1])],
+                        "t": self.wp_reached_t[i]})
+        return out
+
+    def restore(self, wp_state, mode_name: str | None = None, orbit_done=()) -> None:
+        """Take back persisted route progress (after a restart)."""
+        if wp_state and len(wp_state) == len(self.wp_state):
+            self.wp_state = [s if s in ("pending", "reached", "dropped") else "pending" for s in wp_state]
+        self.orbit_done = set(int(i) for i in orbit_done)
+        if mode_name == "done" and self.next_wp >= len(self.route):
+            self.mode = DoneMode()
+
+    def invalidate(self, reason: str) -> None:
+        """The flown mission is no longer known (a link loss, a mission changed
+        behind our back): the next tick plans anew from where the vehicle is."""
+        self.flown = None
+        self.pending = None
+        self.uploading = None
+        self._last_path_check = -math.inf
+        self._invalid_reason = reason
+
+    # -- the step ------------------------------------------------------------------
+
+    def view(self, obs: Observation) -> Observation:
+        """``obs`` with each open obstacle's ring replaced by the seen ring plus
+        where its unseen side may lie (service.guidance.unseen): guidance plans
+        and checks against that, never against a chord across a gap."""
+        if obs.pose is None:
+            return obs
+        from .unseen import extrapolated_ring
+
+        cap = UNSEEN_CAP_FRACTION * self.cfg.laser_range
+        out = []
+        cache = {}
+        for o in obs.obstacles:
+            if o.closed or len(o.ring) < 3:
+                out.append(o)
+                continue
+            key = (o.id, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1))
+            ring = self._unseen.get(key)
+            if ring is None:
+                ring = extrapolated_ring(o.ring, obs.pose[:2], cap)
+            cache[key] = ring
+            out.append(replace(o, ring=ring))
+        self._unseen = cache
+        return replace(obs, obstacles=tuple(out))
+
+    def tick(self, obs: Observation, ready: bool = True) -> list:
+        """One step at sim time ``obs.t``. ``ready``: the shell lets guidance
+        upload (False while it is still getting the vehicle airborne)."""
+        obs = self.view(obs)
+        self.t = obs.t
+        acts: list = []
+        if obs.pose is None:
+            return acts
+        self._progress(obs, acts)
+        if self._autopilot(obs, acts) or not ready:
+            return acts
+        mode = self.mode
+        if self.uploading is not None:
+            return acts
+        if self._guard_due(obs):
+            evade = self._evade(obs)
+            if evade:
+                return acts + evade
+        if self.pending is not None:
+            # a plan is out; only a newly found obstacle supersedes a route plan
+            if isinstance(mode, (RouteMode, RejoinMode, HoldMode)) and self.pending.kind in ("route", "hold"):
+                o = self._orbit_candidate(obs)
+                if o is not None:
+                    acts += self._request(obs, "orbit", "obstacle_found", targets=(o.id,))
+            return acts
+        if isinstance(mode, DoneMode):
+            if self._path_check_due(obs) and not self._path_clear(obs):
+                acts += self._request(obs, "hold", "map_changed")
+            return acts
+        if isinstance(mode, OrbitMode):
+            return acts + self._orbit_step(obs)
+        if isinstance(mode, HomeMode):
+            if self.flown is None or self.flown.kind != "home":
+                acts += self._request(obs, "home", mode.reason)
+            elif self._path_check_due(obs) and not self._path_clear(obs):
+                acts += self._request(obs, "home", "map_changed")
+            return acts
+        o = self._orbit_candidate(obs)
+        if o is not None and not isinstance(mode, RejoinMode):
+            return acts + self._request(obs, "orbit", "obstacle_found", targets=(o.id,))
+        if isinstance(mode, HoldMode):
+            return acts + self._hold_step(obs)
+        if isinstance(mode, RejoinMode):
+            if self._retry_at is None or obs.t >= self._retry_at:
+                self._retry_at = None
+                acts += self._request(obs, "route", "rejoin")
+            return acts
+        # RouteMode
+        if self.next_wp >= len(self.route):
+            self.mode = DoneMode()
+            return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)]
+        if self.flown is None or (self._retry_at is not None and obs.t >= self._retry_at):
+            self._retry_at = None
+            reason = self._invalid_reason or ("start" if self.flown is None else "retry")
+            self._invalid_reason = None
+            return acts + self._request(obs, "route", reason)
+        if self._path_check_due(obs) and not self._path_clear(obs):
+            acts += self._request(obs, "route", "map_changed")
+        return acts
+
+    def _autopilot(self, obs: Observation, acts: list) -> bool:
+        """Modes guidance did not set: True while guidance must not steer."""
+        m = obs.autopilot_mode
+        if isinstance(self.mode, PausedMode):
+            if m in AUTO_MODES:
+                self.mode = RouteMode()
+                self.pending = None
+                self.uploading = None
+                self.flown = None   # the autopilot may have flown anywhere: plan anew
+                acts.append(EventAction({"kind": "steering_resumed", "autopilot_mode": m},
+                                        "splinegon: steering again", SEV_NOTICE))
+                return False
+            return True
+        if m in AUTO_MODES:
+            self._steered = True
+            return False
+        if m is not None and self._steered:
+            self.mode = PausedMode(autopilot_mode=str(m))
+            self.pending = None
+            acts.append(EventAction({"kind": "steering_stopped", "autopilot_mode": m},
+                                    f"splinegon: {m}, not steering", SEV_WARNING))
+            return True
+        return False
+
+    def _progress(self, obs: Observation, acts: list) -> None:
+        x, y = obs.pose[0], obs.pose[1]
+        while True:
+            i = self.next_wp
+            if i >= len(self.route):
+                break
+            wx, wy = self.targets[i]
+            if math.hypot(wx - x, wy - y) > self.cfg.reach_radius:
+                break
+            self.wp_state[i] = "reached"
+            self.wp_reached_t[i] = obs.t
+            acts.append(EventAction({"kind": "waypoint_reached", "index": i}))
+
+    def _guard_due(self, obs: Observation) -> bool:
+        """Time to check the flown path: every path_check_period_s, and at once
+        when an obstacle appears that guidance has not seen before."""
+        ids = frozenset(o.id for o in obs.obstacles)
+        new = bool(ids - self._known_ids)
+        self._known_ids = ids
+        if self.flown is None:
+            return False
+        if new or obs.t - self._last_guard >= self.cfg.path_check_period_s:
+            self._last_guard = obs.t
+            return True
+        return False
+
+    def _evade(self, obs: Observation) -> list:
+        """A conflict close ahead on the flown path: a checked loiter now (no
+        worker, no wait), and the mode's own plan after it. [] when the path
+        ahead is clear."""
+        horizon = max(obs.speed, 5.0) * max(EVADE_HORIZON_S, EVADE_LATENCY_FACTOR * obs.latency_s)
+        ahead = first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin)
+        if ahead > horizon:
+            return []
+        from .solve import _hold
+
+        self._seq += 1
+        obstacles = [o for o in obs.obstacles if len(o.ring) >= 3]
+        lead = min(EVADE_LEAD_MAX_S, max(EVADE_LEAD_S, 0.5 * obs.latency_s))
+        start = self._projected_start(obs, lead=lead)
+        req = PlanRequest(id=self._seq, kind="hold", start=start, waypoints=np.zeros((0, 2)),
+                          rings=tuple(o.ring for o in obstacles), ids=tuple(o.id for o in obstacles),
+                          extra=tuple(o.bound() for o in obstacles), radius=self.cfg.turn_radius,
+                          margin=self.cfg.margin + self.cfg.tracking_allowance, sagitta=self.cfg.sagitta,
+                          gate_margin=self.cfg.margin, reason="evade",
+                          loiter_radius=EVADE_RADIUS_FACTOR * self.cfg.turn_radius)
+        from service.planning.avoid import NoSafePath
+
+        try:
+            res = _hold(req)
+        except NoSafePath:
+            return [EventAction({"kind": "evade_failed", "conflict_in_m": round(ahead, 1)},
+                                "splinegon: no evasion loiter", SEV_WARNING)]
+        mission = res.mission
+        verdict = self.check(mission, obs)
+        ev = EventAction({"kind": "evade", "conflict_in_m": round(float(ahead), 1), "mode": self.mode.name})
+        if not verdict.ok:
+            self.counts["refused"] += 1
+            self.last_refusal = (mission, obs)
+            return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
+                                     **verdict.as_event()}, "splinegon: unsafe plan refused", SEV_WARNING)]
+        self.pending = None          # whatever was being planned started from the old path
+        self.uploading = mission
+        self._evading = True
+        return [ev, UploadAction(mission)]
+
+    def _orbit_candidate(self, obs: Observation):
+        best = None
+        for o in obs.obstacles:
+            if o.closed or o.id in self.orbit_done or len(o.ring) < 3:
+                continue
+            d = float(np.min(np.hypot(o.ring[:, 0] - obs.pose[0], o.ring[:, 1] - obs.pose[1])))
+            if best is None or d < best[0]:
+                best = (d, o)
+        return None if best is None else best[1]
+
+    # -- orbit ---------------------------------------------------------------------------
+
+    def _orbit_step(self, obs: Observation) -> list:
+        mode: OrbitMode = self.mode
+        have = {o.id: o for o in obs.obstacles}
+        targets = tuple(i for i in mode.targets if i in have)
+        if not targets:
+            # merged into another track: that one is found again as open or not
+            self.mode = RouteMode()
+            return self._request(obs, "route", "orbit_target_merged")
+        acts = []
+        if all(have[i].closed for i in targets):
+            if mode.closed_at is None:
+                self.mode = mode = replace(mode, closed_at=obs.t, targets=targets)
+            if obs.t - mode.closed_at >= self.cfg.orbit_after_close_s:
+                self.orbit_done.update(targets)
+                self.mode = RejoinMode(targets=targets, junction=0)
+                return self._request(obs, "route", "boundary_closed")
+        elif obs.t - mode.since > self.cfg.max_laps * mode.lap_s:
+            self.orbit_done.update(targets)
+            self.mode = RejoinMode(targets=targets, junction=0)
+            acts.append(EventAction({"kind": "orbit_abandoned", "obstacle_ids": list(targets),
+                                     "laps": self.cfg.max_laps},
+                                    f"splinegon: obstacle {targets[0]} not closed", SEV_WARNING))
+            return acts + self._request(obs, "route", "orbit_abandoned")
+        if obs.t - self._last_orbit_check >= self.cfg.orbit_check_period_s:
+            self._last_orbit_check = obs.t
+            reason = self._orbit_stale(obs, [have[i] for i in targets])
+            if reason:
+                return acts + self._request(obs, "orbit", reason, targets=targets)
+        if self._path_check_due(obs) and not self._path_clear(obs):
+            acts += self._request(obs, "orbit", "map_changed", targets=targets)
+        return acts
+
+    def _orbit_stale(self, obs: Observation, targets) -> str | None:
+        """Why the lap being flown no longer fits what is mapped of its targets."""
+        if self.flown is None or self.flown.kind != "orbit":
+            return "orbit_missing"
+        if self.flown.loop_from is None:
+            return "orbit_missing"
+        lap = np.asarray(self.flown.points[self.flown.loop_from - 1:], float) if self.flown.loop_from else \
+            np.asarray(self.flown.points, float)
+        from shapely.geometry import LinearRing, MultiPoint
+
+        lap_line = LinearRing(lap) if len(lap) >= 3 else None
+        lo, _hi = self.cfg.orbit_standoffs()
+        for o in targets:
+            if lap_line is None:
+                return "orbit_missing"
+            d = float(lap_line.distance(_polygon(o.ring)))
+            if d < lo - 0.5 * self.cfg.tracking_allowance:
+                return "orbit_grew"        # the boundary reaches towards the lap
+            far = float(lap_line.hausdorff_distance(MultiPoint(o.ring))) if len(o.ring) else 0.0
+            if not self.flown.meta.get("unseen") and far > self.cfg.laser_range:
+                return "orbit_reach"       # part of it is now beyond the laser from the lap
+        return None
+
+    # -- hold -----------------------------------------------------------------------------
+
+    def _hold_step(self, obs: Observation) -> list:
+        mode: HoldMode = self.mode
+        acts = []
+        laps = (obs.t - mode.since) / mode.lap_s if math.isfinite(mode.lap_s) and mode.lap_s > 0 else 0.0
+        want = 0
+        if laps >= self.cfg.hold_wide_laps:
+            want = 1
+        if laps >= self.cfg.hold_skip_laps:
+            want = 2
+        if laps >= self.cfg.hold_home_laps or self.next_wp >= len(self.route):
+            want = 3
+        if want > mode.level:
+            self.counts["escalations"] += 1
+            self.mode = mode = replace(mode, level=want)
+            if want == 1:
+                acts.append(EventAction({"kind": "hold_escalated", "level": 1, "step": "wider_options"}))
+            elif want == 2:
+                i = self.next_wp
+                if i < len(self.route):
+                    self.wp_state[i] = "dropped"
+                    acts.append(EventAction({"kind": "waypoint_skipped", "index": i, "why": "no safe path"},
+                                            f"splinegon: waypoint {i} skipped", SEV_WARNING))
+                acts.append(EventAction({"kind": "hold_escalated", "level": 2, "step": "skip_waypoint"}))
+                self._retry_at = obs.t
+            elif want == 3:
+                self.mode = HomeMode(reason="hold")
+                acts.append(EventAction({"kind": "give_up", "step": "return_home"},
+                                        "splinegon: giving up, going home", SEV_WARNING))
+                return acts + self._request(obs, "home", "give_up")
+        if self._path_check_due(obs) and not self._path_clear(obs):
+            return acts + self._request(obs, "hold", "map_changed")
+        if self._retry_at is None or obs.t >= self._retry_at:
+            self._retry_at = None
+            if self.next_wp >= len(self.route):
+                self.mode = DoneMode()
+                return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)]
+            acts += self._request(obs, "route", "retry", wide=mode.level >= 1)
+        return acts
+
+    def _enter_hold(self, obs: Observation, reason: str, acts: list) -> None:
+        """No safe path: keep a looping orbit if one is flown, else ask for a loiter."""
+        lap_s = math.inf
+        if self.flown is not None and self.flown.kind in ("orbit", "hold"):
+            lap_s = self._lap_s(self.flown, obs)
+        since = self.mode.since if isinstance(self.mode, HoldMode) else obs.t
+        level = self.mode.level if isinstance(self.mode, HoldMode) else 0
+        self.mode = HoldMode(since=since, reason=reason, lap_s=lap_s, level=level)
+        self._retry_at = obs.t + self.cfg.retry_s
+        if self.flown is None or self.flown.kind not in ("orbit", "hold"):
+            self.counts["holds"] += 1
+            acts += self._request(obs, "hold", reason)
+
+    # -- requests and outcomes ----------------------------------------------------------
+
+    def _request(self, obs: Observation, kind: str, reason: str, targets=(), wide: bool = False) -> list:
+        acts: list = []
+        obstacles = [o for o in obs.obstacles if len(o.ring) >= 3]
+        if kind in ("route", "home"):
+            self._place_waypoints(obstacles, acts)
+            if kind == "route":
+                wps, _idx = self.pending_waypoints()
+                if len(wps) == 0:
+                    self.mode = DoneMode()
+                    return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)]
+            else:
+                wps = np.array([self.home], float)
+        else:
+            wps = np.zeros((0, 2))
+        self._seq += 1
+        self.counts["plans"] += 1
+        lo, hi = self.cfg.orbit_standoffs()
+        req = PlanRequest(
+            id=self._seq, kind=kind, start=self._projected_start(obs), waypoints=np.asarray(wps, float),
+            rings=tuple(np.asarray(o.ring, float) for o in obstacles), ids=tuple(o.id for o in obstacles),
+            extra=tuple(o.bound() for o in obstacles), radius=self.cfg.turn_radius,
+            margin=self.cfg.margin + self.cfg.tracking_allowance, sagitta=self.cfg.sagitta,
+            gate_margin=self.cfg.margin, targets=tuple(targets), standoffs=(lo, hi),
+            laser_range=self.cfg.laser_range, wide=wide, reason=reason)
+        self.pending = req
+        return acts + [PlanAction(req)]
+
+    def planned(self, result: PlanResult, obs: Observation) -> list:
+        """The outcome of a PlanAction; stale ones (superseded) are ignored."""
+        req = self.pending
+        if req is None or result.id != req.id or obs.pose is None:
+            return []
+        obs = self.view(obs)
+        self.pending = None
+        self.t = obs.t
+        acts: list = []
+        if not result.ok:
+            return self._failed(req, result, obs)
+        if result.dropped and req.kind == "route":
+            _wps, idx = self.pending_waypoints()
+            for k in result.dropped:
+                if 0 <= k < len(idx):
+                    self.wp_state[idx[k]] = "dropped"
+                    acts.append(EventAction({"kind": "waypoint_dropped", "index": idx[k],
+                                             "why": "within the margin of an obstacle"}))
+        mission = result.mission
+        if mission.meta.get("unseen") and req.kind == "orbit":
+            acts.append(EventAction({"kind": "inlet_unseen", "obstacle_ids": list(req.targets)},
+                                    "splinegon: part of the boundary is beyond the laser", SEV_WARNING))
+        verdict = self.check(mission, obs)
+        if not verdict.ok:
+            self.counts["refused"] += 1
+            self._refusals += 1
+            self.last_refusal = (mission, obs)
+            acts.append(EventAction({"kind": "upload_refused", "plan": req.kind, "reason": req.reason,
+                                     **verdict.as_event()},
+                                    "splinegon: unsafe plan refused", SEV_WARNING))
+            if self._refusals <= self.cfg.max_refusals:
+                return acts + self._request(obs, req.kind, "refused", targets=req.targets, wide=req.wide)
+            self._refusals = 0
+            if req.kind == "hold":
+                return acts          # keep flying what was checked before
+            self._enter_hold(obs, "refused", acts)
+            return acts
+        self._refusals = 0
+        self.uploading = mission
+        return acts + [UploadAction(mission)]
+
+    def check(self, mission: MissionPlan, obs: Observation, viewed: bool = True):
+        """The gate for ``mission`` as flown from where the vehicle is now and from its planned start."""
+        if not viewed:
+            obs = self.view(obs)
+        flown = mission.flown()
+        here = np.vstack([np.asarray(obs.pose[:2], float)[None, :], flown[1:]]) if len(flown) > 1 else flown
+        v1 = gate(flown, obs.obstacles, self.cfg.margin)
+        if not v1.ok:
+            return v1
+        return gate(here, obs.obstacles, self.cfg.margin)
+
+    def _failed(self, req: PlanRequest, result: PlanResult, obs: Observation) -> list:
+        self.counts["no_safe_path"] += 1
+        acts = [EventAction({"kind": "no_safe_path", "plan": req.kind, "reason": result.error,
+                             "details": result.details}, "splinegon: no safe path", SEV_WARNING)]
+        if req.kind == "orbit":
+            nb = result.details.get("neighbour_id")
+            if nb is not None and int(nb) not in req.targets and len(req.targets) < 3:
+                targets = tuple(req.targets) + (int(nb),)
+                acts.append(EventAction({"kind": "orbit_joint", "obstacle_ids": list(targets)}))
+                return acts + self._request(obs, "orbit", "joint", targets=targets)
+            key = tuple(sorted(req.targets))
+            self._orbit_tries[key] = self._orbit_tries.get(key, 0) + 1
+            if "entry" in result.error and self._orbit_tries[key] < ORBIT_TRIES:
+                # too close to turn onto the lap from here: loiter clear, then again
+                self._enter_hold(obs, result.error, acts)
+                return acts
+            self.orbit_done.update(req.targets)
+            acts.append(EventAction({"kind": "orbit_impossible", "obstacle_ids": list(req.targets),
+                                     "reason": result.error},
+                                    "splinegon: cannot circle obstacle", SEV_WARNING))
+            if isinstance(self.mode, OrbitMode):
+                # the lap being flown was checked; leave it for the route
+                self.mode = RejoinMode(targets=tuple(req.targets), junction=0)
+            return acts + self._request(obs, "route", "orbit_impossible")
+        if req.kind == "hold":
+            # nothing better: the current mission stays (it passed the gate once)
+            self._retry_at = obs.t + self.cfg.retry_s
+            if not isinstance(self.mode, HoldMode):
+                self.mode = HoldMode(since=obs.t, reason=result.error, lap_s=math.inf)
+            return acts
+        if req.kind == "home":
+            acts.append(EventAction({"kind": "give_up", "step": "rtl"}, "splinegon: RTL", SEV_WARNING))
+            self.mode = PausedMode(autopilot_mode="RTL")
+            return acts + [CommandAction("rtl")]
+        self._enter_hold(obs, result.error, acts)
+        return acts
+
+    def uploaded(self, mission: MissionPlan, ok: bool, obs: Observation) -> list:
+        """The outcome of an UploadAction."""
+        acts: list = []
+        if self.uploading is mission:
+            self.uploading = None
+        evading, self._evading = self._evading, False
+        if not ok:
+            # the old mission stays on the autopilot: plan again shortly
+            self._retry_at = obs.t + 0.5
+            if self.flown is None:
+                self._invalid_reason = "upload_failed"
+            elif isinstance(self.mode, OrbitMode):
+                self._last_orbit_check = -math.inf
+            self._last_path_check = -math.inf
+            return acts
+        self.flown = mission
+        if evading:
+            # the mode stands; its own plan starts from the evasion loiter
+            self._retry_at = obs.t
+            self._last_orbit_check = -math.inf
+            self._last_path_check = obs.t
+            return acts
+        kind = mission.kind
+        mode = self.mode
+        if kind == "orbit":
+            self.counts["orbits"] += 1
+            lap_s = self._lap_s(mission, obs)
+            if isinstance(mode, OrbitMode) and set(mode.targets) <= set(mission.targets):
+                self.mode = replace(mode, targets=mission.targets, lap_s=lap_s)
+            else:
+                self.mode = OrbitMode(targets=mission.targets, since=obs.t, lap_s=lap_s)
+            self._last_orbit_check = obs.t
+        elif kind == "route":
+            if isinstance(mode, RejoinMode):
+                acts.append(EventAction({"kind": "rejoin_route", "obstacle_ids": list(mode.targets)}))
+            elif isinstance(mode, HoldMode):
+                acts.append(EventAction({"kind": "hold_released", "level": mode.level}))
+            if not isinstance(mode, (DoneMode, PausedMode, HomeMode)):
+                self.mode = RouteMode()
+        elif kind == "hold":
+            lap_s = self._lap_s(mission, obs)
+            if isinstance(mode, HoldMode):
+                self.mode = replace(mode, lap_s=lap_s)
+            elif not isinstance(mode, (DoneMode, PausedMode, HomeMode)):
+                self.mode = HoldMode(since=obs.t, reason=mission.reason, lap_s=lap_s)
+        self._last_path_check = obs.t
+        return acts
+
+    # -- geometry --------------------------------------------------------------------------
+
+    def _lap_s(self, mission: MissionPlan, obs: Observation) -> float:
+        v = max(obs.speed, 5.0)
+        if mission.kind == "orbit":
+            return float(mission.meta.get("lap_m", 0.0)) / v or math.inf
+        if mission.loiter is not None:
+            return 2 * math.pi * mission.loiter.radius / v
+        return math.inf
+
+    def _path_check_due(self, obs: Observation) -> bool:
+        if obs.t - self._last_path_check < self.cfg.path_check_period_s:
+            return False
+        self._last_path_check = obs.t
+        return self.flown is not None
+
+    def _remaining(self, obs: Observation) -> np.ndarray:
+        """The flown mission from the vehicle on (M, 2): its position, then the path."""
+        path = self.flown.flown()
+        k, _s, _d = _nearest_on(path, obs.pose[:2])
+        return np.vstack([np.asarray(obs.pose[:2], float)[None, :], path[k + 1:]])
+
+    def _path_clear(self, obs: Observation) -> bool:
+        if self.flown is None:
+            return True
+        return gate(self._remaining(obs), obs.obstacles, self.cfg.margin).ok
+
+    def _projected_start(self, obs: Observation, lead: float | None = None) -> tuple:
+        """Where the vehicle will be when a plan made now lands (x, y, heading):
+        along the flown mission when it follows one, else along its velocity."""
+        if lead is None:
+            lead = min(self.cfg.plan_lead_max_s, max(self.cfg.plan_lead_s, 1.2 * obs.latency_s))
+        x, y, h = float(obs.pose[0]), float(obs.pose[1]), float(obs.pose[2])
+        dist = max(obs.speed, 1.0) * lead
+        if self.flown is not None:
+            path = self.flown.flown()
+            if len(path) >= 2:
+                k, s, d = _nearest_on(path, (x, y))
+                if d < ON_PATH_RADII * self.cfg.turn_radius:
+                    return _walk(path, k, s, dist)
+        vx, vy = obs.velocity
+        return (x + vx * lead, y + vy * lead, h)
+
+    def _place_waypoints(self, obstacles, acts: list) -> None:
+        """Move each pending waypoint that lies within the planning margin of an
+        obstacle to the nearest point clear of all of them, or drop it."""
+        need = self.cfg.margin + self.cfg.tracking_allowance
+        polys = [(o, _polygon(o.ring).buffer(need + o.bound(), quad_segs=8)) for o in obstacles]
+        from shapely.geometry import Point
+
+        for i, s in enumerate(self.wp_state):
+            if s != "pending":
+                continue
+            p = Point(*self.route[i])
+            hits = [g for _o, g in polys if g.contains(p)]
+            if not hits:
+                if self.wp_moved[i] is not None:
+                    self.targets[i] = self.route[i]
+                    self.wp_moved[i] = None
+                continue
+            from shapely.ops import unary_union
+
+            blocked = unary_union([g for _o, g in polys])
+            edge = blocked.buffer(1.0, quad_segs=8)
+            geoms = [edge] if edge.geom_type == "Polygon" else list(edge.geoms)
+            best = None
+            for g in geoms:
+                q = g.exterior.interpolate(g.exterior.project(p))
+                dd = p.distance(q)
+                if not blocked.contains(q) and (best is None or dd < best[0]):
+                    best = (dd, q)
+            if best is None or best[0] > 3 * need + max(o.bound() for o in obstacles):
+                self.wp_state[i] = "dropped"
+                acts.append(EventAction({"kind": "waypoint_dropped", "index": i,
+                                         "why": "inside an obstacle, no safe point near"},
+                                        f"splinegon: waypoint {i} dropped", SEV_WARNING))
+                continue
+            q = np.array([best[1].x, best[1].y])
+            old = self.wp_moved[i]
+            self.targets[i] = q
+            self.wp_moved[i] = q
+            if old is None or float(np.hypot(*(q - old))) > MOVE_REPORT_M:
+                acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
+                                         "by_m": round(float(best[0]), 1)},
+                                        f"splinegon: waypoint {i} moved", SEV_NOTICE))
+
+
+def _nearest_on(path: np.ndarray, p) -> tuple[int, float, float]:
+    """(segment index k, fraction s along it, distance m) of the point of the
+    polyline ``path`` nearest ``p``."""
+    a = path[:-1]
+    b = path[1:]
+    ab = b - a
+    L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    s = np.clip(np.einsum("ij,ij->i", np.asarray(p, float)[None, :] - a, ab) / L2, 0.0, 1.0)
+    q = a + s[:, None] * ab
+    d = np.hypot(q[:, 0] - p[0], q[:, 1] - p[1])
+    k = int(np.argmin(d))
+    return k, float(s[k]), float(d[k])
+
+
+def _walk(path: np.ndarray, k: int, s: float, dist: float) -> tuple:
+    """The pose ``dist`` m along ``path`` from fraction ``s`` of segment ``k``."""
+    x0 = path[k] + s * (path[k + 1] - path[k])
+    left = float(dist)
+    i = k
+    cur = x0
+    while True:
+        seg = path[i + 1] - cur
+        L = float(np.hypot(*seg))
+        d = path[i + 1] - path[i]
+        h = math.atan2(d[1], d[0])
+        if L >= left or i + 2 >= len(path):
+            f = min(1.0, left / L) if L > 1e-9 else 0.0
+            q = cur + f * seg
+            return (float(q[0]), float(q[1]), h)
+        left -= L
+        cur = path[i + 1]
+        i += 1

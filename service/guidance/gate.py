@@ -1,0 +1,111 @@
+"""One safety gate before every upload: the path from where the vehicle will be
+against every mapped obstacle, open or closed, with its bound.
+
+ENU metres. Pure (shapely).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["GateResult", "gate", "clearances", "first_conflict"]
+
+#: the chords between sampled points cut inside the planned arcs by up to the
+#: sampling sagitta; the gate tolerates that much less than the margin (m)
+CHORD_TOLERANCE_M = 2.5
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """``ok`` when the path keeps ``margin`` + each obstacle's bound; ``clearance_m``
+    the least clearance found beyond the bound, ``obstacle_id`` where."""
+
+    ok: bool
+    clearance_m: float
+    obstacle_id: int | None = None
+    #: the path's row (M, 2) from which the worst leg starts
+    leg: int | None = None
+
+    def as_event(self) -> dict:
+        return {"clearance_m": round(float(self.clearance_m), 2), "obstacle_id": self.obstacle_id, "leg": self.leg}
+
+
+def _polygon(ring):
+    """The area a ring encloses, valid (a self-crossing ring of an open track
+    becomes every polygon it makes; lines it leaves over are dropped)."""
+    import shapely
+    from shapely.geometry import Polygon
+
+    poly = Polygon(np.asarray(ring, float))
+    if not poly.is_valid:
+        poly = shapely.make_valid(poly)
+        parts = [g for g in getattr(poly, "geoms", [poly]) if g.geom_type in ("Polygon", "MultiPolygon")]
+        poly = shapely.unary_union(parts) if parts else poly
+    return poly
+
+
+def clearances(path_xy, obstacles) -> list[tuple[int, float]]:
+    """(obstacle id, distance m from the polyline ``path_xy`` (M, 2) to the
+    obstacle's ring, 0 inside or crossing, less its bound) for each obstacle."""
+    from shapely.geometry import LineString, Point
+
+    pts = np.asarray(path_xy, float).reshape(-1, 2)
+    geom = LineString(pts) if len(pts) >= 2 else Point(pts[0])
+    out = []
+    for o in obstacles:
+        ring = np.asarray(o.ring, float).reshape(-1, 2)
+        if len(ring) < 3:
+            continue
+        out.append((o.id, float(geom.distance(_polygon(ring))) - o.bound()))
+    return out
+
+
+def gate(path_xy, obstacles, margin: float, tolerance: float = CHORD_TOLERANCE_M) -> GateResult:
+    """Check a path (M, 2) ENU m against every obstacle (``MapObstacle``).
+
+    The path is what the autopilot flies: straight chords from the vehicle's
+    position through each waypoint. It passes when every obstacle's ring,
+    grown by its bound, stays at least ``margin - tolerance`` away.
+    """
+    worst = (math.inf, None)
+    for oid, d in clearances(path_xy, obstacles):
+        if d < worst[0]:
+            worst = (d, oid)
+    ok = worst[0] >= float(margin) - tolerance
+    leg = None
+    if not ok:
+        from shapely.geometry import LineString
+
+        pts = np.asarray(path_xy, float).reshape(-1, 2)
+        ring = next(o.ring for o in obstacles if o.id == worst[1])
+        poly = _polygon(ring)
+        ds = [LineString(pts[i:i + 2]).distance(poly) for i in range(len(pts) - 1)]
+        leg = int(np.argmin(ds)) if ds else 0
+    return GateResult(ok=ok, clearance_m=worst[0], obstacle_id=worst[1], leg=leg)
+
+
+def first_conflict(path_xy, obstacles, margin: float, tolerance: float = CHORD_TOLERANCE_M) -> float:
+    """Distance (m) along the polyline ``path_xy`` to the start of its first leg
+    that comes within ``margin - tolerance`` of an obstacle grown by its bound;
+    inf when none does."""
+    from shapely.geometry import LineString, Point
+
+    pts = np.asarray(path_xy, float).reshape(-1, 2)
+    polys = [(_polygon(o.ring), o.bound()) for o in obstacles if len(np.asarray(o.ring).reshape(-1, 2)) >= 3]
+    need = float(margin) - tolerance
+    s = 0.0
+    for i in range(len(pts) - 1):
+        leg = LineString(pts[i:i + 2])
+        hit = math.inf
+        for p, b in polys:
+            if leg.distance(p) - b < need:
+                zone = p.buffer(max(need + b, 0.0), quad_segs=8).intersection(leg)
+                cs = [c for g in getattr(zone, "geoms", [zone]) for c in getattr(g, "coords", [])]
+                hit = min([hit] + [leg.project(Point(c)) for c in cs]) if cs else min(hit, 0.0)
+        if math.isfinite(hit):
+            return s + hit
+        s += float(np.hypot(*(pts[i + 1] - pts[i])))
+    return math.inf

@@ -1,0 +1,231 @@
+"""Planning jobs for guidance: one pure function, :func:`solve`, run off the
+telemetry loop (a worker process in the service, inline in tests).
+
+Every job plans against each mapped obstacle grown by its bound (``extra``)
+with the planning margin (margin + tracking allowance), samples the result
+into waypoints (sagitta-bounded chords) and says how the mission ends: an
+orbit loops its lap (DO_JUMP), a route or a hold ends on a loiter circle that
+keeps the margin, so the autopilot never runs off the end of a mission.
+
+ENU metres, radians CCW from east.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from service.planning.avoid import PADS, NoSafePath, plan_safe_path
+from service.planning.circumnav import orbit
+from service.planning.mission import sample_route
+from service.planning.route import Route
+
+from .gate import _polygon
+from .types import Loiter, MissionPlan, PlanRequest, PlanResult
+
+__all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", "HOLD_RADIUS_FACTOR"]
+
+#: loiter circles (route end, hold) have this many planning turn radii
+HOLD_RADIUS_FACTOR = 1.2
+#: "wider options" after a hold: bypasses further out than the usual pads
+WIDE_PADS = PADS + (2.5, 4.0)
+#: orbit curve points are this many turn radii apart (the mission sampling
+#: merges them again; fewer legs plan faster)
+ORBIT_SPACING_RADII = 2.5
+#: a start closer than the margin (it happens on an orbit at the least standoff)
+#: is planned from with the margin it has, less this (m), never below the gate's
+START_SLACK_M = 1.0
+
+
+def grown_rings(rings, extra) -> list[np.ndarray]:
+    """Each ring (N, 2) grown outward by its ``extra`` m (its bound)."""
+    out = []
+    for ring, e in zip(rings, extra):
+        ring = np.asarray(ring, float).reshape(-1, 2)
+        if e > 0 and len(ring) >= 3:
+            g = _polygon(ring).buffer(float(e), quad_segs=8)
+            if g.geom_type != "Polygon":
+                g = max(g.geoms, key=lambda p: p.area)
+            ring = np.asarray(g.exterior.coords)[:-1]
+        out.append(ring)
+    return out
+
+
+def _details(exc: NoSafePath) -> dict:
+    return {k: (float(v) if isinstance(v, (int, float, np.floating, np.integer)) else str(v))
+            for k, v in (exc.details or {}).items() if isinstance(v, (int, float, str, np.floating, np.integer))}
+
+
+def solve(req: PlanRequest) -> PlanResult:
+    """Run one planning job; a NoSafePath becomes a result with ``error``."""
+    try:
+        if req.kind in ("route", "home"):
+            return _route(req)
+        if req.kind == "orbit":
+            return _orbit(req)
+        if req.kind == "hold":
+            return _hold(req)
+        raise ValueError(f"unknown plan kind {req.kind!r}")
+    except NoSafePath as exc:
+        return PlanResult(req.id, req.kind, error=exc.reason, details=_details(exc))
+
+
+def _start_margin(start, rings, margin: float, floor: float) -> float:
+    """The planning margin usable from ``start``: ``margin``, or what the start
+    has less START_SLACK_M when it is closer (never under ``floor``)."""
+    from shapely.geometry import Point
+
+    p = Point(start[0], start[1])
+    have = min((p.distance(_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
+    if have >= margin:
+        return margin
+    return max(floor, have - START_SLACK_M)
+
+
+def _route(req: PlanRequest) -> PlanResult:
+    rings = grown_rings(req.rings, req.extra)
+    margin = _start_margin(req.start, rings, req.margin, req.gate_margin)
+    route = plan_safe_path(req.start, np.asarray(req.waypoints, float), rings, req.radius, margin,
+                           pads=WIDE_PADS if req.wide else PADS, drop_blocked_waypoints=True)
+    pts = np.asarray(sample_route(route, sagitta_tol=req.sagitta).points, float)
+    loiter = end_loiter(pts, rings, req.radius, req.gate_margin)
+    dropped = tuple(int(i) for i in (route.meta.get("dropped") or ()))
+    meta = {"length_m": float(route.length), "clearance_m": float(route.meta.get("clearance_m", math.inf)),
+            "margin_m": float(margin)}
+    return PlanResult(req.id, req.kind, MissionPlan(points=pts, loiter=loiter, kind=req.kind, reason=req.reason,
+                                                    meta=meta), dropped=dropped)
+
+
+def _sampled(paths, start, sagitta) -> np.ndarray:
+    r = Route(paths=list(paths), poses=np.array([start, paths[-1].goal], float))
+    return np.asarray(sample_route(r, sagitta_tol=sagitta).points, float)
+
+
+def _orbit(req: PlanRequest) -> PlanResult:
+    """A lap round the targets (one ring: their union's hull when several), at
+    the largest standoff in ``req.standoffs`` that keeps the whole boundary in
+    laser range; with none, the least, and the boundary beyond the laser's
+    reach said so (``meta["unseen"]``)."""
+    import shapely
+
+    tset = set(req.targets)
+    tr = [np.asarray(r, float) for r, i in zip(req.rings, req.ids) if i in tset]
+    others = grown_rings([r for r, i in zip(req.rings, req.ids) if i not in tset],
+                         [e for e, i in zip(req.extra, req.ids) if i not in tset])
+    if not tr:
+        raise NoSafePath("no ring for the orbit's targets", targets=str(req.targets))
+    if len(tr) == 1:
+        ring = tr[0]
+    else:
+        hull = shapely.unary_union([_polygon(r) for r in tr]).convex_hull
+        ring = np.asarray(hull.exterior.coords)[:-1]
+    lo, hi = req.standoffs
+    # the sense the vehicle already turns in about the obstacle: one chain to
+    # plan instead of two (half the time), and no reversal at the entry
+    c = ring.mean(axis=0)
+    hx, hy = math.cos(req.start[2]), math.sin(req.start[2])
+    direction = 1 if hx * (c[1] - req.start[1]) - hy * (c[0] - req.start[0]) > 0 else -1
+    spacing = min(15.0, max(4.0, req.radius / ORBIT_SPACING_RADII))
+    tries = [(hi, req.laser_range), (0.5 * (lo + hi), req.laser_range), (lo, req.laser_range), (lo, math.inf)]
+    # from a start inside the margin (an evasion loiter near the obstacle) the
+    # entry is checked against what the start has
+    margin = _start_margin(req.start, [ring] + others, req.margin, req.gate_margin)
+    last = None
+    for standoff, lr in tries:
+        try:
+            orb = orbit(req.start, ring, req.radius, max(standoff, req.margin), lr, margin=margin,
+                        obstacles=others, direction=direction, spacing=spacing)
+            break
+        except NoSafePath as exc:
+            last = exc
+            if "laser range" not in exc.reason:
+                # a neighbour in the way: the core may orbit both together
+                if "obstacle" in exc.details:
+                    k = int(exc.details["obstacle"]) - 1  # prep index 0 is the target ring
+                    rest = [i for i in req.ids if i not in tset]
+                    if 0 <= k < len(rest):
+                        exc.details["neighbour_id"] = int(rest[k])
+                raise
+    else:
+        raise last
+    k = len(orb.curve)
+    entry, lap = orb.paths[0], orb.paths[1:1 + k]
+    pe = _sampled([entry], req.start, req.sagitta)
+    pl = _sampled(lap, tuple(lap[0].start), req.sagitta)
+    pts = np.vstack([pe, pl[1:]])
+    meta = {"lap_m": float(orb.lap_length), "standoff_m": float(orb.meta.get("standoff_m", standoff)),
+            "unseen": not math.isfinite(lr), "coverage_m": float(orb.coverage_range),
+            "curve": np.asarray(orb.curve, float)}
+    return PlanResult(req.id, req.kind, MissionPlan(points=pts, loop_from=len(pe), kind="orbit",
+                                                    reason=req.reason, targets=tuple(req.targets), meta=meta))
+
+
+def loiter_clear(lo: Loiter, rings, margin: float) -> bool:
+    """Whether the flown circle keeps ``margin`` from every ring (m)."""
+    from shapely.geometry import LineString
+
+    circle = LineString(lo.polyline(step=2.0))
+    return all(circle.distance(_polygon(r)) >= margin for r in rings if len(r) >= 3)
+
+
+def end_loiter(points, rings, radius: float, margin: float) -> Loiter | None:
+    """A loiter circle tangent to the path's last leg at its last point, on
+    whichever side keeps ``margin``; farther out along the normal if neither does."""
+    pts = np.asarray(points, float)
+    if len(pts) < 2:
+        return None
+    d = pts[-1] - pts[-2]
+    n = float(np.hypot(*d))
+    if n < 1e-9:
+        return None
+    u = d / n
+    left = np.array([-u[1], u[0]])
+    rad = HOLD_RADIUS_FACTOR * radius
+    for off in (rad, 2 * rad, 3 * rad):
+        for side, cw in ((left, False), (-left, True)):
+            lo = Loiter(tuple(pts[-1] + off * side), rad, cw)
+            if loiter_clear(lo, rings, margin):
+                return lo
+    return None
+
+
+def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
+    """A safe loiter of ``radius`` m near ``start`` (x, y, heading): the two
+    circles tangent to the heading at ``start`` first, then centres further
+    out in 16 directions, nearest first, each with a clear chord from
+    ``start`` to where it meets the circle."""
+    from shapely.geometry import LineString
+
+    x, y, h = (float(v) for v in start[:3])
+    rad = float(radius)
+    left = np.array([-math.sin(h), math.cos(h)])
+    cands = [(0.0, Loiter((x + rad * left[0], y + rad * left[1]), rad, False)),
+             (0.0, Loiter((x - rad * left[0], y - rad * left[1]), rad, True))]
+    for k in (2, 3, 4, 6):
+        for a in np.arange(16) * (2 * math.pi / 16):
+            c = (x + k * rad * math.cos(h + a), y + k * rad * math.sin(h + a))
+            # a centre to the left of the heading is circled counter-clockwise
+            cands.append((k * rad, Loiter(c, rad, bool(math.sin(a) < 0))))
+    cands.sort(key=lambda t: t[0])
+    polys = [_polygon(r) for r in rings if len(r) >= 3]
+    for _, lo in cands:
+        if not loiter_clear(lo, rings, margin):
+            continue
+        c = np.asarray(lo.center, float)
+        d = np.array([x, y]) - c
+        n = float(np.hypot(*d))
+        meet = c + (d / n * rad if n > 1e-9 else np.array([rad, 0.0]))
+        chord = LineString([(x, y), tuple(meet)]) if n > rad + 1e-6 else None
+        if chord is None or all(chord.distance(p) >= margin for p in polys):
+            return lo
+    return None
+
+
+def _hold(req: PlanRequest) -> PlanResult:
+    rings = grown_rings(req.rings, req.extra)
+    lo = hold_loiter(req.start, rings, req.loiter_radius or HOLD_RADIUS_FACTOR * req.radius, req.gate_margin)
+    if lo is None:
+        raise NoSafePath("no loiter circle near the vehicle keeps the margin")
+    pts = np.array([req.start[:2]], float)
+    return PlanResult(req.id, req.kind, MissionPlan(points=pts, loiter=lo, kind="hold", reason=req.reason))

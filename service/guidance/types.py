@@ -1,0 +1,313 @@
+"""The guidance core's vocabulary: what it is told, what it says, the modes.
+
+Frames and units throughout: ENU metres about the map origin, headings
+radians counter-clockwise from east, times sim seconds (the telemetry's own
+clock). Nothing here knows MAVLink, zenoh or the wall clock.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "MapObstacle", "Observation", "GuidanceConfig", "Loiter", "MissionPlan", "PlanRequest", "PlanResult",
+    "RouteMode", "OrbitMode", "RejoinMode", "HoldMode", "PausedMode", "DoneMode", "HomeMode", "Mode",
+    "PlanAction", "UploadAction", "CommandAction", "EventAction", "WAYPOINT_STATES",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class MapObstacle:
+    """One mapped obstacle as guidance sees it: ``ring`` (N, 2) ENU m, closed ring
+    (first point not repeated); ``bound_m`` the map's honest bound (m)."""
+
+    id: int
+    ring: np.ndarray
+    closed: bool
+    bound_m: float
+    coverage: float = 0.0
+
+    def bound(self) -> float:
+        """Clearance (m) the bound adds: a closed boundary's bound; an open one's
+        is the chord across its unseen side, which the laser sees before the
+        vehicle gets there (the orbit re-plans as it grows), so 0 here."""
+        b = float(self.bound_m)
+        return b if self.closed and math.isfinite(b) else 0.0
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What guidance knows at sim time ``t``.
+
+    ``pose`` (x, y, heading) or None before the first fix; ``velocity`` (vx, vy)
+    m/s; ``autopilot_mode`` a mode name ("AUTO", "RTL", "MANUAL", ...) or None
+    when unknown; ``armed``; ``mission_current`` the autopilot's current item
+    (our numbering: 0 is the first uploaded waypoint) or None; ``latency_s``
+    the sim seconds a plan plus its upload has recently taken.
+    """
+
+    t: float
+    pose: tuple | None
+    velocity: tuple = (0.0, 0.0)
+    obstacles: tuple = ()
+    autopilot_mode: str | None = None
+    armed: bool = True
+    mission_current: int | None = None
+    latency_s: float = 0.0
+    link_ok: bool = True
+
+    @property
+    def speed(self) -> float:
+        return float(math.hypot(*self.velocity))
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """Distances m, times sim s."""
+
+    turn_radius: float = 60.0
+    margin: float = 20.0
+    standoff: float = 50.0
+    laser_range: float = 120.0
+    reach_radius: float = 40.0
+    sagitta: float = 2.0
+    #: what the autopilot's tracking of the sampled chords cuts off (m): planned
+    #: paths keep margin + this + the bound; the gate checks margin + the bound
+    tracking_allowance: float = 15.0
+    #: the orbit's standoff stays within this fraction of the laser range
+    laser_fraction: float = 0.6
+    #: the plan starts where the vehicle will be after this (or the measured latency)
+    plan_lead_s: float = 1.5
+    plan_lead_max_s: float = 15.0
+    #: sim s the vehicle orbits on after the boundary closed
+    orbit_after_close_s: float = 15.0
+    #: laps round one obstacle before closing it is given up
+    max_laps: float = 3.0
+    #: sim s between checks of the flown path against the growing map
+    path_check_period_s: float = 1.0
+    orbit_check_period_s: float = 1.5
+    #: sim s between two plans after no safe path
+    retry_s: float = 3.0
+    #: hold escalation, in laps of the hold circle: wider options, skip the next
+    #: waypoint, go home
+    hold_wide_laps: float = 1.0
+    hold_skip_laps: float = 2.0
+    hold_home_laps: float = 4.0
+    #: a plan refused by the gate is re-planned at most this often before holding
+    max_refusals: int = 3
+
+    def orbit_standoffs(self) -> tuple[float, float]:
+        """(least, wanted) orbit standoff, m: at least margin + tracking
+        allowance; ``standoff`` where that is within ``laser_fraction`` of the
+        laser range (the laser's error across the boundary grows with range)."""
+        lo = self.margin + self.tracking_allowance
+        return lo, max(lo, min(self.standoff, self.laser_fraction * self.laser_range))
+
+
+@dataclass(frozen=True)
+class Loiter:
+    """A loiter circle: centre (x, y) ENU m, radius m, clockwise or not."""
+
+    center: tuple
+    radius: float
+    clockwise: bool
+
+    def polyline(self, step: float = 5.0) -> np.ndarray:
+        n = max(24, int(math.ceil(2 * math.pi * self.radius / step)))
+        a = np.linspace(0.0, 2 * math.pi, n + 1)
+        return np.column_stack([self.center[0] + self.radius * np.cos(a), self.center[1] + self.radius * np.sin(a)])
+
+
+@dataclass(frozen=True, eq=False)
+class MissionPlan:
+    """A mission in ENU: ``points`` (M, 2), row 0 the planned start (where the
+    vehicle will be when it lands; not uploaded), rows 1.. the waypoints.
+    ``loop_from``: after the last waypoint the mission jumps back to waypoint
+    row ``loop_from`` (an orbit's lap; None: no loop); ``loiter``: a circle
+    flown at the end (None: the mission just ends).
+    """
+
+    points: np.ndarray
+    loop_from: int | None = None
+    loiter: Loiter | None = None
+    kind: str = "route"
+    reason: str = ""
+    targets: tuple = ()
+    meta: dict = field(default_factory=dict)
+
+    def flown(self) -> np.ndarray:
+        """The polyline the vehicle flies (M', 2): start, waypoints, the loop's
+        lap once more, the loiter circle (entered at its nearest point)."""
+        pts = np.asarray(self.points, float)
+        parts = [pts]
+        if self.loop_from is not None and 1 <= self.loop_from < len(pts):
+            parts.append(pts[self.loop_from:])
+        elif self.loiter is not None:
+            circle = self.loiter.polyline()
+            end = pts[-1]
+            k = int(np.argmin(np.hypot(circle[:, 0] - end[0], circle[:, 1] - end[1])))
+            parts.append(np.roll(circle[:-1], -k, axis=0))
+        return np.vstack(parts)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanRequest:
+    """One planning job for :func:`service.guidance.solve.solve` (pure, picklable).
+
+    ``kind``: "route" (through ``waypoints``), "orbit" (round the obstacles
+    ``targets``), "hold" (a safe loiter near ``start``), "home" (to
+    ``waypoints[0]``). ``rings``/``ids``/``extra`` every mapped obstacle: its
+    ring, its id and the clearance (m) it needs beyond ``margin`` (its bound).
+    ``margin``: the planning margin (m, with the tracking allowance);
+    ``gate_margin``: the margin the gate will check (m).
+    """
+
+    id: int
+    kind: str
+    start: tuple
+    waypoints: np.ndarray
+    rings: tuple
+    ids: tuple
+    extra: tuple
+    radius: float
+    margin: float
+    sagitta: float
+    gate_margin: float = 0.0
+    targets: tuple = ()
+    standoffs: tuple = (50.0, 50.0)
+    laser_range: float = 120.0
+    wide: bool = False
+    reason: str = ""
+    #: radius (m) of a hold's loiter; 0: HOLD_RADIUS_FACTOR turn radii
+    loiter_radius: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """What :func:`solve` found: a ``mission``, or ``error`` with ``details``."""
+
+    id: int
+    kind: str
+    mission: MissionPlan | None = None
+    error: str = ""
+    details: dict = field(default_factory=dict)
+    dropped: tuple = ()
+
+    @property
+    def ok(self) -> bool:
+        return self.mission is not None
+
+
+# -- the modes (paper section II: follow the route, circle what is found, rejoin) --
+
+@dataclass(frozen=True)
+class RouteMode:
+    """Following the route (through the remaining waypoints)."""
+
+    name: str = "route"
+
+
+@dataclass(frozen=True)
+class OrbitMode:
+    """Circumnavigating ``targets`` (obstacle ids) since ``since``; ``lap_s`` the
+    sim s one lap takes; ``closed_at`` when every target closed."""
+
+    targets: tuple
+    since: float
+    lap_s: float = math.inf
+    closed_at: float | None = None
+    name: str = "orbit"
+
+
+@dataclass(frozen=True)
+class RejoinMode:
+    """Leaving an orbit of ``targets``: the mission flies on round it to the
+    rejoin point, then the route; back to RouteMode once past ``junction``
+    (the mission's waypoint row where the orbit ends)."""
+
+    targets: tuple
+    junction: int
+    name: str = "rejoin"
+
+
+@dataclass(frozen=True)
+class HoldMode:
+    """No safe path: loitering clear of everything since ``since``; ``level``
+    counts escalations (0 retry, 1 wider options, 2 a waypoint skipped, 3 home)."""
+
+    since: float
+    reason: str
+    lap_s: float = math.inf
+    level: int = 0
+    name: str = "hold"
+
+
+@dataclass(frozen=True)
+class PausedMode:
+    """The autopilot left AUTO by itself or by a pilot: guidance does not steer."""
+
+    autopilot_mode: str
+    resume: object = None
+    name: str = "paused"
+
+
+@dataclass(frozen=True)
+class HomeMode:
+    """Gave up on the route: going home (the map origin)."""
+
+    reason: str
+    name: str = "home"
+
+
+@dataclass(frozen=True)
+class DoneMode:
+    """Every reachable waypoint reached."""
+
+    name: str = "done"
+
+
+Mode = RouteMode | OrbitMode | RejoinMode | HoldMode | PausedMode | HomeMode | DoneMode
+
+#: a route waypoint's state in the summary
+WAYPOINT_STATES = ("pending", "reached", "moved", "dropped")
+
+
+# -- what guidance asks the shell to do --
+
+@dataclass(frozen=True, eq=False)
+class PlanAction:
+    """Run ``solve(request)`` (off the telemetry loop) and hand the result to ``Guidance.planned``."""
+
+    request: PlanRequest
+
+
+@dataclass(frozen=True, eq=False)
+class UploadAction:
+    """Upload ``mission`` (checked by the gate) and make its first waypoint current;
+    report the outcome to ``Guidance.uploaded``."""
+
+    mission: MissionPlan
+
+
+@dataclass(frozen=True)
+class CommandAction:
+    """An autopilot command by name: "rtl"."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class EventAction:
+    """An event for the bus and the summary: ``{"kind": ..., ...}`` (``t`` added by the core)."""
+
+    event: dict
+    text: str | None = None
+    severity: int = 6
+
+
+def replace(obj, **kw):
+    return dataclasses.replace(obj, **kw)

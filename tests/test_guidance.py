@@ -1,0 +1,275 @@
+"""The guidance core, driven through every transition with synthetic maps and
+poses: no MAVLink, no subprocess, no sleeps. Planning runs inline (solve)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.guidance import (CommandAction, DoneMode, EventAction, Guidance, GuidanceConfig, HoldMode, HomeMode,
+                              MapObstacle, MissionPlan, Observation, OrbitMode, PausedMode, PlanAction,
+                              PlanResult, RejoinMode, RouteMode, UploadAction, gate, solve)
+from service.guidance.core import _nearest_on, _walk
+
+CFG = GuidanceConfig(turn_radius=40.0, margin=20.0, standoff=50.0, laser_range=120.0)
+ROUTE = np.array([[0.0, 800.0], [600.0, 800.0]])
+
+
+def circle(cx, cy, r, n=180):
+    a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+    return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)])
+
+
+def obst(i, ring, closed=False, bound=1.0):
+    return MapObstacle(id=i, ring=ring, closed=closed, bound_m=bound, coverage=1.0 if closed else 0.5)
+
+
+def obs(t, pose=(0.0, 0.0, math.pi / 2), obstacles=(), mode="AUTO", speed=18.0):
+    v = (speed * math.cos(pose[2]), speed * math.sin(pose[2]))
+    return Observation(t=t, pose=pose, velocity=v, obstacles=tuple(obstacles), autopilot_mode=mode)
+
+
+def kinds(acts, cls=EventAction):
+    return [a.event["kind"] for a in acts if isinstance(a, cls)]
+
+
+def plans(acts):
+    return [a.request for a in acts if isinstance(a, PlanAction)]
+
+
+def uploads(acts):
+    return [a.mission for a in acts if isinstance(a, UploadAction)]
+
+
+def fly(g, o, acts):
+    """Solve every plan inline and confirm every upload; returns all actions seen."""
+    seen = list(acts)
+    todo = list(acts)
+    while todo:
+        a = todo.pop(0)
+        if isinstance(a, PlanAction):
+            more = g.planned(solve(a.request), o)
+        elif isinstance(a, UploadAction):
+            more = g.uploaded(a.mission, True, o)
+        else:
+            more = []
+        seen += more
+        todo += more
+    return seen
+
+
+def test_start_plans_the_route_and_uploads_a_checked_mission():
+    g = Guidance(CFG, ROUTE)
+    o = obs(0.0)
+    acts = g.tick(o)
+    (req,) = plans(acts)
+    assert req.kind == "route" and req.reason == "start"
+    seen = fly(g, o, acts)
+    (m,) = uploads(seen)
+    assert m.kind == "route" and m.loiter is not None      # never runs off the mission's end
+    assert isinstance(g.mode, RouteMode) and g.flown is m
+
+
+def test_an_obstacle_found_across_the_path_is_evaded_at_once():
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    ob = obst(1, circle(0.0, 400.0, 60.0), closed=False)
+    o = obs(10.0, pose=(0.0, 250.0, math.pi / 2), obstacles=[ob])
+    acts = g.tick(o)
+    assert "evade" in kinds(acts) and plans(acts) == []      # no wait for the worker
+    (m,) = uploads(acts)
+    assert m.loiter is not None and gate(m.flown(), [ob], CFG.margin).ok
+    fly(g, o, acts)
+    assert isinstance(g.mode, RouteMode)                     # the mode stands
+    (req,) = plans(g.tick(obs(10.5, pose=(0.0, 255.0, math.pi / 2), obstacles=[ob])))
+    assert req.kind == "orbit"
+
+
+def test_found_obstacle_is_orbited_along_its_contour_then_rejoined():
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    ob = obst(1, circle(300.0, 400.0, 60.0), closed=False)   # beside the route, not across it
+    o = obs(10.0, pose=(150.0, 250.0, math.pi / 2), obstacles=[ob])
+    acts = g.tick(o)
+    (req,) = plans(acts)
+    assert req.kind == "orbit" and req.targets == (1,)
+    seen = fly(g, o, acts)
+    (m,) = uploads(seen)
+    assert m.loop_from is not None                          # the lap repeats (DO_JUMP)
+    assert isinstance(g.mode, OrbitMode) and g.mode.targets == (1,)
+    # the lap keeps at least margin + tracking from the ring, and at most 0.6 laser range
+    from shapely.geometry import LinearRing, Polygon
+
+    lap = LinearRing(m.points[m.loop_from - 1:])
+    assert lap.distance(Polygon(ob.ring)) >= CFG.margin + CFG.tracking_allowance - 3.0
+    # closed: keep orbiting for orbit_after_close_s, then rejoin
+    closed = obst(1, ob.ring, closed=True, bound=1.5)
+    on_lap = tuple(m.points[m.loop_from]) + (0.0,)
+    o2 = obs(20.0, pose=on_lap, obstacles=[closed])
+    assert plans(g.tick(o2)) == [] and g.mode.closed_at == 20.0
+    o3 = obs(20.0 + CFG.orbit_after_close_s + 0.1, pose=on_lap, obstacles=[closed])
+    acts = g.tick(o3)
+    assert isinstance(g.mode, RejoinMode) and [r.kind for r in plans(acts)] == ["route"]
+    seen = fly(g, o3, acts)
+    assert "rejoin_route" in kinds(seen) and isinstance(g.mode, RouteMode)
+    assert 1 in g.orbit_done
+
+
+def test_an_orbit_that_never_closes_is_abandoned_after_max_laps():
+    g = Guidance(CFG, ROUTE)
+    ob = obst(1, circle(300.0, 400.0, 60.0))
+    o = obs(0.0, pose=(150.0, 250.0, math.pi / 2), obstacles=[ob])
+    fly(g, o, g.tick(o))
+    assert isinstance(g.mode, OrbitMode)
+    late = obs(g.mode.since + CFG.max_laps * g.mode.lap_s + 1.0, pose=(150.0, 250.0, math.pi / 2), obstacles=[ob])
+    acts = g.tick(late)
+    assert "orbit_abandoned" in kinds(acts) and isinstance(g.mode, RejoinMode)
+
+
+def test_two_obstacles_too_close_for_a_lap_round_one_are_orbited_together():
+    g = Guidance(CFG, ROUTE)
+    a = obst(1, circle(300.0, 400.0, 50.0))
+    b = obst(2, circle(450.0, 400.0, 50.0), closed=True)   # 50 m gap: no lap between them
+    o = obs(0.0, pose=(150.0, 250.0, math.pi / 2), obstacles=[a, b])
+    seen = fly(g, o, g.tick(o))
+    assert "orbit_joint" in kinds(seen)
+    (m,) = uploads(seen)
+    assert m.kind == "orbit" and set(m.targets) == {1, 2}
+    assert gate(m.flown(), [a, b], CFG.margin).ok
+
+
+def test_a_refused_upload_is_never_handed_out_and_is_reported():
+    g = Guidance(CFG, ROUTE)
+    o0 = obs(0.0)
+    acts = g.tick(o0)
+    (req,) = plans(acts)
+    # the map grew while planning: an obstacle now sits across the planned path
+    wall = obst(7, circle(0.0, 400.0, 80.0), closed=True)
+    o = obs(1.0, obstacles=[wall])
+    bad = PlanResult(req.id, "route", MissionPlan(points=np.array([[0.0, 0.0], [0.0, 800.0]]), kind="route"))
+    out = g.planned(bad, o)
+    assert "upload_refused" in kinds(out) and uploads(out) == []
+    assert [r.kind for r in plans(out)] == ["route"]           # planned again from now
+    # once too often: hold on a checked loiter
+    for _ in range(CFG.max_refusals):
+        (req,) = plans(out)
+        out = g.planned(PlanResult(req.id, "route", bad.mission), o)
+    assert isinstance(g.mode, HoldMode)
+    (hreq,) = plans(out)
+    assert hreq.kind == "hold"
+    seen = fly(g, o, out)
+    (m,) = uploads(seen)
+    assert m.loiter is not None and gate(m.flown(), [wall], CFG.margin).ok
+
+
+def test_no_safe_path_holds_and_escalates_to_home_and_rtl():
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    o = obs(5.0)
+    req = plans(g.tick(obs(5.0, obstacles=[obst(3, circle(300, 300, 10))])))  # nothing to orbit: closed below
+    g.pending = None
+    failing = obst(3, circle(300.0, 300.0, 10.0), closed=True)
+    g._retry_at = 0.0
+    acts = g.tick(obs(6.0, obstacles=[failing]))
+    (req,) = plans(acts)
+    out = g.planned(PlanResult(req.id, "route", error="no candidate route kept the margin"), o)
+    assert "no_safe_path" in kinds(out) and isinstance(g.mode, HoldMode)
+    fly(g, o, out)
+    lap = g.mode.lap_s
+    assert math.isfinite(lap)
+    ev = []
+    for laps in (1.1, 2.1, 4.1):
+        t = g.mode.since + laps * lap if isinstance(g.mode, HoldMode) else t + 1
+        a = g.tick(obs(t, obstacles=[failing]))
+        ev += kinds(a)
+        for r in plans(a):
+            if r.kind == "route":
+                a2 = g.planned(PlanResult(r.id, "route", error="no candidate route kept the margin"), obs(t))
+                ev += kinds(a2)
+                fly(g, obs(t), [x for x in a2 if not isinstance(x, EventAction)])
+    assert "hold_escalated" in ev and "waypoint_skipped" in ev and "give_up" in ev
+    assert isinstance(g.mode, HomeMode) or g.next_wp >= len(ROUTE)
+    assert g.wp_state[0] == "dropped"
+    # home fails too: RTL
+    g.mode = HomeMode(reason="test")
+    g.pending = None
+    g.flown = None
+    a = g.tick(obs(t + 10))
+    (r,) = plans(a)
+    out = g.planned(PlanResult(r.id, "home", error="nope"), obs(t + 10))
+    assert any(isinstance(x, CommandAction) and x.name == "rtl" for x in out)
+
+
+def test_a_waypoint_inside_an_obstacle_is_moved_clear_or_dropped():
+    route = np.array([[0.0, 400.0], [600.0, 800.0]])
+    g = Guidance(CFG, route)
+    ob = obst(1, circle(0.0, 400.0, 40.0), closed=True)
+    acts = g.tick(obs(0.0, pose=(0.0, -300.0, math.pi / 2), obstacles=[ob]))
+    assert "waypoint_moved" in kinds(acts)
+    q = g.targets[0]
+    need = CFG.margin + CFG.tracking_allowance + ob.bound()
+    assert math.hypot(q[0], q[1] - 400.0) >= 40.0 + need - 0.5
+    assert g.waypoint_report()[0]["moved"]
+    # a waypoint deep inside a huge obstacle, nothing safe near: dropped
+    g2 = Guidance(CFG, np.array([[0.0, 0.0], [2000.0, 0.0]]))
+    huge = obst(2, circle(0.0, 0.0, 900.0), closed=True)
+    acts = g2.tick(obs(0.0, pose=(1500.0, 0.0, 0.0), obstacles=[huge]))
+    assert "waypoint_dropped" in kinds(acts) and g2.wp_state[0] == "dropped"
+
+
+def test_modes_the_service_did_not_set_stop_steering_until_auto_returns():
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    acts = g.tick(obs(1.0, mode="RTL"))
+    assert "steering_stopped" in kinds(acts) and isinstance(g.mode, PausedMode)
+    ob = obst(1, circle(0.0, 400.0, 60.0))
+    for t, m in ((2.0, "RTL"), (3.0, "MANUAL"), (4.0, "LOITER")):
+        a = g.tick(obs(t, pose=(0.0, 250.0, math.pi / 2), obstacles=[ob], mode=m))
+        assert plans(a) == [] and uploads(a) == []
+    a = g.tick(obs(5.0, mode="AUTO"))
+    assert "steering_resumed" in kinds(a) and isinstance(g.mode, RouteMode)
+    assert [r.kind for r in plans(a)] == ["route"]            # planned anew from where it is
+
+
+def test_before_auto_was_ever_seen_the_route_is_uploaded_preflight():
+    g = Guidance(CFG, ROUTE)
+    a = g.tick(obs(0.0, mode="MANUAL"))
+    assert [r.kind for r in plans(a)] == ["route"]
+
+
+def test_a_route_plan_is_superseded_by_a_newly_found_obstacle():
+    g = Guidance(CFG, ROUTE)
+    (req,) = plans(g.tick(obs(0.0)))
+    ob = obst(1, circle(0.0, 400.0, 60.0))
+    o = obs(1.0, pose=(0.0, 250.0, math.pi / 2), obstacles=[ob])
+    (oreq,) = plans(g.tick(o))
+    assert oreq.kind == "orbit"
+    assert g.planned(solve(req), o) == []                     # stale: ignored
+
+
+def test_every_waypoint_reached_completes_the_route():
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    g.tick(obs(10.0, pose=(0.0, 790.0, 0.0)))
+    acts = g.tick(obs(40.0, pose=(595.0, 800.0, 0.0)))
+    assert kinds(acts).count("waypoint_reached") == 1 and "route_complete" in kinds(acts)
+    assert isinstance(g.mode, DoneMode) and g.route_complete
+
+
+def test_gate_counts_a_closed_obstacles_bound_and_the_margin():
+    ring = circle(0.0, 0.0, 50.0)
+    path = np.array([[-200.0, 75.0], [200.0, 75.0]])            # 25 m from the ring
+    assert gate(path, [obst(1, ring, closed=True, bound=1.0)], 20.0).ok
+    assert not gate(path, [obst(1, ring, closed=True, bound=10.0)], 20.0).ok
+    assert gate(path, [obst(1, ring, closed=False, bound=100.0)], 20.0).ok   # open: the ring, re-planned as it grows
+    assert not gate(np.array([[-200.0, 0.0], [200.0, 0.0]]), [obst(1, ring, closed=False)], 20.0).ok
+
+
+def test_the_plan_starts_ahead_of_the_vehicle_along_the_flown_path():
+    path = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0]])
+    k, s, d = _nearest_on(path, (50.0, 3.0))
+    assert k == 0 and s == pytest.approx(0.5) and d == pytest.approx(3.0)
+    x, y, h = _walk(path, k, s, 80.0)
+    assert (x, y) == pytest.approx((100.0, 30.0)) and h == pytest.approx(math.pi / 2)
