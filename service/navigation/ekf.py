@@ -272,6 +272,11 @@ class GpsEkf:
         self._acc = [0.0] * 10
         self._acc_n = 0
         self._acc_unlevelled = 0.0
+        #: integration error of the batch: heading rad^2, velocity (m/s)^2 per axis
+        self._acc_int_psi = 0.0
+        self._acc_int_v = 0.0
+        #: (heading rate, levelled u_x, u_y) of the last IMU sample integrated
+        self._prev_imu = None
         #: the newest ENU acceleration (m/s^2), to carry a late GPS velocity to now
         self._a_enu = (0.0, 0.0)
         #: the newest heading rate (rad/s), to carry ATTITUDE's yaw to the state time
@@ -360,6 +365,22 @@ class GpsEkf:
             uy = cphi * ay - sphi * az                                   # (E1)
             ux = cth * ax + sth * (sphi * ay + cphi * az)
             rate = -((gy - st[5]) * sphi + (gz - st[6]) * cphi) / cth    # (E3)
+        prev = self._prev_imu
+        self._prev_imu = (rate, ux, uy)
+        rate_now = rate
+        if prev is not None and dt <= IMU_GAP_S * 2.5:
+            # the trapezoid over the step: at a 10-40 Hz IMU (ArduPilot's streams)
+            # the rates change within one interval. Measured on ArduPlane SITL:
+            # streams thinned to 10 Hz in a roll reversal, one sample's rate held
+            # over 0.1 s turned the heading 3 deg off while P claimed 0.13 deg.
+            # What the trapezoid may still miss goes into the covariance (a
+            # uniform spread over the change within the step).
+            r0, ux0, uy0 = prev
+            self._acc_int_psi += (rate - r0) ** 2 * dt * dt / 2.0
+            self._acc_int_v += ((ux - ux0) ** 2 + (uy - uy0) ** 2) * dt * dt / 4.0
+            rate = 0.5 * (r0 + rate)
+            ux = 0.5 * (ux0 + ux)
+            uy = 0.5 * (uy0 + uy)
         pm = psi + 0.5 * rate * dt
         c, sn = math.cos(pm), math.sin(pm)
         aE = c * ux + sn * uy                                            # (E2)
@@ -378,7 +399,7 @@ class GpsEkf:
         st[4] = psi
         self._t = t
         self._a_enu = (aE, aN)
-        self._rate = rate
+        self._rate = rate_now
         acc = self._acc
         acc[0] += dt
         acc[1] += ux * dt
@@ -406,6 +427,7 @@ class GpsEkf:
         self._t = t
         self._acc = [dt, 0.0, 0.0, 0.0, dt, dt, 0.0, 0.0, 0.0, dt]
         self._acc_unlevelled = dt
+        self._prev_imu = None
         self._acc_n = 1
         self._flush()
         self.counters["imu:coast"] += 1
@@ -429,6 +451,7 @@ class GpsEkf:
         """
         dt = t - self._t
         self._coast_to(t)
+        self._prev_imu = None
         st = self._s
         v = math.hypot(st[2], st[3])
         wdt = OUTAGE_TURN_RATE * dt
@@ -498,7 +521,9 @@ class GpsEkf:
         Q[0, 0] = Q[1, 1] = qp
         Q[2, 2] = Q[3, 3] = qv
         Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = qpv
-        Q[4, 4] = self._q_gyro * dt
+        Q[4, 4] = self._q_gyro * dt + self._acc_int_psi
+        Q[2, 2] += self._acc_int_v
+        Q[3, 3] += self._acc_int_v
         Q[5, 5] = Q[6, 6] = self._q_bg * dt
         Q[7, 7] = Q[8, 8] = Q[9, 9] = self._q_ba * dt
         Q[10, 10] = self._q_bpsi * dt
@@ -508,6 +533,8 @@ class GpsEkf:
         f.predict()
         self._acc = [0.0] * 10
         self._acc_unlevelled = 0.0
+        self._acc_int_psi = 0.0
+        self._acc_int_v = 0.0
         self._acc_n = 0
         self._record()
         if not self._dead_reckoning and self._t - self._last_pos_fused_t > self._gps_lost_s():
