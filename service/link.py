@@ -35,6 +35,12 @@ os.environ.setdefault("MAVLINK20", "1")  # STATUSTEXT and MISSION_*_INT need MAV
 
 from pymavlink import mavutil  # noqa: E402
 
+if getattr(mavutil.mavlink, "WIRE_PROTOCOL_VERSION", "2.0") != "2.0":
+    # pymavlink was imported before this module (and so before MAVLINK20 was
+    # set): its dialect speaks MAVLink 1 and cannot decode an autopilot's
+    # MAVLink 2 frames (COMMAND_ACK's target fields, MISSION_ITEM_INT)
+    mavutil.set_dialect(mavutil.current_dialect)
+
 from service.errors import CliError  # noqa: E402
 
 __all__ = ["MavLink", "LinkStats", "AutopilotInfo", "open_transport", "check_url",
@@ -346,20 +352,33 @@ class MavLink:
         hb = self.heartbeat
         return (hb.system_id, hb.component_id) if hb is not None else (1, 1)
 
-    def send(self, name: str, *args) -> bool:
+    def send(self, name: str, *args, src_component: int | None = None) -> bool:
         """Send one message with pymavlink's ``<name>_send(*args)`` (e.g.
-        ``"command_long"``); False if the transport is down."""
+        ``"command_long"``); False if the transport is down.
+
+        ``src_component``: send as that component of our system instead. MAVSDK
+        rides this link as the same system and component, so an autopilot's
+        COMMAND_ACK to one of our own commands can only be told from MAVSDK's
+        by the component it is addressed to (seen: MAVSDK's own
+        SET_MESSAGE_INTERVAL's ACCEPTED taken for ours, which was DENIED).
+        """
         with self._write_lock:
             conn = self._conn
             if conn is None:
                 return False
+            mav = conn.mav
+            old = mav.srcComponent
+            if src_component is not None:
+                mav.srcComponent = int(src_component)
             try:
-                getattr(conn.mav, name + "_send")(*args)
+                getattr(mav, name + "_send")(*args)
                 return True
             except OSError as exc:
                 self.stats.transport_errors += 1
                 log.debug("%s not sent: %s", name, exc)
                 return False
+            finally:
+                mav.srcComponent = old
 
     def statustext(self, text: str, severity: int = 6) -> None:
         """Send STATUSTEXT (severity MAV_SEVERITY, 6 = INFO) to the ground station."""

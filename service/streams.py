@@ -29,7 +29,7 @@ import struct
 
 from service.link import MAV_AUTOPILOT_PX4
 
-__all__ = ["request_streams", "wanted_streams", "get_param", "set_param", "gps_latency",
+__all__ = ["request_streams", "keep_streams", "wanted_streams", "get_param", "set_param", "gps_latency",
            "RATE_LADDER_HZ"]
 
 log = logging.getLogger(__name__)
@@ -43,6 +43,9 @@ MSG_IDS = {"HEARTBEAT": 0, "SYSTEM_TIME": 2, "GPS_RAW_INT": 24, "RAW_IMU": 27, "
 RATE_LADDER_HZ = (50.0, 40.0, 25.0, 20.0, 10.0, 5.0, 2.0, 1.0)
 #: wall s to wait for one COMMAND_ACK / PARAM_VALUE
 ACK_TIMEOUT_S = 1.0
+#: the component our stream requests come from, so that their COMMAND_ACKs
+#: are told from MAVSDK's (which shares our system and component id)
+REQUEST_COMPONENT = 193
 #: ArduPilot stream groups (MAV_DATA_STREAM) for REQUEST_DATA_STREAM: the
 #: fallback when SET_MESSAGE_INTERVAL gets no answer
 STREAM_OF = {"RAW_IMU": 1, "SCALED_IMU2": 1, "GPS_RAW_INT": 2, "SYSTEM_TIME": 2,
@@ -66,7 +69,8 @@ def wanted_streams(family: str) -> dict[str, float]:
 
 
 async def _ack(q: asyncio.Queue, command: int, timeout: float):
-    """The result of the next COMMAND_ACK for ``command``, or None after ``timeout``."""
+    """The result of the next COMMAND_ACK for ``command`` addressed to
+    REQUEST_COMPONENT, or None after ``timeout``."""
     loop = asyncio.get_running_loop()
     end = loop.time() + timeout
     while True:
@@ -77,7 +81,7 @@ async def _ack(q: asyncio.Queue, command: int, timeout: float):
             m = await asyncio.wait_for(q.get(), left)
         except asyncio.TimeoutError:
             return None
-        if int(m.command) == command:
+        if int(m.command) == command and int(getattr(m, "target_component", 0)) == REQUEST_COMPONENT:
             return int(m.result)
 
 
@@ -100,7 +104,7 @@ async def request_streams(link, family: str, wanted: dict[str, float] | None = N
             ladder = [hz] + [r for r in RATE_LADDER_HZ if r < hz]
             for rate in ladder:
                 link.send("command_long", sysid, compid, MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                          float(MSG_IDS[name]), 1e6 / rate, 0, 0, 0, 0, 0)
+                          float(MSG_IDS[name]), 1e6 / rate, 0, 0, 0, 0, 0, src_component=REQUEST_COMPONENT)
                 res = await _ack(q, MAV_CMD_SET_MESSAGE_INTERVAL, timeout)
                 if res == MAV_RESULT_ACCEPTED:
                     granted[name] = rate
@@ -131,6 +135,48 @@ async def request_streams(link, family: str, wanted: dict[str, float] | None = N
     report = {"method": method, "granted": granted, "refused": refused}
     log.info("streams asked: %s", report)
     return report
+
+
+#: a receiver gives no more fixes than this, Hz (a faster GPS_RAW_INT repeats them)
+GPS_FIX_HZ = 5.0
+#: wall s between two checks of the measured rates
+KEEP_PERIOD_S = 5.0
+
+
+def _floor(name: str, granted: float) -> float:
+    """The measured rate (Hz) below which a granted stream counts as not arriving."""
+    if name == "GPS_RAW_INT":
+        return 0.5 * min(granted, GPS_FIX_HZ)
+    return 0.5 * granted
+
+
+async def keep_streams(link, family: str, rates, report: dict, period: float = KEEP_PERIOD_S,
+                       max_asks: int = 5) -> None:
+    """Check the streams as they arrive and ask again for any that does not.
+
+    ``rates()``: message -> measured Hz (``TelemetryDecoder.rates``);
+    ``report``: what :func:`request_streams` returned, kept up to date in
+    place (``measured_hz``, ``asked_again``), so the service can publish it.
+    An autopilot forgets its rates on reboot, and an ACK can be lost: what
+    arrives is what counts. Runs until cancelled.
+    """
+    asks: dict[str, int] = {}
+    while True:
+        await asyncio.sleep(period)
+        measured = rates()
+        report["measured_hz"] = measured
+        if not measured or not link.connected:
+            continue
+        low = {n: hz for n, hz in report.get("granted", {}).items()
+               if measured.get(n, 0.0) < _floor(n, hz) and asks.get(n, 0) < max_asks}
+        if not low:
+            continue
+        for n in low:
+            asks[n] = asks.get(n, 0) + 1
+        again = await request_streams(link, family, wanted=low)
+        report["granted"].update(again["granted"])
+        report["asked_again"] = dict(asks)
+        log.info("streams below their rate %s: asked again", {n: measured.get(n, 0.0) for n in low})
 
 
 def _decode_param(value: float, ptype: int, family: str):

@@ -155,6 +155,7 @@ class TelemetryDecoder:
         self._imu_primary: str | None = None
         self._imu_primary_t = -math.inf
         self._scan_geom: dict[tuple, np.ndarray] = {}
+        self._untimed_gps = None
         self._rate_n: Counter = Counter()
         self._rate_t0: float | None = None
         self._rate_tmax = -math.inf
@@ -328,10 +329,21 @@ class TelemetryDecoder:
 
     # -- GPS ------------------------------------------------------------
     def _gps_raw_int(self, m, mtype):
-        t = self._usec_time(mtype, m.time_usec)
+        fix = int(m.fix_type)
+        if m.time_usec == 0 and fix >= 3 and self._clock.last_raw is not None:
+            # PX4 (SIH) sends GPS_RAW_INT with time_usec 0: a new fix (by its
+            # content) is stamped with the newest boot time seen
+            key = (m.lat, m.lon, m.alt, m.vel, m.cog)
+            if key == self._untimed_gps:
+                self.counters[mtype + ":duplicate"] += 1
+                return None
+            self._untimed_gps = key
+            self.counters[mtype + ":untimed"] += 1
+            t = self._time(mtype, self._clock.last_raw)
+        else:
+            t = self._usec_time(mtype, m.time_usec)
         if t is None:
             return None
-        fix = int(m.fix_type)
         lat, lon = m.lat * 1e-7, m.lon * 1e-7
         alt = m.alt * 1e-3
         if fix >= 3 and (abs(lat) > 90.0 or abs(lon) > 180.0 or (m.lat == 0 and m.lon == 0)):

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from loggen import cached, turns_flight
-from service.navigation.ekf import GpsEkf, region_radius
+from service.navigation.ekf import EkfConfig, GpsEkf, region_radius
 from service.navigation.samples import AttitudeSample, ImuSample
 from service.pipeline import Pipeline
 from service.replay import read_log
@@ -317,3 +317,54 @@ def test_a_slow_imu_stream_has_no_outages():
     # ... while a stop of ten of its intervals is one
     ekf.imu(ImuSample(t + 10.0, samples[0].accel_frd, samples[0].gyro_frd))
     assert ekf.counters["imu:outage"] == 1
+
+
+def test_a_1hz_gps_is_not_lost_between_fixes():
+    """ArduPilot streams GPS_RAW_INT at 1 Hz unless asked: measured before, the
+    EKF said gps_lost / gps_recovered at every fix."""
+    ekf = GpsEkf()
+    f, w = np.array([0.0, 0.0, -9.80665]), np.zeros(3)
+    ekf.attitude(AttitudeSample(0.0, 0.0, 0.0, 0.0))
+    ekf.gps(0.0, (0.0, 0.0), (10.0, 0.0), 0.5, 0.1)
+    for k in range(1, 3001):
+        t = 0.01 * k
+        ekf.imu(ImuSample(t, f, w))
+        if k % 100 == 0:
+            ekf.gps(t, (10.0 * t, 0.0), (10.0, 0.0), 0.5, 0.1)
+    kinds = [e["kind"] for e in ekf.events]
+    assert "gps_lost" not in kinds and not ekf.dead_reckoning
+    assert ekf.counters["gps_pos:fused"] == 30
+
+
+def test_a_scan_one_10hz_imu_interval_ahead_has_a_pose():
+    """ArduPilot sends ATTITUDE, the laser proxy's scan, then the RAW_IMU of the
+    same instant: at a 10 Hz IMU a scan falls up to 0.1 s ahead of the state."""
+    ekf = GpsEkf()
+    f, w = np.array([0.0, 0.0, -9.80665]), np.zeros(3)
+    ekf.attitude(AttitudeSample(0.0, 0.0, 0.0, 0.0))
+    ekf.gps(0.0, (0.0, 0.0), (10.0, 0.0), 0.5, 0.1)
+    for k in range(1, 101):
+        ekf.imu(ImuSample(0.1 * k, f, w))
+    p = ekf.pose_at(10.0 + 0.1)
+    assert p is not None and p.x == pytest.approx(101.0, abs=0.5)
+    assert ekf.pose_at(10.0 + 1.0) is None
+
+
+def test_a_10hz_imu_in_a_changing_turn_keeps_its_heading():
+    """A yaw rate ramping within each 0.1 s interval (a roll into a turn) is
+    integrated with the trapezoid: measured before on ArduPlane SITL, holding
+    each sample's rate over its interval put the heading 3 deg off."""
+    ekf = GpsEkf(EkfConfig(yaw_sigma=None))
+    f = np.array([0.0, 0.0, -9.80665])
+    ekf.gps(0.0, (0.0, 0.0), (20.0, 0.0), 0.5, 0.1)
+    ekf.attitude(AttitudeSample(0.0, 0.0, 0.0, 0.0))
+    p0 = ekf.covariance()[4, 4]
+    # r ramps 0 -> -0.5 rad/s over 2 s (ENU heading rate +0.5), level
+    for k in range(1, 21):
+        t = 0.1 * k
+        ekf.attitude(AttitudeSample(t, 0.0, 0.0, 0.0))
+        ekf.imu(ImuSample(t, f, np.array([0.0, 0.0, -0.25 * t])))
+    # the ramp's integral is 0.5 rad; holding each sample's rate gives 0.525
+    assert ekf.pose().heading == pytest.approx(0.5, abs=2e-3)
+    # what a sample-and-hold may miss is in the covariance
+    assert ekf.covariance()[4, 4] > p0 + 20 * (0.025 * 0.1) ** 2 / 2.0 * 0.9

@@ -225,3 +225,195 @@ def test_mode_tables_for_both_families():
     items = _items(4)
     # ArduPilot: item 0 is home and not part of the route; PX4: every item is
     assert len(route_from_items(items, 3)) == 3 and len(route_from_items(items, 12)) == 4
+
+
+class CommandAutopilot:
+    """A pymavlink autopilot on tcpin that answers SET_MESSAGE_INTERVAL as
+    ArduPlane does (DENIED above ``max_hz``), first sending an ACCEPTED addressed
+    to the sender's other component (as MAVSDK's own request's would be), and
+    answers parameter reads and writes, PX4-style (integers bytewise) when
+    ``autopilot`` is 12."""
+
+    def __init__(self, port, autopilot=3, max_hz=40.0, answer=True):
+        self.port, self.autopilot, self.max_hz, self.answer = port, autopilot, max_hz, answer
+        self.params = {"MIS_TKO_LAND_REQ": (2, 6), "EKF2_GPS_DELAY": (110.0, 9), "SIM_GPS1_LAG_MS": (100, 4),
+                       "SCHED_LOOP_RATE": (50, 4)}
+        self.intervals = {}
+        self.streams = {}
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.run, daemon=True)
+        self.thread.start()
+
+    def _value(self, name):
+        import struct
+
+        v, ptype = self.params[name]
+        if self.autopilot == 12 and ptype <= 6:
+            return struct.unpack("<f", struct.pack("<i", int(v)))[0], ptype
+        return float(v), ptype
+
+    def run(self):
+        import struct
+
+        from pymavlink.dialects.v20 import ardupilotmega as m2
+
+        srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        srv.bind(("127.0.0.1", self.port))
+        srv.listen(1)
+        srv.settimeout(0.05)
+        enc = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+        dec = m2.MAVLink(None)
+        dec.robust_parsing = True
+        sock = None
+        last_hb = 0.0
+        try:
+            while not self.stop.is_set():
+                if sock is None:
+                    try:
+                        sock, _ = srv.accept()
+                        sock.settimeout(0.02)
+                    except OSError:
+                        continue
+
+                def send(msg):
+                    sock.sendall(msg.pack(enc))
+
+                if time.monotonic() - last_hb > 0.1:
+                    send(enc.heartbeat_encode(1, self.autopilot, 0, 0, 3))
+                    last_hb = time.monotonic()
+                try:
+                    data = sock.recv(65536)
+                except socket.timeout:
+                    continue
+                except OSError:
+                    break
+                if not data:
+                    break
+                for m in dec.parse_buffer(data) or []:
+                    t = m.get_type()
+                    if t == "REQUEST_DATA_STREAM":
+                        self.streams[m.req_stream_id] = m.req_message_rate
+                    if not self.answer:
+                        continue
+                    src = (m.get_srcSystem(), m.get_srcComponent())
+                    if t == "COMMAND_LONG" and m.command == 511:
+                        hz = 1e6 / m.param2
+                        send(enc.command_ack_encode(511, 0, 0, 0, src[0], 191))   # someone else's
+                        ok = hz <= self.max_hz + 1e-6
+                        if ok:
+                            self.intervals[int(m.param1)] = hz
+                        send(enc.command_ack_encode(511, 0 if ok else 2, 0, 0, src[0], src[1]))
+                    elif t == "REQUEST_DATA_STREAM":
+                        self.streams[m.req_stream_id] = m.req_message_rate
+                    elif t == "PARAM_REQUEST_READ" and m.param_id in self.params:
+                        v, ptype = self._value(m.param_id)
+                        send(enc.param_value_encode(m.param_id.encode(), v, ptype, len(self.params), 0))
+                    elif t == "PARAM_SET" and m.param_id in self.params:
+                        ptype = self.params[m.param_id][1]
+                        v = m.param_value
+                        if self.autopilot == 12 and ptype <= 6:
+                            v = struct.unpack("<i", struct.pack("<f", v))[0]
+                        self.params[m.param_id] = (v, ptype)
+                        v, ptype = self._value(m.param_id)
+                        send(enc.param_value_encode(m.param_id.encode(), v, ptype, len(self.params), 0))
+        finally:
+            if sock is not None:
+                sock.close()
+            srv.close()
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+
+
+async def _linked(peer):
+    link = MavLink(f"tcp:127.0.0.1:{peer.port}", with_mavsdk=False)
+    for _ in range(50):
+        try:
+            await link.start()
+            break
+        except CliError:
+            await asyncio.sleep(0.05)
+    await link.wait_heartbeat(WAIT_S)
+    return link
+
+
+def test_streams_asked_down_the_ladder_and_acks_told_apart():
+    """ArduPlane denies 50 Hz and accepts 40; an ACCEPTED addressed to the
+    other component (MAVSDK's, which shares our ids) is not taken for ours."""
+    from service.streams import MSG_IDS, request_streams
+
+    async def main():
+        peer = CommandAutopilot(free_port(), max_hz=40.0)
+        link = await _linked(peer)
+        try:
+            rep = await request_streams(link, "ardupilot")
+            assert rep["method"] == "SET_MESSAGE_INTERVAL"
+            assert rep["granted"]["RAW_IMU"] == 40.0 and rep["granted"]["ATTITUDE"] == 40.0
+            assert rep["granted"]["GPS_RAW_INT"] == 10.0 and not rep["refused"]
+            assert peer.intervals[MSG_IDS["RAW_IMU"]] == 40.0
+        finally:
+            await link.close()
+            peer.close()
+
+    asyncio.run(main())
+
+
+def test_streams_fall_back_to_request_data_stream():
+    """No answer to SET_MESSAGE_INTERVAL: the ArduPilot stream groups instead."""
+    from service.streams import request_streams
+
+    async def main():
+        peer = CommandAutopilot(free_port(), answer=False)
+        link = await _linked(peer)
+        try:
+            rep = await request_streams(link, "ardupilot", timeout=0.3)
+            assert rep["method"] == "REQUEST_DATA_STREAM"
+            end = time.monotonic() + WAIT_S
+            while len(peer.streams) < 4 and time.monotonic() < end:
+                await asyncio.sleep(0.05)
+            # RAW_SENSORS (RAW_IMU), EXTENDED_STATUS (GPS), POSITION, EXTRA1 (ATTITUDE)
+            assert peer.streams == {1: 50, 2: 10, 6: 50, 10: 50}
+        finally:
+            await link.close()
+            peer.close()
+
+    asyncio.run(main())
+
+
+def test_px4_parameters_are_bytewise():
+    """PX4 puts an INT32's bits in the float: MIS_TKO_LAND_REQ 2 reads as 2, and
+    is set to 0; a float parameter reads as itself."""
+    from service.streams import get_param, gps_latency, set_param
+
+    async def main():
+        peer = CommandAutopilot(free_port(), autopilot=12)
+        link = await _linked(peer)
+        try:
+            assert await get_param(link, "MIS_TKO_LAND_REQ", "px4") == (2, 6)
+            assert await set_param(link, "MIS_TKO_LAND_REQ", 0, "px4")
+            assert peer.params["MIS_TKO_LAND_REQ"][0] == 0
+            assert await gps_latency(link, "px4") == pytest.approx(0.110)
+            assert await get_param(link, "NO_SUCH_PARAM", "px4", timeout=0.2, tries=1) == (None, None)
+        finally:
+            await link.close()
+            peer.close()
+
+    asyncio.run(main())
+
+
+def test_ardupilot_sitl_gps_latency_from_its_lag_parameter():
+    from service.streams import gps_latency
+
+    async def main():
+        peer = CommandAutopilot(free_port(), autopilot=3)
+        link = await _linked(peer)
+        try:
+            # SIM_GPS1_LAG_MS 100 plus half a 50 Hz loop
+            assert await gps_latency(link, "ardupilot") == pytest.approx(0.110)
+        finally:
+            await link.close()
+            peer.close()
+
+    asyncio.run(main())

@@ -221,3 +221,44 @@ def test_other_systems_are_ignored(link):
     other = Link(system=2)
     assert dec.convert(_highres(other, T0)) is None
     assert dec.counters["other_system"] == 1
+
+
+def test_gps_latency_stamps_the_fix_with_its_own_time(link):
+    """ArduPilot stamps GPS_RAW_INT when its driver parsed the fix; the position
+    is older by the receiver's latency (ArduPlane SITL: 0.11 s)."""
+    dec = TelemetryDecoder(gps_latency_s=0.11)
+    g = dec.convert(_gps(link, T0))
+    assert g.t == pytest.approx(T0 - 0.11)
+
+
+def test_untimed_gps_is_stamped_with_the_newest_time_and_deduplicated(link):
+    """PX4 SIH sends GPS_RAW_INT with time_usec 0: a new fix takes the newest
+    boot time seen, the same fix sent again is a duplicate."""
+    dec = TelemetryDecoder()
+    dec.convert(link("heartbeat", 1, 12, 0, 0, 0, 3))
+    assert dec.convert(_gps(link, 0)) is None          # nothing timed yet
+    dec.convert(_highres(link, T0))
+    g = dec.convert(_gps(link, 0))
+    assert g is not None and g.t == pytest.approx(T0)
+    dec.convert(_highres(link, T0 + 0.1))
+    assert dec.convert(_gps(link, 0)) is None          # same content: duplicate
+    assert dec.convert(_gps(link, 0, lat=51.6045)).t == pytest.approx(T0 + 0.1)
+    assert dec.counters["GPS_RAW_INT:untimed"] == 2
+    # no fix and no time: not stamped
+    assert dec.convert(_gps(link, 0, fix=1, lat=51.6046)) is None
+
+
+def test_stream_rates_are_measured_on_the_autopilot_clock(link):
+    """rates(): Hz of new samples per message type over the last full window of
+    autopilot time; a GPS fix repeated unchanged is not a new one."""
+    dec = TelemetryDecoder()
+    assert dec.rates() == {}
+    for k in range(0, 601):            # 6 s of a 50 Hz IMU, GPS_RAW_INT sent at 10 Hz, 5 Hz fixes
+        t = T0 + 0.02 * k
+        dec.convert(_highres(link, t))
+        if k % 5 == 0:
+            fix_t = T0 + 0.2 * (k // 10)
+            dec.convert(_gps(link, fix_t))
+    r = dec.rates()
+    assert r["HIGHRES_IMU"] == pytest.approx(50.0, rel=0.03)
+    assert r["GPS_RAW_INT"] == pytest.approx(5.0, rel=0.1)
