@@ -141,6 +141,9 @@ async def request_streams(link, family: str, wanted: dict[str, float] | None = N
 GPS_FIX_HZ = 5.0
 #: wall s between two checks of the measured rates
 KEEP_PERIOD_S = 5.0
+#: the streams whose rate the decoder measures (SYSTEM_TIME carries no sample)
+MEASURED = frozenset({"RAW_IMU", "SCALED_IMU2", "HIGHRES_IMU", "ATTITUDE", "GLOBAL_POSITION_INT",
+                      "GPS_RAW_INT"})
 
 
 def _floor(name: str, granted: float) -> float:
@@ -168,7 +171,7 @@ async def keep_streams(link, family: str, rates, report: dict, period: float = K
         if not measured or not link.connected:
             continue
         low = {n: hz for n, hz in report.get("granted", {}).items()
-               if measured.get(n, 0.0) < _floor(n, hz) and asks.get(n, 0) < max_asks}
+               if n in MEASURED and measured.get(n, 0.0) < _floor(n, hz) and asks.get(n, 0) < max_asks}
         if not low:
             continue
         for n in low:

@@ -238,10 +238,15 @@ class Px4:
 # one end-to-end flight: autopilot + laser proxy + serve, watched independently
 # ----------------------------------------------------------------------------
 
+#: wall s the service may stay paused (not steering) before the flight counts as over
+PAUSED_GIVE_UP_S = 20.0
+
+
 class Flight:
     """What one flight left behind (see :func:`fly`)."""
 
     def __init__(self):
+        self.gave_up = None      # why the flight was cut short, if it was
         self.track = []          # (t boot s, lat, lon, rel alt m): the autopilot's GLOBAL_POSITION_INT
         self.states = []         # zenoh splinegon/<v>/state payloads
         self.events = []         # zenoh splinegon/<v>/events payloads
@@ -281,7 +286,13 @@ def _watch_track(url: str, flight: Flight, stop, rate_hz: int = 10):
 
     conn = mavutil.mavlink_connection(url, source_system=251, source_component=190)
     try:
-        hb = conn.wait_heartbeat(timeout=30)
+        hb = None
+        end = time.monotonic() + 60.0
+        while hb is None and time.monotonic() < end and not stop.is_set():
+            conn.mav.heartbeat_send(6, 8, 0, 0, 4)   # a udpout peer (PX4) answers who speaks first
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0)
+            if hb is not None and (hb.autopilot == 8 or hb.type == 6):
+                hb = None
         if hb is None:
             return
         asked = 0.0
@@ -298,6 +309,22 @@ def _watch_track(url: str, flight: Flight, stop, rate_hz: int = 10):
                 flight.track.append((m.time_boot_ms * 1e-3, m.lat * 1e-7, m.lon * 1e-7, m.relative_alt * 1e-3))
     finally:
         conn.close()
+
+
+def _record_tlog(url: str, path: Path, stop) -> None:
+    """Everything a client of ``url`` receives, as a .tlog (``splinegon replay`` reads it)."""
+    from pymavlink import mavutil
+
+    try:
+        conn = mavutil.mavlink_connection(url, source_system=249, source_component=190)
+    except OSError:
+        return
+    with open(path, "wb") as f:
+        while not stop.is_set():
+            m = conn.recv_match(blocking=True, timeout=0.2)
+            if m is not None and m.get_type() != "BAD_DATA":
+                f.write(int(time.time() * 1e6).to_bytes(8, "big") + m.get_msgbuf())
+    conn.close()
 
 
 def download_mission(url: str, timeout: float = 30.0):
@@ -357,8 +384,11 @@ def fly(autopilot, world_path, workdir: Path, *, upstream: str, spare: str, down
              "--mavlink", f"tcpin:127.0.0.1:{pp}"],
             stdout=open(workdir / "proxy.out", "w"), stderr=open(workdir / "proxy.err", "w"), env=env)
         _wait_port(pp, 20.0, procs["proxy"])
+        recorder = threading.Thread(target=_record_tlog, args=(f"tcp:127.0.0.1:{pp}", workdir / "proxy.tlog", stop),
+                                    daemon=True)
+        recorder.start()
         procs["serve"] = subprocess.Popen(
-            [sys.executable, "-m", "service", "serve", "--mavlink", f"tcp:127.0.0.1:{pp}", "--plan", str(plan),
+            [sys.executable, "-m", "service", "-v", "serve", "--mavlink", f"tcp:127.0.0.1:{pp}", "--plan", str(plan),
              "--state-dir", str(state_dir), "--vehicle", vehicle, "--zenoh-listen", zep, "--start",
              "--exit-when-done", *serve_args],
             stdout=open(workdir / "serve.out", "w"), stderr=open(workdir / "serve.err", "w"), env=env)
@@ -370,9 +400,20 @@ def fly(autopilot, world_path, workdir: Path, *, upstream: str, spare: str, down
                 f"splinegon/{vehicle}/{key}",
                 lambda s, sink=sink: sink.append(json.loads(s.payload.to_bytes()))))
         end = t0 + max_wall_s
+        paused_since = None
         while time.monotonic() < end:
             if procs["serve"].poll() is not None or procs["proxy"].poll() is not None:
                 break
+            # the service stopped steering (the autopilot took over, e.g. RTL at
+            # the end of a mission) and did not take over again: the flight is over
+            mode = (flight.states[-1].get("mode") if flight.states else None)
+            if mode == "paused":
+                paused_since = paused_since or time.monotonic()
+                if time.monotonic() - paused_since > PAUSED_GIVE_UP_S:
+                    flight.gave_up = "paused"
+                    break
+            else:
+                paused_since = None
             time.sleep(0.5)
         flight.serve_rc = procs["serve"].poll()
     finally:
@@ -388,8 +429,13 @@ def fly(autopilot, world_path, workdir: Path, *, upstream: str, spare: str, down
                     p.wait(5)
         stop.set()
         watcher.join(5)
+        if "recorder" in locals():
+            recorder.join(5)
         if session is not None:
             session.close()
+        (workdir / "recorded.json").write_text(json.dumps(
+            {"track": flight.track, "states": flight.states, "events": flight.events,
+             "missions": flight.missions}, default=float))
         for name in ("serve", "proxy"):
             for ext in ("out", "err"):
                 f = workdir / f"{name}.{ext}"
@@ -400,9 +446,6 @@ def fly(autopilot, world_path, workdir: Path, *, upstream: str, spare: str, down
     except (OSError, ValueError):
         flight.state = None
     flight.held_mission = download_mission(download_url)
-    (workdir / "recorded.json").write_text(json.dumps(
-        {"track": flight.track, "states": flight.states, "events": flight.events,
-         "missions": flight.missions}, default=float))
     return flight
 
 

@@ -48,14 +48,15 @@ EKF_WITHIN_GOAL = 0.97
 MAX_WALL_S = 420.0
 
 
-def figures(flight, world) -> dict:
+def figures(flight, world, home_item: bool = True) -> dict:
     """Everything the assertions look at, JSON-able."""
     score = map_figures(flight, world, MARGIN)
     _t, xy = track_enu(flight, world)
-    ok, why = mission_matches(flight, home_item=True)
+    ok, why = mission_matches(flight, home_item=home_item)
     return {
         "wall_s": round(flight.wall_s, 1),
         "serve_rc": flight.serve_rc,
+        "gave_up": flight.gave_up,
         "route_complete": bool(flight.state and flight.state.get("route_complete")),
         "obstacles": [{k: p.get(k) for k in ("shape", "mapped_id", "closed", "mean_error_m", "hausdorff_m",
                                              "bound_m", "vertices")} for p in score["obstacles"]],
@@ -69,6 +70,7 @@ def figures(flight, world) -> dict:
     }
 
 
+@pytest.mark.timeout(MAX_WALL_S + 120)
 @pytest.mark.parametrize("world_name", ["ap_circle_bean", "ap_ellipse_square_bean"])
 def test_serve_against_arduplane(world_name, tmp_path):
     from sitl_stub.world import load_world

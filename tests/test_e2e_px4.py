@@ -1,0 +1,61 @@
+"""``splinegon serve`` against the real PX4 SITL with its built-in SIH fixed wing (issue 11).
+
+PX4 (``../shared/px4/run-px4`` or ``$RUN_PX4``; otherwise the test skips and
+says why) runs in a temporary directory on a free instance number N at
+PX4_SIM_SPEED_FACTOR 5, with its home at the world's vehicle start. Its
+onboard link sends to UDP 14540+N: the laser proxy listens there
+(``--attach udpin:``) and ``serve --start`` flies through it. PX4 differs
+from ArduPilot where the service must know it: AUTO.MISSION modes, no home
+item in a mission, bytewise INT32 parameters (MIS_TKO_LAND_REQ=0 before a
+mission without a landing), HIGHRES_IMU only when asked, GPS_RAW_INT with no
+time stamp. PX4's own GLOBAL_POSITION_INT is recorded from its
+ground-station link (UDP 18570+N, which answers whoever speaks to it), and
+the mission it holds is downloaded there at the end by an independent MAVSDK.
+
+The same assertions as tests/test_e2e_ardupilot.py, on one world.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from autopilot_sitl import Px4, _home_of, find_px4, fly
+from test_e2e_ardupilot import EKF_WITHIN_GOAL, MARGIN, MEAN_ERROR_GOAL_M, figures
+
+RUN_PX4, WHY = find_px4()
+pytestmark = pytest.mark.skipif(RUN_PX4 is None, reason=WHY)
+
+WORLD = Path(__file__).with_name("e2e_worlds") / "px4_circle_bean.toml"
+#: PX4_SIM_SPEED_FACTOR (issue 11: 5 or more)
+SPEED = 5.0
+MAX_WALL_S = 420.0
+
+
+@pytest.mark.timeout(MAX_WALL_S + 120)
+def test_serve_against_px4(tmp_path):
+    from sitl_stub.world import load_world
+
+    world = load_world(WORLD)
+    px4 = Px4(RUN_PX4, tmp_path / "px4", _home_of(world)[:3], speed=SPEED)
+    with px4:
+        n = px4.instance
+        flight = fly(px4, WORLD, tmp_path, upstream=f"udpin:127.0.0.1:{px4.onboard_port}",
+                     spare=f"udpout:127.0.0.1:{18570 + n}",
+                     download_url=f"udpout://127.0.0.1:{18570 + n}", max_wall_s=MAX_WALL_S)
+    figs = figures(flight, world, home_item=False)
+    (tmp_path / "figures.json").write_text(json.dumps(figs, indent=1, default=float))
+    print("\npx4: " + json.dumps(figs, default=float))
+
+    assert flight.state is not None, flight.logs.get("serve.err", "")[-3000:]
+    assert not figs["exceptions"], figs["exceptions"]
+    assert figs["route_complete"], figs
+    for ob in figs["obstacles"]:
+        assert ob["mapped_id"] is not None and ob["closed"], figs["obstacles"]
+        assert ob["mean_error_m"] <= MEAN_ERROR_GOAL_M, figs["obstacles"]
+    assert not figs["extra_mapped_ids"], figs
+    assert figs["mission_held"]["matches"], figs["mission_held"]
+    assert figs["ekf"]["within"] >= EKF_WITHIN_GOAL, figs["ekf"]
+    assert min(figs["clearance_m"]) >= MARGIN, figs["clearance_m"]
