@@ -358,10 +358,12 @@ class Service:
             if self.restored:
                 self._publish_map(force=True)
             await self._initial_route()
-            from service.streams import gps_latency, request_streams
+            from service.streams import gps_latency, keep_streams, request_streams
 
             self.streams = await request_streams(self.link, info.family)
             self.decoder.gps_latency_s = await gps_latency(self.link, info.family)
+            self._tasks.add(asyncio.create_task(
+                keep_streams(self.link, info.family, self.decoder.rates, self.streams)))
             if self.cfg.start:
                 from service.bringup import BringupError, get_airborne
 
@@ -584,17 +586,18 @@ class Service:
         fut.add_done_callback(done)
 
     def _items(self, mission) -> list:
-        """MISSION_ITEM_INT items for a guidance mission: [home], its waypoints,
-        then its loop (DO_JUMP) or its end loiter (LOITER_UNLIM)."""
+        """MISSION_ITEM_INT items for a guidance mission: [home], its waypoints
+        (the planned start first), then its loop (DO_JUMP) or its end loiter
+        (LOITER_UNLIM)."""
         from service import planning
         from service.planning.mission import do_jump, loiter_unlim
 
         origin, alt, home = self.est.origin, self.route_alt, self._home()
-        pts = np.asarray(mission.points, float)[1:]
+        pts = np.asarray(mission.points, float)
         items = planning.mission_items(pts, origin, alt, acceptance_radius=self.cfg.acceptance, home=home)
         first = 1 if home is not None else 0
         if mission.loop_from is not None and len(pts):
-            items.append(do_jump(len(items), first + mission.loop_from - 1, ORBIT_REPEATS))
+            items.append(do_jump(len(items), first + mission.loop_from, ORBIT_REPEATS))
         elif mission.loiter is not None:
             lat, lon = enu_to_latlon(np.asarray(mission.loiter.center, float)[None, :], origin)[0]
             items.append(loiter_unlim(len(items), lat, lon, alt, mission.loiter.radius, mission.loiter.clockwise))
@@ -616,6 +619,7 @@ class Service:
             return
         items = self._items(mission)
         first = 1 if self.client.home_item else 0
+        row = self.guidance.entry_row(mission, obs0.pose)
         ok = False
         try:
             async with self._transfer:
@@ -624,7 +628,9 @@ class Service:
                     await self.client.upload(items)
                 finally:
                     self._transfer_done()
-                await self.client.set_current(first)
+                # to the first waypoint still ahead (the upload took wall time)
+                row = self.guidance.entry_row(mission, self.observation().pose)
+                await self.client.set_current(first + row)
             ok = True
         except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors; the old mission stays
             self.counts["upload_errors"] += 1
@@ -777,7 +783,7 @@ class Service:
             from service.streams import request_streams
 
             # an autopilot that rebooted streams its defaults again
-            self.streams = await request_streams(self.link, self.client.info.family)
+            self.streams.update(await request_streams(self.link, self.client.info.family))
             await self._recheck_mission()
 
     async def _recheck_mission(self) -> None:

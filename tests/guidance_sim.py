@@ -105,11 +105,11 @@ class _Autopilot:
         self.cur = 0
         self.prev = (x, y)
 
-    def load(self, mission):
-        self.wps = [tuple(p) for p in np.asarray(mission.points, float)[1:]]
-        self.loop_from = None if mission.loop_from is None else mission.loop_from - 1
+    def load(self, mission, row):
+        self.wps = [tuple(p) for p in np.asarray(mission.points, float)]
+        self.loop_from = mission.loop_from
         self.loiter = mission.loiter
-        self.cur = 0
+        self.cur = row
         self.prev = (self.x, self.y)
 
     def _aim(self):
@@ -213,7 +213,7 @@ def run(world, plan_latency_s=4.0, upload_latency_s=1.0, dt=0.2, margin=20.0, st
                 if item[1] == "plan":
                     handle(g.planned(item[2], o), o)
                 else:
-                    ap.load(item[2])
+                    ap.load(item[2], g.entry_row(item[2], (ap.x, ap.y)))
                     handle(g.uploaded(item[2], True, o), o)
             if g.route_complete:
                 break

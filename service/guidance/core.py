@@ -52,6 +52,10 @@ EVADE_LATENCY_FACTOR = 3.0
 UNSEEN_CAP_FRACTION = 0.5
 #: orbit plans with no safe entry tried (from a hold loiter between) before giving up
 ORBIT_TRIES = 3
+#: a hold's reason while it waits to try an orbit's entry again
+ORBIT_RETRY = "orbit retry: "
+#: the guard reacts to a path within the margin plus this (m): before the gate would refuse it
+GUARD_PAD_M = 7.5
 #: the evasion loiter starts this far ahead of the vehicle (sim s): a 2-item upload
 EVADE_LEAD_S = 1.5
 EVADE_LEAD_MAX_S = 4.0
@@ -287,7 +291,7 @@ class Guidance:
         worker, no wait), and the mode's own plan after it. [] when the path
         ahead is clear."""
         horizon = max(obs.speed, 5.0) * max(EVADE_HORIZON_S, EVADE_LATENCY_FACTOR * obs.latency_s)
-        ahead = first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin)
+        ahead = first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin + GUARD_PAD_M)
         if ahead > horizon:
             return []
         from .solve import _hold
@@ -431,15 +435,21 @@ class Guidance:
         return acts
 
     def _enter_hold(self, obs: Observation, reason: str, acts: list) -> None:
-        """No safe path: keep a looping orbit if one is flown, else ask for a loiter."""
+        """No safe path: keep a looping orbit if one is flown, else ask for a loiter.
+        The escalation clock runs from the first failure to plan the route (a
+        hold between two tries at an orbit's entry does not start it)."""
         lap_s = math.inf
         if self.flown is not None and self.flown.kind in ("orbit", "hold"):
             lap_s = self._lap_s(self.flown, obs)
-        since = self.mode.since if isinstance(self.mode, HoldMode) else obs.t
-        level = self.mode.level if isinstance(self.mode, HoldMode) else 0
+        held = isinstance(self.mode, HoldMode) and not self.mode.reason.startswith(ORBIT_RETRY)
+        since = self.mode.since if held else obs.t
+        level = self.mode.level if held else 0
         self.mode = HoldMode(since=since, reason=reason, lap_s=lap_s, level=level)
         self._retry_at = obs.t + self.cfg.retry_s
-        if self.flown is None or self.flown.kind not in ("orbit", "hold"):
+        # a looping lap or a loiter already flown holds, while the map says it is clear
+        keep = (self.flown is not None and self.flown.kind in ("orbit", "hold")
+                and first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin + GUARD_PAD_M) == math.inf)
+        if not keep:
             self.counts["holds"] += 1
             acts += self._request(obs, "hold", reason)
 
@@ -513,15 +523,31 @@ class Guidance:
         self.uploading = mission
         return acts + [UploadAction(mission)]
 
+    def entry_row(self, mission: MissionPlan, pose) -> int:
+        """The waypoint row of ``mission`` to fly to first from ``pose``: the
+        first one the vehicle has not passed yet (its finish line, the normal
+        to the leg into it), counting from the planned start. A plan that
+        lands late so sends the vehicle neither back nor across."""
+        pts = np.asarray(mission.points, float)
+        p = np.asarray(pose[:2], float)
+        j = 0
+        near = ON_PATH_RADII * self.cfg.turn_radius
+        while j < len(pts) - 1:
+            into = pts[j] - pts[j - 1] if j > 0 else pts[1] - pts[0]
+            if float(np.hypot(*into)) < 1e-9 or float((p - pts[j]) @ into) <= 0.0:
+                break
+            if float(np.hypot(*(p - pts[j]))) > near + float(np.hypot(*into)):
+                break
+            j += 1
+        return j
+
     def check(self, mission: MissionPlan, obs: Observation, viewed: bool = True):
-        """The gate for ``mission`` as flown from where the vehicle is now and from its planned start."""
+        """The gate for ``mission`` as flown from where the vehicle is now: its
+        position, then the waypoints from :meth:`entry_row` on."""
         if not viewed:
             obs = self.view(obs)
-        flown = mission.flown()
-        here = np.vstack([np.asarray(obs.pose[:2], float)[None, :], flown[1:]]) if len(flown) > 1 else flown
-        v1 = gate(flown, obs.obstacles, self.cfg.margin)
-        if not v1.ok:
-            return v1
+        row = self.entry_row(mission, obs.pose)
+        here = np.vstack([np.asarray(obs.pose[:2], float)[None, :], mission.flown(row)])
         return gate(here, obs.obstacles, self.cfg.margin)
 
     def _failed(self, req: PlanRequest, result: PlanResult, obs: Observation) -> list:
@@ -538,7 +564,7 @@ class Guidance:
             self._orbit_tries[key] = self._orbit_tries.get(key, 0) + 1
             if "entry" in result.error and self._orbit_tries[key] < ORBIT_TRIES:
                 # too close to turn onto the lap from here: loiter clear, then again
-                self._enter_hold(obs, result.error, acts)
+                self._enter_hold(obs, ORBIT_RETRY + result.error, acts)
                 return acts
             self.orbit_done.update(req.targets)
             acts.append(EventAction({"kind": "orbit_impossible", "obstacle_ids": list(req.targets),

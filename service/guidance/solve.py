@@ -30,11 +30,15 @@ __all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", 
 HOLD_RADIUS_FACTOR = 1.2
 #: "wider options" after a hold: bypasses further out than the usual pads
 WIDE_PADS = PADS + (2.5, 4.0)
+#: the lap stands at least this far (m) beyond the planning margin: the chain
+#: of short Dubins legs cuts inside its curve by up to about a metre
+LAP_PAD_M = 3.0
 #: orbit curve points are this many turn radii apart (the mission sampling
 #: merges them again; fewer legs plan faster)
 ORBIT_SPACING_RADII = 2.5
-#: a start closer than the margin (it happens on an orbit at the least standoff)
-#: is planned from with the margin it has, less this (m), never below the gate's
+#: a start closer than the margin (an evasion loiter, an orbit at the least
+#: standoff) is planned from with the gate's margin; closer than that, with
+#: what it has less this (m)
 START_SLACK_M = 1.0
 
 
@@ -80,7 +84,8 @@ def _start_margin(start, rings, margin: float, floor: float) -> float:
     have = min((p.distance(_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
     if have >= margin:
         return margin
-    return max(floor, have - START_SLACK_M)
+    # closer than the planning margin: the way out may dip to the gate's margin
+    return floor if have >= floor else max(0.0, have - START_SLACK_M)
 
 
 def _route(req: PlanRequest) -> PlanResult:
@@ -134,8 +139,16 @@ def _orbit(req: PlanRequest) -> PlanResult:
     last = None
     for standoff, lr in tries:
         try:
-            orb = orbit(req.start, ring, req.radius, max(standoff, req.margin), lr, margin=margin,
-                        obstacles=others, direction=direction, spacing=spacing)
+            try:
+                orb = orbit(req.start, ring, req.radius, max(standoff, req.margin + LAP_PAD_M), lr, margin=margin,
+                            obstacles=others, direction=direction, spacing=spacing)
+            except NoSafePath as exc:
+                if "entry" not in exc.reason:
+                    raise
+                # no entry in the sense the vehicle turns: either sense (and the
+                # lap's own verdict, which the entry search reports only after)
+                orb = orbit(req.start, ring, req.radius, max(standoff, req.margin + LAP_PAD_M), lr, margin=margin,
+                            obstacles=others, direction=None, spacing=spacing)
             break
         except NoSafePath as exc:
             last = exc
@@ -150,8 +163,9 @@ def _orbit(req: PlanRequest) -> PlanResult:
     else:
         raise last
     k = len(orb.curve)
-    entry, lap = orb.paths[0], orb.paths[1:1 + k]
-    pe = _sampled([entry], req.start, req.sagitta)
+    ne = int(orb.meta.get("entry_paths", 1))
+    entry, lap = orb.paths[:ne], orb.paths[ne:ne + k]
+    pe = _sampled(entry, req.start, req.sagitta)
     pl = _sampled(lap, tuple(lap[0].start), req.sagitta)
     pts = np.vstack([pe, pl[1:]])
     meta = {"lap_m": float(orb.lap_length), "standoff_m": float(orb.meta.get("standoff_m", standoff)),
@@ -224,7 +238,10 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
 
 def _hold(req: PlanRequest) -> PlanResult:
     rings = grown_rings(req.rings, req.extra)
-    lo = hold_loiter(req.start, rings, req.loiter_radius or HOLD_RADIUS_FACTOR * req.radius, req.gate_margin)
+    rad = req.loiter_radius or HOLD_RADIUS_FACTOR * req.radius
+    # a loiter with the planning margin leaves room to plan out of it; with
+    # the gate's margin only when nothing else is near
+    lo = hold_loiter(req.start, rings, rad, req.margin) or hold_loiter(req.start, rings, rad, req.gate_margin)
     if lo is None:
         raise NoSafePath("no loiter circle near the vehicle keeps the margin")
     pts = np.array([req.start[:2]], float)

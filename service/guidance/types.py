@@ -125,7 +125,9 @@ class Loiter:
 @dataclass(frozen=True, eq=False)
 class MissionPlan:
     """A mission in ENU: ``points`` (M, 2), row 0 the planned start (where the
-    vehicle will be when it lands; not uploaded), rows 1.. the waypoints.
+    vehicle will be when it lands), then the waypoints; every row is uploaded
+    and the vehicle is sent to the first one still ahead of it
+    (:meth:`Guidance.entry_row`).
     ``loop_from``: after the last waypoint the mission jumps back to waypoint
     row ``loop_from`` (an orbit's lap; None: no loop); ``loiter``: a circle
     flown at the end (None: the mission just ends).
@@ -139,11 +141,12 @@ class MissionPlan:
     targets: tuple = ()
     meta: dict = field(default_factory=dict)
 
-    def flown(self) -> np.ndarray:
-        """The polyline the vehicle flies (M', 2): start, waypoints, the loop's
-        lap once more, the loiter circle (entered at its nearest point)."""
+    def flown(self, row: int = 0) -> np.ndarray:
+        """The polyline the vehicle flies (M', 2) from waypoint row ``row`` on:
+        the waypoints, the loop's lap once more, the loiter circle (entered at
+        its nearest point)."""
         pts = np.asarray(self.points, float)
-        parts = [pts]
+        parts = [pts[row:]]
         if self.loop_from is not None and 1 <= self.loop_from < len(pts):
             parts.append(pts[self.loop_from:])
         elif self.loiter is not None:

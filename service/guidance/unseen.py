@@ -16,6 +16,8 @@ import numpy as np
 
 __all__ = ["extrapolated_ring"]
 
+#: the fitted circle's radius is grown by this for corners not yet seen
+CORNER_GROWTH = 1.3
 #: the disc is drawn with this many points
 DISC_POINTS = 96
 
@@ -56,7 +58,10 @@ def extrapolated_ring(ring, viewer, cap: float) -> np.ndarray:
     n_away = float(np.hypot(*away))
     u = away / n_away if n_away > 1e-9 else np.array([1.0, 0.0])
     if fit is not None and fit[1] <= r_cap and float((fit[0] - mid) @ u) > 0:
-        c, r = fit        # the arc bends away from the viewer: a convex side seen
+        # the arc bends away from the viewer: a convex side seen; the circle
+        # through it, grown for corners it does not show (a square's reach
+        # 1.41x its inscribed circle, a superellipse's 1.19x)
+        c, r = fit[0], min(r_cap, CORNER_GROWTH * fit[1])
     else:
         # flat, or hollow towards the viewer: a disc of the cap beyond the arc
         r = r_cap

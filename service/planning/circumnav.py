@@ -37,6 +37,8 @@ CURVATURE_SLACK = 0.1
 QUAD_SEGS = 32
 #: at most this many entry candidates are checked for clearance, shortest first
 ENTRY_CANDIDATES = 60
+#: shortest entries tried with the avoidance planner when no direct one is safe
+BYPASS_ENTRIES = 4
 #: heading candidates along the lap: the curve's tangent +/- LAP_SPREAD rad
 LAP_CANDIDATES = 21
 LAP_SPREAD = math.radians(10.0)
@@ -249,6 +251,19 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
     # every sample of entry and lap must keep margin + VERIFY_STEP / 2 + VERIFY_CUSHION
     need = m + 0.5 * VERIFY_STEP + VERIFY_CUSHION
     failed_dirs = set()
+    # the lap first (its geometry is the same whichever point it is entered
+    # at): a lap that no entry can save says so, and names the obstacle
+    for dr, (chain, k, n_over, _stretch) in chains.items():
+        legs = list(chain.paths[k:2 * k])
+        lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
+        ok_lap, clr, who = _check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
+        if not ok_lap:
+            lap_fail = (clr, who)
+            failed_dirs.add(dr)
+    if failed_dirs == set(chains):
+        raise NoSafePath("the lap passes within the margin of an obstacle", clearance_m=lap_fail[0],
+                         obstacle=lap_fail[1], margin_m=m)
+    lap_fail = None
     for _, dr, jj in tried:
         if dr in failed_dirs:
             continue
@@ -273,6 +288,32 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
             poses = chain.poses[k:2 * k]
             result = (dr, jj, entry, legs, poses)
             break
+    if result is None and lap_fail is None:
+        # no direct Dubins entry keeps the margin (a start close to the
+        # obstacle, turning the wrong way): route round whatever is in the way
+        # to the few shortest entries, with the avoidance planner
+        for _, dr, jj in tried[:BYPASS_ENTRIES]:
+            if dr in failed_dirs:
+                continue
+            chain, k, n_over, stretch = chains[dr]
+            sel = slice(k + jj, 2 * k + jj + n_over)
+            if np.any(stretch[sel] > LEG_STRETCH):
+                continue
+            pose_j = chain.poses[k + jj]
+            try:
+                way = plan_safe_path(s, np.array([pose_j]), [ring] + [np.asarray(o, float) for o in obstacles],
+                                     r, m)
+            except NoSafePath:
+                continue
+            legs = list(chain.paths[sel])
+            lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
+            ok_lap, clr, who = _check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
+            if not ok_lap:
+                lap_fail = (clr, who)
+                failed_dirs.add(dr)
+                continue
+            result = (dr, jj, way, legs, chain.poses[k:2 * k])
+            break
     if result is None and too_tight is not None:
         raise NoSafePath("orbit curve too tight for the turning radius here", at=too_tight[0],
                          stretch=too_tight[1])
@@ -285,7 +326,9 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
     k = len(poses)
     lap = float(sum(p.length for p in legs[:k]))
     extra = float(sum(p.length for p in legs[k:]))
-    paths = [entry] + legs
+    # the entry: one Dubins path, or a bypass route of several
+    entry_paths = list(entry.paths) if isinstance(entry, Route) else [entry]
+    paths = entry_paths + legs
     meta = {"standoff_m": used, "margin_m": m, "radius": r, "rejoin": None}
     rejoin_len = 0.0
     if rejoin is not None:
@@ -298,6 +341,7 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
         except NoSafePath as e:
             meta["rejoin"] = f"failed: {e.reason}"
     poses_out = np.array([s] + [p.goal for p in paths])
+    meta["entry_paths"] = len(entry_paths)
     return Orbit(paths=paths, poses=poses_out, meta=meta, curve=np.roll(poses[:, :2], -j, axis=0), direction=dr,
-                 entry_length=entry.length, lap_length=lap, overlap_length=extra, rejoin_length=rejoin_len,
+                 entry_length=float(sum(p.length for p in entry_paths)), lap_length=lap, overlap_length=extra, rejoin_length=rejoin_len,
                  standoff_range=(float(d_curve.min()), float(d_curve.max())), coverage_range=cover)
