@@ -33,7 +33,7 @@ import worldgen  # noqa: E402
 RESULT_JSON = ROOT / "bench" / "worlds_result.json"
 RESULT_MD = ROOT / "bench" / "worlds_result.md"
 COLUMNS = ("seed", "shapes", "clear m", "mapped", "closed", "err<=1", "cover", "spur/dup", "wp", "flight/budget s",
-           "exc", "sim s", "wall s", "fails")
+           "exc/err", "sim s", "wall s", "fails")
 
 
 def code_version() -> str:
@@ -85,7 +85,7 @@ def row(r: dict) -> list[str]:
             f"{sum(w['reached'] for w in reach)}/{len(reach)}"
             + (f" (+{len(r['waypoints']) - len(reach)} unreachable)" if len(reach) < len(r["waypoints"]) else ""),
             f"{'-' if ft is None else f'{ft:.0f}'}/{r['time_budget_s']:.0f}",
-            str(len(r["exceptions"])), f"{r['sim_time_s']:.0f}", f"{r['run']['wall_s']:.0f}",
+            f"{len(r['exceptions'])}/{len(r.get('service_errors', []))}", f"{r['sim_time_s']:.0f}", f"{r['run']['wall_s']:.0f}",
             str(len(r["failures"]))]
 
 
@@ -106,6 +106,8 @@ def totals_lines(t: dict) -> list[tuple[str, str, str, bool]]:
         ("flights ending within 3x the route's Dubins time", f"{t['ends_in_time']}/{n}", "100 %", g["ends_in_time"]),
         ("exceptions in any log", f"{t['exceptions']} (in {t['worlds_with_exceptions']} worlds)", "0",
          g["exceptions"]),
+        ("other entries in the service's error list (e.g. upload timeouts)",
+         f"{t['service_errors']} (in {t['worlds_with_service_errors']} worlds)", "", True),
         ("worlds passing every check", f"{t['worlds_all_pass']}/{n}", "", t["worlds_all_pass"] == n),
     ]
 
@@ -207,7 +209,8 @@ def suite(seeds, speedup=None, keep: Path | None = None, write: bool = True, ver
                 f"(speedup {speedup or 'default'}), {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
                 f"{time.monotonic() - t0:.0f} s wall. Columns in laser range only; spur/dup = spurious/duplicate "
                 f"map obstacles; wp = reachable waypoints reached; flight/budget = time from mission start to "
-                f"the end of the flight / 3x the route's Dubins time at airspeed.")
+                f"the end of the flight / 3x the route's Dubins time at airspeed; exc/err = exception lines in the "
+                f"logs / entries in the service's error list (e.g. upload timeouts).")
         codes = sorted({r["run"].get("code", "unknown") for r in results})
         _write_results(results, t, note + f" Code: {', '.join(codes)}.")
     return results, t

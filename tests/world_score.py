@@ -55,6 +55,7 @@ HOME_M = 100.0
 LOG_NAME = "demo.log"
 GIVE_UP = re.compile(r"give.?up|return.?home|returning.?home|rtl|go.?home", re.I)
 EXCEPTION = re.compile(r"Traceback|Exception|\berror\b", re.I)
+PY_ERROR = re.compile(r"Traceback|Exception|[A-Z][A-Za-z]*Error\b")
 GOALS = {
     "keeps_margin": "100 % of worlds keep the margin (never under half)",
     "mapped": "100 % of obstacles in laser range mapped",
@@ -179,7 +180,10 @@ def _log_exceptions(out: Path, log_path=None, summary=None) -> list[str]:
             continue
         lines += [f"{p.name}: {ln.strip()}" for ln in text.splitlines() if EXCEPTION.search(ln)]
     if summary is not None:
-        lines += [f"summary.service.errors: {e}" for e in (summary.get("service", {}).get("errors") or [])]
+        # the service's error list: an exception it caught (a Python error type named) counts here;
+        # the rest (e.g. a mission upload TIMEOUT) is in service_errors
+        lines += [f"summary.service.errors: {e}" for e in (summary.get("service", {}).get("errors") or [])
+                  if PY_ERROR.search(str(e))]
     return lines
 
 
@@ -312,6 +316,7 @@ def score_world(world_path, out_dir, log_path=None, margin: float | None = None)
 
     # -- exceptions
     res["exceptions"] = _log_exceptions(out, log_path, summary)
+    res["service_errors"] = list((summary or {}).get("service", {}).get("errors") or [])
     res["events_count"] = _event_counts(events)
     # what guidance was doing at the closest approach: the last orbit's target, as a true obstacle
     orb = [e for e in events if e.get("kind") in ("orbit", "orbit_joint") and isinstance(e.get("t"), (int, float))
@@ -418,6 +423,8 @@ def totals(results: list[dict]) -> dict:
         "ends_in_time": sum(r["ends_in_time"] for r in results),
         "exceptions": sum(len(r["exceptions"]) for r in results),
         "worlds_with_exceptions": sum(bool(r["exceptions"]) for r in results),
+        "service_errors": sum(len(r.get("service_errors", [])) for r in results),
+        "worlds_with_service_errors": sum(bool(r.get("service_errors")) for r in results),
         "worlds_all_pass": sum(not r["failures"] for r in results),
     }
     t["fractions"] = {
