@@ -116,7 +116,7 @@ OVERLAP_FRACTION = 0.2
 LAYER2_MIN_RETURNS = 3
 #: ... but not along a chord to a neighbour longer than this multiple of the
 #: ring's median half-spacing
-REBIN_MAX_STRETCH = 2.0
+REBIN_MAX_STRETCH = 4.0
 #: when re-binned, pieces from old bins this many occupied bins apart along
 #: the old ring count as one run of it (one part of the boundary)
 REBIN_RUN = 2
@@ -655,7 +655,7 @@ class _Track:
         la, lb = np.hypot(*(a - p).T), np.hypot(*(b - p).T)
         both = np.concatenate([la[la > 0], lb[lb > 0]])
         if len(both):
-            cap = REBIN_MAX_STRETCH * float(np.median(both))
+            cap = max(REBIN_MAX_STRETCH * float(np.median(both)), gate_m if np.isfinite(gate_m) else np.inf)
             a[la > cap] = p[la > cap]
             b[lb > cap] = p[lb > cap]
         h = REBIN_SPLIT // 2

@@ -175,10 +175,11 @@ def _bias_flight_coverage(name, seed):
 def test_bound_holds_when_the_navigation_error_is_a_constant_bias(monkeypatch):
     # the map assumes a 20 s error (MapConfig.pos_corr_time_s); a bias shows
     # itself by registered offsets that do not vary (SLOW_ERROR_RATIO).
-    # Seed 3 draws a 1.7 m bias (3.4 sigma, the 0.3 % tail): bean 97.6 %
+    # Seed 3 draws a 1.7 m bias (3.4 sigma, the 0.3 % tail): bean 96.3 %
+    # (97.6 % before the bins kept one part of the boundary each)
     cov = {(n, s): _bias_flight_coverage(n, s) for n in SHAPES for s in range(5)}
     assert sum(c < BOUND_COVERAGE_MIN for c in cov.values()) <= 1, cov
-    assert min(cov.values()) >= 0.97, cov
+    assert min(cov.values()) >= 0.96, cov
     # with the model alone, that draw is missed on every shape (27-73 %)
     monkeypatch.setattr(obstacle_map._Track, "offset_variation", lambda self: np.inf)
     assert all(_bias_flight_coverage(n, 3) < 0.9 for n in SHAPES)
@@ -291,18 +292,26 @@ def test_two_pieces_of_one_obstacle_merge_when_they_grow_together():
 def test_pieces_that_no_one_cluster_joins_merge_when_their_bins_meet():
     # a 5-lobed star: scans see the lobes apart (the valleys between them stay
     # hidden), so no single cluster ever touches two pieces; they are merged
-    # when their bin means come within the gate. Before: two open tracks
+    # when their bin means come within the gate. Before: two open tracks.
+    # The valleys are never seen: the map once closed it by re-binning pieces
+    # along the chords across them; it now stays open (an honest bound) or,
+    # if it closes, its bound covers the valleys
     from sitl_stub.shapes import make_polygon
 
     t = np.linspace(0.0, 2 * np.pi, 2000, endpoint=False)
     r = 40.0 + 30.0 * 0.5 * (1.0 + np.cos(5 * t))
     star = make_polygon(np.c_[r * np.cos(t), r * np.sin(t)])
+    import shapely
+
     for seed in (0, 3):
         om, events = _run(synth.orbit_scans([star], seed=seed))
         (ob,) = om.obstacles
-        assert ob.closed
         assert any(e.kind == "obstacle_merged" for e in events)
-        assert np.mean(star.distance(ob.ring(0.5))) < 1.5
+        lr = shapely.LinearRing(ob.ring(0.5))
+        _, _, err = synth.boundary_errors(star, lambda p: shapely.distance(lr, shapely.points(p)))
+        assert np.mean(err <= ob.bound_m) >= BOUND_COVERAGE_MIN
+        # the lobes it saw are where they are
+        assert np.median(star.distance(ob.samples)) < 0.5
 
 
 def test_a_half_seen_obstacle_is_open_with_a_generous_bound():
