@@ -302,6 +302,12 @@ def score_world(world_path, out_dir, log_path=None, margin: float | None = None)
             after = np.nonzero(home & (ts >= float(gave["t"])))[0]
             if len(after):
                 end, how = float(ts[after[0]]), f"home after {gave['kind']}"
+    # room left, at first sight of an obstacle dead ahead, after a downwind turn at the planning radius
+    from service.demo import TURN_RADIUS_FACTOR
+
+    v = world.vehicle
+    wind = math.hypot(*world.wind)
+    res["head_on_room_m"] = laser - margin - TURN_RADIUS_FACTOR * v.min_turn_radius * ((v.airspeed + wind) / v.airspeed) ** 2
     res["route_length_m"] = length
     res["time_budget_s"] = budget
     res["flight_end"] = how
