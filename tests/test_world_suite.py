@@ -46,7 +46,7 @@ def _sim_cap(world_path) -> float:
     flight not done by the cap has failed its time goal already; the cap
     keeps eight worlds within a few minutes.
     """
-    _length, budget = world_score.route_budget_s(world_score._world(world_path))
+    _length, budget = world_score.route_budget_s(world_path)
     return min(1200.0, 2.0 * budget + 500.0)
 
 

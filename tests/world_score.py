@@ -109,10 +109,14 @@ def _read_truth(path) -> np.ndarray:
 def route_budget_s(world, factor: float = TIME_FACTOR) -> tuple[float, float]:
     """(Dubins length m of start -> every waypoint, ``factor`` x its time at airspeed s).
 
-    The radius is the one the demo plans with (``TURN_RADIUS_FACTOR`` x the minimum).
+    ``world``: a loaded World or a world file's path. The radius is the one
+    the demo plans with (``TURN_RADIUS_FACTOR`` x the minimum).
     """
     from service.demo import TURN_RADIUS_FACTOR
     from service.planning import plan_route
+
+    if isinstance(world, (str, Path)):
+        world = _world(world)
 
     v = world.vehicle
     start = (v.start[0], v.start[1], v.heading)
@@ -455,7 +459,7 @@ def sim_cap_s(world_path) -> float:
     see whether a late flight still ends; short enough that a vehicle stuck
     in a hold cannot hold up a suite of 40 worlds.
     """
-    _length, budget = route_budget_s(_world(world_path))
+    _length, budget = route_budget_s(world_path)
     return float(min(2400.0, max(900.0, 2.0 * budget + 500.0)))
 
 
