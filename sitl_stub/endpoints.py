@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -24,6 +25,15 @@ log = logging.getLogger(__name__)
 
 #: a link whose peer does not read is not fed past this (bytes queued in the OS/asyncio)
 MAX_BACKLOG = 4 * 1024 * 1024
+#: the kernel's send buffer of a TCP client socket (bytes). Left to autotuning it grows to
+#: megabytes, and every reply then queues behind seconds of telemetry the peer has not read
+#: yet (a flight-test client that lost the CPU for 3 s got its COMMAND_ACK after 44k
+#: messages): with a small one, a peer that falls behind shows up in asyncio's buffer.
+TCP_SNDBUF = 64 * 1024
+#: stream messages are skipped on a link while more than this is waiting to be written
+#: (bytes), as ArduPilot skips a stream message when its port has no tx space; replies and
+#: events are always queued, so they reach the peer after at most this much telemetry.
+TX_SPACE = 16 * 1024
 #: datagrams carry whole frames, at most this many bytes
 UDP_MTU = 1400
 #: mean MAVLink frame length (bytes); turns a per-message corruption rate into a per-byte one
@@ -64,6 +74,7 @@ class Link:
         hub.setup_parser_signing(self.parser)
         self.loss, self.corruption = hub.link_faults(url)
         self.out: list[bytes] = []
+        self._out_bytes = 0
         self.uploads = {}
         #: message id -> sim s between messages (-1: off), from MAV_CMD_SET_MESSAGE_INTERVAL
         self.intervals: dict = {}
@@ -79,16 +90,20 @@ class Link:
         self.backlog = lambda: 0
         self.stats = {"rx_bytes": 0, "tx_bytes": 0, "rx_msgs": 0, "tx_msgs": 0, "bad_frames": 0,
                       "dropped_rx": 0, "dropped_tx": 0, "corrupted_tx": 0, "corrupted_rx_bytes": 0,
-                      "rejected_unsigned": 0, "backlog_drops": 0}
+                      "rejected_unsigned": 0, "backlog_drops": 0, "stream_skips": 0}
 
     # -- outgoing --
     def send(self, msg) -> None:
         """Queue one message (packed with the hub's encoder: shared sequence numbers)."""
         self.queue(self.hub.pack(msg))
 
-    def queue(self, buf: bytes) -> None:
-        """Queue one packed frame, through this link's faults."""
+    def queue(self, buf: bytes, stream: bool = False) -> None:
+        """Queue one packed frame, through this link's faults; a ``stream`` frame (periodic
+        telemetry) is skipped while the peer is behind (see TX_SPACE)."""
         if self.closed or not self.hub.link_up():
+            return
+        if stream and self._out_bytes + self.backlog() > TX_SPACE:
+            self.stats["stream_skips"] += 1
             return
         rng = self.hub.rng
         if self.loss > 0 and rng.random() * 100 < self.loss:
@@ -101,6 +116,7 @@ class Link:
             buf = bytes(b)
             self.stats["corrupted_tx"] += 1
         self.out.append(buf)
+        self._out_bytes += len(buf)
 
     def wants(self, msg_id: int, t: float) -> bool:
         """Whether a broadcast message ``msg_id`` at sim time ``t`` (s) passes this link's interval."""
@@ -120,12 +136,15 @@ class Link:
         """Write everything queued (UDP: datagrams of whole frames)."""
         if not self.out or self.closed:
             self.out.clear()
+            self._out_bytes = 0
             return
         if self.backlog() > MAX_BACKLOG:
             self.stats["backlog_drops"] += len(self.out)
             self.out.clear()
+            self._out_bytes = 0
             return
         frames, self.out = self.out, []
+        self._out_bytes = 0
         self.stats["tx_msgs"] += len(frames)
         try:
             if self.is_udp:
@@ -240,6 +259,12 @@ class Endpoint:
     async def _on_client(self, reader, writer):
         self._n += 1
         key = ("tcp", self._n)
+        sock = writer.get_extra_info("socket")
+        if sock is not None and TCP_SNDBUF:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, TCP_SNDBUF)
+            except OSError:
+                pass
         link = Link(self.hub, f"{self.url}#{self._n}", self.url, writer.write, False)
         link.backlog = writer.transport.get_write_buffer_size
         self.links[key] = link

@@ -225,7 +225,11 @@ class Simulator(EndpointHost):
             self._error = exc
             self._ready.set()
 
-    def _broadcast(self, msg) -> None:
+    def _stream(self, msg) -> None:
+        self._broadcast(msg, stream=True)
+
+    def _broadcast(self, msg, stream: bool = False) -> None:
+        """To every link; ``stream``: periodic telemetry, skipped on a link that is behind."""
         if self.faults.silent_until is not None:
             return
         links = self.links
@@ -236,7 +240,7 @@ class Simulator(EndpointHost):
         for lk in links:
             if lk.intervals and not lk.wants(mid, self.t):
                 continue
-            lk.queue(buf)
+            lk.queue(buf, stream)
 
     async def _main(self):
         self._loop = asyncio.get_running_loop()
@@ -300,7 +304,7 @@ class Simulator(EndpointHost):
                 ap.step(t, dt)
                 self._faults_tick(t)
                 if self.faults.silent_until is None:
-                    out = self._broadcast
+                    out = self._stream
                     for msg in ap.imu_msgs():
                         out(msg)
                     if k % per["attitude"] == 0:

@@ -5,8 +5,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import queue
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -101,9 +103,19 @@ def mavproxy(port: int, commands, until: str, timeout: float = 40.0, cwd=None):
                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          text=True, cwd=cwd)
     lines, t_cmd, took = [], None, None
+    got: queue.Queue = queue.Queue()
+    # a reader thread, so that a MAVProxy that goes quiet cannot outlast ``timeout``
+    reader = threading.Thread(target=lambda: [got.put(ln) for ln in p.stdout] + [got.put(None)], daemon=True)
+    reader.start()
     end = time.monotonic() + timeout
     try:
-        for line in p.stdout:
+        while time.monotonic() < end:
+            try:
+                line = got.get(timeout=max(0.01, end - time.monotonic()))
+            except queue.Empty:
+                break
+            if line is None:
+                break
             lines.append(line.rstrip())
             if t_cmd is None and "online system" in line:
                 t_cmd = time.monotonic()
@@ -112,8 +124,6 @@ def mavproxy(port: int, commands, until: str, timeout: float = 40.0, cwd=None):
                 p.stdin.flush()
             if t_cmd is not None and until in line:
                 took = time.monotonic() - t_cmd
-                break
-            if time.monotonic() > end:
                 break
     finally:
         p.terminate()
