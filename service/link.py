@@ -253,8 +253,10 @@ class MavLink:
         _route_mavsdk_logs(mlog)
         cfg = Configuration.create_manual(self.source_system, self.source_component, True)
         self.mavsdk = Mavsdk(cfg)
-        await self.mavsdk.add_any_connection("raw://")
+        # the sink first: MAVSDK sends its first heartbeat as soon as the raw
+        # connection exists, and with no sink it logs "Sending message failed"
         self._raw_handle = self.mavsdk._mavsdk.subscribe_raw_bytes_to_be_sent(self._write)
+        await self.mavsdk.add_any_connection("raw://")
 
     async def close(self) -> None:
         """Stop the reader, destroy MAVSDK, close the transport."""

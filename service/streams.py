@@ -63,8 +63,13 @@ def wanted_streams(family: str) -> dict[str, float]:
     pose; GPS_RAW_INT at twice the usual 5 Hz receiver rate so that a fix is
     never sent more than half a fix late (duplicates are dropped).
     """
-    imu = "HIGHRES_IMU" if family == "px4" else "RAW_IMU"
-    return {imu: 50.0, "ATTITUDE": 50.0, "GLOBAL_POSITION_INT": 50.0, "GPS_RAW_INT": 10.0,
+    if family == "px4":
+        # PX4 SIH at 5x real time granted 50 Hz but sent 15-17 Hz, in bursts
+        # after stalls of up to 0.5 s (sim) in which fixes arrived ahead of the
+        # IMU; 25 Hz is asked instead
+        return {"HIGHRES_IMU": 25.0, "ATTITUDE": 25.0, "GLOBAL_POSITION_INT": 25.0, "GPS_RAW_INT": 10.0,
+                "SYSTEM_TIME": 1.0}
+    return {"RAW_IMU": 50.0, "ATTITUDE": 50.0, "GLOBAL_POSITION_INT": 50.0, "GPS_RAW_INT": 10.0,
             "SYSTEM_TIME": 1.0}
 
 
