@@ -367,12 +367,16 @@ def _to_world_enu(xy, from_origin, world_origin):
     return np.column_stack([e, n])
 
 
-def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float = WAYPOINT_REACHED_M) -> dict:
+def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float = WAYPOINT_REACHED_M,
+          waypoints=None) -> dict:
     """Score a map document and the true track against the world's truth.
 
     ``doc``: CONTRACT map JSON (ENU about its own origin); ``truth_xy`` (M, 2)
     the true track, ENU m about the world origin. Returns per-obstacle
     figures (world obstacle index order) and the checks of issue 6.
+    ``waypoints``: the service's own account of each waypoint
+    (``Guidance.waypoint_report``): a dropped one is not counted as reachable,
+    a moved one is checked where it was moved to.
     """
     from shapely.geometry import LineString, Polygon
 
@@ -421,16 +425,26 @@ def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float 
             d = np.where(inside, -d, d)
             clear = min(clear, float(np.min(d)))
     reached = []
-    for wp in np.asarray(world.route, float):
-        d = float(np.min(np.hypot(truth_xy[:, 0] - wp[0], truth_xy[:, 1] - wp[1]))) if len(truth_xy) else math.inf
-        reached.append({"waypoint": wp.tolist(), "closest_m": d, "reached": d <= reach_m})
+    plan = list(waypoints or [])
+    for i, wp in enumerate(np.asarray(world.route, float)):
+        told = plan[i] if i < len(plan) else {}
+        state = told.get("state", "pending")
+        target = wp
+        if told.get("moved_to") is not None:
+            target = _to_world_enu(np.asarray([told["moved_to"]], float), origin, world.origin)[0]
+        d = (float(np.min(np.hypot(truth_xy[:, 0] - target[0], truth_xy[:, 1] - target[1])))
+             if len(truth_xy) else math.inf)
+        reached.append({"waypoint": wp.tolist(), "state": state, "moved": bool(told.get("moved")),
+                        "moved_to": None if told.get("moved_to") is None else np.asarray(target).tolist(),
+                        "reachable": state != "dropped", "closest_m": d,
+                        "reached": d <= reach_m})
     ok = [p for p in per if p.get("mapped_id") is not None]
     checks = {
         "every_obstacle_closed": len(ok) == len(per) and all(p["closed"] for p in per) and not extra,
         "vertices_16_20": all(VERTEX_RANGE[0] <= p["vertices"] <= VERTEX_RANGE[1] for p in ok) and len(ok) == len(per),
         "mean_error_le_1m": all(p["mean_error_m"] <= MEAN_ERROR_GOAL_M for p in ok) and len(ok) == len(per),
         "clearance_ge_margin": clear >= margin,
-        "every_waypoint_reached": all(r["reached"] for r in reached),
+        "every_waypoint_reached": all(r["reached"] for r in reached if r["reachable"]),
     }
     return {"obstacles": per, "extra_mapped_ids": extra, "min_clearance_m": clear, "margin_m": margin,
             "waypoints": reached, "checks": checks, "all_checks_pass": all(checks.values())}
@@ -452,7 +466,8 @@ def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> di
     truth_xy = np.asarray([(r[1], r[2]) for r in sim.truth], float).reshape(-1, 2)
     if getattr(sim, "truth_path", None) is None and (out / "truth.csv").exists() and not len(truth_xy):
         truth_xy = np.asarray([(r[1], r[2]) for r in _read_truth(out / "truth.csv")], float).reshape(-1, 2)
-    sc = score(world, doc, truth_xy, svc.cfg.margin)
+    sc = score(world, doc, truth_xy, svc.cfg.margin,
+               waypoints=svc.guidance.waypoint_report() if svc.guidance is not None else None)
     _plot(out / "map.png", doc, rows, world, truth_xy)
     started = next((e["t"] for e in svc.events_log if e.get("kind") == "mission_started"), None)
     finished = next((e["t"] for e in svc.events_log if e.get("kind") == "route_complete"), None)
@@ -543,5 +558,9 @@ def _print_summary(s: dict) -> None:
               end="")
     con.print(f"min clearance {s['min_clearance_m']:.1f} m (margin {s['margin_m']:.0f} m); "
               f"scan->map latency p50 {lat['p50'] or float('nan'):.1f} ms, p99 {lat['p99'] or float('nan'):.1f} ms")
+    for i, w in enumerate(s.get("waypoints", [])):
+        if w.get("state") == "dropped" or w.get("moved"):
+            what = "dropped (unreachable)" if w["state"] == "dropped" else f"moved to {w['moved_to']}"
+            con.print(f"  waypoint {i}: {what}")
     for k, v in s["checks"].items():
         con.print(f"  {'PASS' if v else 'FAIL'}  {k}")

@@ -43,10 +43,10 @@ SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
 MOVE_REPORT_M = 5.0
 #: the vehicle counts as on its flown path within this many turn radii of it
 ON_PATH_RADII = 2.0
-#: a conflict on the flown path closer than this many sim s of flight (or 3x the
+#: a conflict on the flown path closer than this many sim s of flight (or 2x the
 #: plan latency) is evaded at once with a loiter computed here, not in the worker
-EVADE_HORIZON_S = 20.0
-EVADE_LATENCY_FACTOR = 3.0
+EVADE_HORIZON_S = 8.0
+EVADE_LATENCY_FACTOR = 2.0
 #: the unseen side of an open obstacle is assumed to fit in a disc of this
 #: fraction of the laser range (or half the seen extent, if larger)
 UNSEEN_CAP_FRACTION = 0.5
@@ -170,7 +170,7 @@ class Guidance:
             key = (o.id, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1))
             ring = self._unseen.get(key)
             if ring is None:
-                ring = extrapolated_ring(o.ring, obs.pose[:2], cap)
+                ring = extrapolated_ring(o.ring, cap)
             cache[key] = ring
             out.append(replace(o, ring=ring))
         self._unseen = cache
@@ -658,9 +658,11 @@ class Guidance:
         return np.vstack([np.asarray(obs.pose[:2], float)[None, :], path[k + 1:]])
 
     def _path_clear(self, obs: Observation) -> bool:
+        """Whether the flown path ahead keeps margin + GUARD_PAD_M (a re-plan
+        comes before the gate would refuse what is flown)."""
         if self.flown is None:
             return True
-        return gate(self._remaining(obs), obs.obstacles, self.cfg.margin).ok
+        return first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin + GUARD_PAD_M) == math.inf
 
     def _projected_start(self, obs: Observation, lead: float | None = None) -> tuple:
         """Where the vehicle will be when a plan made now lands (x, y, heading):

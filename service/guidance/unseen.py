@@ -2,10 +2,9 @@
 
 An open track's ring is the part the laser has touched, closed by a chord
 across the gap. Planning round that chord would fly over the unseen side of
-the obstacle. Guidance plans instead round the seen ring together with a
-disc that the unseen side plausibly fits inside: the circle through the seen
-arc (a least-squares fit) when it bends away from the viewer, else a disc of
-``cap`` m beyond the arc. ENU metres. Pure (numpy, shapely).
+the obstacle. Guidance plans instead round the hull of the seen ring and a
+disc that the unseen side plausibly fits inside (see
+:func:`extrapolated_ring`). ENU metres. Pure (numpy, shapely).
 """
 
 from __future__ import annotations
@@ -18,6 +17,8 @@ __all__ = ["extrapolated_ring"]
 
 #: the fitted circle's radius is grown by this for corners not yet seen
 CORNER_GROWTH = 1.3
+#: the cap disc's centre stands this many radii beyond the chord
+BEYOND = 0.8
 #: the disc is drawn with this many points
 DISC_POINTS = 96
 
@@ -38,35 +39,42 @@ def _fit_circle(pts: np.ndarray):
     return np.array([cx, cy]), float(math.sqrt(r2))
 
 
-def extrapolated_ring(ring, viewer, cap: float) -> np.ndarray:
-    """(K, 2) ring enclosing ``ring`` (the seen part, ENU m) and where its
-    unseen side may lie; ``viewer`` (x, y) a point the ring was seen from
-    (outside the obstacle); ``cap`` m the largest radius assumed for the
-    unseen side."""
+def extrapolated_ring(ring, cap: float) -> np.ndarray:
+    """(K, 2) ring enclosing ``ring`` (the seen part of an open boundary, ENU
+    m, in boundary order) and where its unseen side may lie; ``cap`` m the
+    radius assumed for an unseen side whose shape the seen part does not tell.
+
+    The unseen side lies beyond the ring's longest edge (the chord the map
+    draws across the gap), on the side away from the seen area. A seen arc
+    that bends round its own circle (fitted, centre on the seen side) gives
+    that circle, grown for corners; anything else a disc of ``cap`` (or half
+    the chord, if larger) beyond the chord's middle. The result does not
+    depend on where the vehicle is, so it only grows as more is seen.
+    """
     import shapely
     from shapely.geometry import Point, Polygon
 
     pts = np.asarray(ring, float).reshape(-1, 2)
     if len(pts) < 3:
         return pts
-    mid = pts.mean(axis=0)
-    view = np.asarray(viewer, float)
+    x, y = pts[:, 0], pts[:, 1]
+    if float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) < 0:
+        pts = pts[::-1]          # counter-clockwise: the seen area on the left of each edge
+    nxt = np.roll(pts, -1, axis=0)
+    edges = np.hypot(*(nxt - pts).T)
+    k = int(np.argmax(edges))
+    a, b = pts[k], nxt[k]
+    chord = float(edges[k])
+    mid = 0.5 * (a + b)
+    u = (b - a) / max(chord, 1e-9)
+    left = np.array([-u[1], u[0]])   # towards the seen area
     fit = _fit_circle(pts)
-    ext = float(np.ptp(pts, axis=0).max())
-    r_cap = max(float(cap), 0.5 * ext)
-    away = mid - view
-    n_away = float(np.hypot(*away))
-    u = away / n_away if n_away > 1e-9 else np.array([1.0, 0.0])
-    if fit is not None and fit[1] <= r_cap and float((fit[0] - mid) @ u) > 0:
-        # the arc bends away from the viewer: a convex side seen; the circle
-        # through it, grown for corners it does not show (a square's reach
-        # 1.41x its inscribed circle, a superellipse's 1.19x)
-        c, r = fit[0], min(r_cap, CORNER_GROWTH * fit[1])
+    r_cap = max(float(cap), 0.5 * chord)
+    if fit is not None and fit[1] <= r_cap and float((fit[0] - mid) @ left) > -0.25 * fit[1]:
+        disc = Point(*fit[0]).buffer(min(r_cap, CORNER_GROWTH * fit[1]), quad_segs=DISC_POINTS // 4)
     else:
-        # flat, or hollow towards the viewer: a disc of the cap beyond the arc
-        r = r_cap
-        c = mid + u * r
-    disc = Point(*c).buffer(r, quad_segs=DISC_POINTS // 4)
+        # beyond the chord, away from the seen area, overlapping it a little
+        disc = Point(*(mid - left * BEYOND * r_cap)).buffer(r_cap, quad_segs=DISC_POINTS // 4)
     seen = Polygon(pts)
     if not seen.is_valid:
         seen = shapely.make_valid(seen)
