@@ -247,6 +247,7 @@ class Flight:
 
     def __init__(self):
         self.gave_up = None      # why the flight was cut short, if it was
+        self.download_error = None
         self.track = []          # (t boot s, lat, lon, rel alt m): the autopilot's GLOBAL_POSITION_INT
         self.states = []         # zenoh splinegon/<v>/state payloads
         self.events = []         # zenoh splinegon/<v>/events payloads
@@ -280,6 +281,12 @@ def write_route_plan(world, path, altitude: float = 100.0) -> None:
     write_plan(path, items, world.origin)
 
 
+#: PX4 ground-station-link streams the watch turns off: ATTITUDE, ATTITUDE_QUATERNION,
+#: LOCAL_POSITION_NED, SERVO_OUTPUT_RAW, VFR_HUD, ATTITUDE_TARGET,
+#: POSITION_TARGET_LOCAL_NED, ALTITUDE, GPS_RAW_INT
+QUIET_ON_PX4_GCS_LINK = (30, 31, 32, 36, 74, 83, 85, 141, 24)
+
+
 def _watch_track(url: str, flight: Flight, stop, rate_hz: int = 10):
     """Record the autopilot's own GLOBAL_POSITION_INT from a spare port (a thread)."""
     from pymavlink import mavutil
@@ -300,9 +307,15 @@ def _watch_track(url: str, flight: Flight, stop, rate_hz: int = 10):
             now = time.monotonic()
             if now - asked > 5.0:   # again now and then: an autopilot forgets on reboot
                 conn.mav.heartbeat_send(6, 8, 0, 0, 4)
-                conn.mav.request_data_stream_send(conn.target_system, conn.target_component, 6, rate_hz, 1)
-                conn.mav.command_long_send(conn.target_system, conn.target_component, 511, 0, 33,
-                                           1e6 / rate_hz, 0, 0, 0, 0, 0)
+                if hb.autopilot == 12:
+                    # PX4's ground-station link streams at up to 4 MB/s: off with what
+                    # the watch does not read, so that PX4 keeps its CPU for its
+                    # onboard link (the service's)
+                    for mid in QUIET_ON_PX4_GCS_LINK:
+                        conn.mav.command_long_send(hb.get_srcSystem(), 1, 511, 0, mid, -1, 0, 0, 0, 0, 0)
+                else:
+                    conn.mav.request_data_stream_send(hb.get_srcSystem(), 1, 6, rate_hz, 1)
+                conn.mav.command_long_send(hb.get_srcSystem(), 1, 511, 0, 33, 1e6 / rate_hz, 0, 0, 0, 0, 0)
                 asked = now
             m = conn.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.2)
             if m is not None and m.get_srcComponent() == 1:
@@ -445,7 +458,10 @@ def fly(autopilot, world_path, workdir: Path, *, upstream: str, spare: str, down
         flight.state = json.loads((state_dir / "state.json").read_text())
     except (OSError, ValueError):
         flight.state = None
-    flight.held_mission = download_mission(download_url)
+    try:
+        flight.held_mission = download_mission(download_url)
+    except RuntimeError as exc:
+        flight.download_error = str(exc)
     return flight
 
 
@@ -541,6 +557,8 @@ def mission_matches(flight: Flight, home_item: bool) -> tuple[bool, str]:
     (zenoh ``mission``), within ArduPilot's storage rounding."""
     if not flight.missions:
         return False, "no mission published"
+    if flight.held_mission is None:
+        return False, f"no mission downloaded: {flight.download_error}"
     ours = flight.missions[-1]["items"]
     theirs = sorted(flight.held_mission or [], key=lambda i: i.seq)
     if len(ours) != len(theirs):

@@ -9,8 +9,9 @@ from ArduPilot where the service must know it: AUTO.MISSION modes, no home
 item in a mission, bytewise INT32 parameters (MIS_TKO_LAND_REQ=0 before a
 mission without a landing), HIGHRES_IMU only when asked, GPS_RAW_INT with no
 time stamp. PX4's own GLOBAL_POSITION_INT is recorded from its
-ground-station link (UDP 18570+N, which answers whoever speaks to it), and
-the mission it holds is downloaded there at the end by an independent MAVSDK.
+ground-station link (UDP 18570+N, which answers the first peer that speaks
+to it), and the mission it holds is downloaded at the end by an independent
+MAVSDK on the onboard link's port, once the proxy has let go of it.
 
 The same assertions as tests/test_e2e_ardupilot.py, on one world.
 """
@@ -44,7 +45,7 @@ def test_serve_against_px4(tmp_path):
         n = px4.instance
         flight = fly(px4, WORLD, tmp_path, upstream=f"udpin:127.0.0.1:{px4.onboard_port}",
                      spare=f"udpout:127.0.0.1:{18570 + n}",
-                     download_url=f"udpout://127.0.0.1:{18570 + n}", max_wall_s=MAX_WALL_S)
+                     download_url=f"udpin://127.0.0.1:{px4.onboard_port}", max_wall_s=MAX_WALL_S)
     figs = figures(flight, world, home_item=False)
     (tmp_path / "figures.json").write_text(json.dumps(figs, indent=1, default=float))
     print("\npx4: " + json.dumps(figs, default=float))
