@@ -417,3 +417,32 @@ def test_ardupilot_sitl_gps_latency_from_its_lag_parameter():
             peer.close()
 
     asyncio.run(main())
+
+
+def test_streams_that_do_not_arrive_are_asked_again():
+    """What arrives is what counts: a granted stream measured below half its
+    rate (a lost ACK, an autopilot that rebooted) is asked for again, a few
+    times at most; SYSTEM_TIME, which the decoder does not measure, is not."""
+    from service.streams import keep_streams
+
+    async def main():
+        peer = CommandAutopilot(free_port(), max_hz=40.0)
+        link = await _linked(peer)
+        report = {"method": "SET_MESSAGE_INTERVAL", "refused": [],
+                  "granted": {"RAW_IMU": 40.0, "ATTITUDE": 40.0, "GPS_RAW_INT": 10.0, "SYSTEM_TIME": 1.0}}
+        measured = {"RAW_IMU": 1.0, "ATTITUDE": 39.5, "GPS_RAW_INT": 4.9}
+        task = asyncio.create_task(keep_streams(link, "ardupilot", lambda: dict(measured), report,
+                                                period=0.2, max_asks=2))
+        try:
+            end = time.monotonic() + WAIT_S
+            while report.get("asked_again", {}).get("RAW_IMU", 0) < 2 and time.monotonic() < end:
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.5)
+            assert report["asked_again"] == {"RAW_IMU": 2}
+            assert report["measured_hz"] == measured
+        finally:
+            task.cancel()
+            await link.close()
+            peer.close()
+
+    asyncio.run(main())
