@@ -29,7 +29,8 @@ import struct
 
 from service.link import MAV_AUTOPILOT_PX4
 
-__all__ = ["request_streams", "keep_streams", "wanted_streams", "get_param", "set_param", "gps_latency",
+__all__ = ["request_streams", "keep_streams", "prepare_telemetry", "wanted_streams", "get_param",
+           "get_params", "set_param", "gps_latency",
            "RATE_LADDER_HZ"]
 
 log = logging.getLogger(__name__)
@@ -202,26 +203,42 @@ def _encode_param(value, ptype: int, family: str) -> float:
     return float(value)
 
 
-async def get_param(link, name: str, family: str, timeout: float = ACK_TIMEOUT_S, tries: int = 3):
-    """(value, MAV_PARAM_TYPE) of parameter ``name``, or (None, None) if it has none."""
+async def get_params(link, names, family: str, timeout: float = ACK_TIMEOUT_S, tries: int = 2) -> dict:
+    """{name: (value, MAV_PARAM_TYPE)} of those of ``names`` the autopilot has.
+
+    All are asked at once and the missing ones once more: an autopilot that
+    has none of them costs ``tries * timeout`` wall seconds, not that per name.
+    """
     sysid, compid = link.target()
+    want = [str(n) for n in names]
+    got: dict = {}
     q = link.watch("PARAM_VALUE")
+    loop = asyncio.get_running_loop()
     try:
         for _ in range(tries):
-            link.send("param_request_read", sysid, compid, name.encode(), -1)
-            loop = asyncio.get_running_loop()
+            missing = [n for n in want if n not in got]
+            if not missing:
+                break
+            for n in missing:
+                link.send("param_request_read", sysid, compid, n.encode(), -1)
             end = loop.time() + timeout
-            while (left := end - loop.time()) > 0:
+            while (left := end - loop.time()) > 0 and any(n not in got for n in want):
                 try:
                     m = await asyncio.wait_for(q.get(), left)
                 except asyncio.TimeoutError:
                     break
                 pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
-                if pid.rstrip("\x00") == name:
-                    return _decode_param(float(m.param_value), int(m.param_type), family), int(m.param_type)
+                pid = pid.rstrip("\x00")
+                if pid in want:
+                    got[pid] = (_decode_param(float(m.param_value), int(m.param_type), family), int(m.param_type))
     finally:
         link.unwatch(q)
-    return None, None
+    return got
+
+
+async def get_param(link, name: str, family: str, timeout: float = ACK_TIMEOUT_S, tries: int = 2):
+    """(value, MAV_PARAM_TYPE) of parameter ``name``, or (None, None) if it has none."""
+    return (await get_params(link, [name], family, timeout, tries)).get(name, (None, None))
 
 
 async def set_param(link, name: str, value, family: str, timeout: float = ACK_TIMEOUT_S,
@@ -263,22 +280,34 @@ async def gps_latency(link, family: str) -> float:
     0.11 s earlier (mean 0.22 m off, against 2.47 m taken at the stamp, at
     22 m/s), i.e. SIM_GPS1_LAG_MS (100 ms) plus half a 50 Hz loop. So:
     SITL: SIM_GPS1_LAG_MS + half a loop; else GPS1_DELAY_MS (GPS_DELAY_MS)
-    when set; else the driver's default. PX4: EKF2_GPS_DELAY. Others: 0.
+    when set, the driver's default when 0. PX4: EKF2_GPS_DELAY (0 on the SIH
+    build; its untimed fixes, stamped on arrival, matched GLOBAL_POSITION_INT
+    best at 0 s). An autopilot that has none of these parameters (the
+    in-repo stub) stamps its fixes with their own time: 0.
     """
     if family == "ardupilot":
-        lag, _ = await get_param(link, "SIM_GPS1_LAG_MS", family)
-        if lag is None:
-            lag, _ = await get_param(link, "SIM_GPS_LAG_MS", family)
+        p = await get_params(link, ["SIM_GPS1_LAG_MS", "SIM_GPS_LAG_MS", "SCHED_LOOP_RATE",
+                                    "GPS1_DELAY_MS", "GPS_DELAY_MS"], family)
+        lag = p.get("SIM_GPS1_LAG_MS", p.get("SIM_GPS_LAG_MS", (None, None)))[0]
         if lag is not None:
-            loop_hz, _ = await get_param(link, "SCHED_LOOP_RATE", family)
-            half_loop = 0.5 / loop_hz if loop_hz else 0.0
-            return float(lag) * 1e-3 + half_loop
-        for name in ("GPS1_DELAY_MS", "GPS_DELAY_MS"):
-            d, _ = await get_param(link, name, family)
-            if d:
-                return float(d) * 1e-3
-        return DEFAULT_GPS_LATENCY_S
+            loop_hz = p.get("SCHED_LOOP_RATE", (0, None))[0]
+            return float(lag) * 1e-3 + (0.5 / loop_hz if loop_hz else 0.0)
+        d = p.get("GPS1_DELAY_MS", p.get("GPS_DELAY_MS", (None, None)))[0]
+        if d is None:
+            return 0.0
+        return float(d) * 1e-3 if d else DEFAULT_GPS_LATENCY_S
     if family == "px4":
         d, _ = await get_param(link, "EKF2_GPS_DELAY", family)
         return float(d) * 1e-3 if d else 0.0
     return 0.0
+
+
+async def prepare_telemetry(link, family: str, decoder, report: dict) -> None:
+    """In the background, so that the service starts at once: ask for the
+    streams (``report`` is filled in place), read the GPS latency into
+    ``decoder.gps_latency_s``, then :func:`keep_streams` until cancelled."""
+    report.update(await request_streams(link, family))
+    decoder.gps_latency_s = await gps_latency(link, family)
+    report["gps_latency_s"] = decoder.gps_latency_s
+    log.info("GPS latency %.3f s", decoder.gps_latency_s)
+    await keep_streams(link, family, decoder.rates, report)
