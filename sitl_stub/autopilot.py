@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -85,6 +86,43 @@ CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABIL
                 | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 #: ArduPlane 4.5.7 official
 FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | 255
+
+# ArduPlane as measured (bench/ardupilot_vs_stub.py, docs/ardupilot-vs-stub.md); the
+# ``strict`` ones only with ``ardupilot_strict`` until the service copes with them.
+#: strict: arming is refused this long after boot (sim s; measured 25.0-26.0 s: EKF, GPS, home)
+ARM_DELAY_S = 25.0
+ARM_REFUSAL_TEXT = "Arm: AHRS: waiting for home"
+#: strict: GPS_RAW_INT carries the fix of this long ago, stamped with its own time (measured
+#: median 0.156 s behind ATTITUDE.time_boot_ms)
+GPS_LAG_S = 0.15
+#: strict: the IMU messages ArduPlane sends (HIGHRES_IMU only when asked for)
+STRICT_IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU2", "HIGHRES_IMU")
+#: strict: each link's rates before any request (MAVn_* all 1 Hz on SERIAL1/2; s, -1 off)
+STRICT_DEFAULT_INTERVALS = {
+    **{getattr(M, f"MAVLINK_MSG_ID_{n}"): 1.0 for n in (
+        "RAW_IMU", "SCALED_IMU2", "ATTITUDE", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "VFR_HUD",
+        "SYS_STATUS", "SYSTEM_TIME", "MISSION_CURRENT")},
+    **{getattr(M, f"MAVLINK_MSG_ID_{n}"): -1.0 for n in (
+        "HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU3", "EXTENDED_SYS_STATE", "HOME_POSITION")}}
+#: strict: the shortest interval ArduPlane grants (SCHED_LOOP_RATE 50: 25 Hz granted, 50 Hz denied)
+MIN_INTERVAL_S = 0.04
+#: REQUEST_DATA_STREAM groups, as ArduPlane fills them (messages the stub sends)
+STREAM_GROUPS = {
+    M.MAV_DATA_STREAM_RAW_SENSORS: ("RAW_IMU", "SCALED_IMU2", "SCALED_IMU3"),
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "MISSION_CURRENT", "GPS_RAW_INT"),
+    M.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT",),
+    M.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    M.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
+    M.MAV_DATA_STREAM_EXTRA3: ("SYSTEM_TIME",),
+}
+STREAM_GROUPS[M.MAV_DATA_STREAM_ALL] = tuple(n for g in list(STREAM_GROUPS.values()) for n in g)
+#: strict: on download ArduPilot reports the float frame of an INT frame it was sent
+FLOAT_FRAME = {M.MAV_FRAME_GLOBAL_INT: M.MAV_FRAME_GLOBAL,
+               M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+               M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: M.MAV_FRAME_GLOBAL_TERRAIN_ALT}
+#: ArduPlane keeps a NAV_WAYPOINT's acceptance radius and pass-by distance in one byte each
+#: (whole metres) and no hold time
+WP_BYTE_MAX = 255
 
 
 @dataclass(frozen=True)
@@ -161,10 +199,14 @@ class Autopilot:
     """
 
     def __init__(self, world: World, rng: np.random.Generator, broadcast, now=time.monotonic,
-                 armed: bool = True, plain_requests: bool = False):
+                 armed: bool = True, plain_requests: bool = True, strict: bool = False):
         self.w = world
         #: ask for upload items with plain MISSION_REQUEST, as ArduPilot does
         self.plain_requests = plain_requests
+        #: ArduPlane's behaviours that today's service does not cope with yet (see the constants)
+        self.strict = strict
+        #: (sim t, x, y, vx, vy) of the last steps, for the strict GPS lag
+        self._hist = deque(maxlen=128)
         self.rng = rng
         self.broadcast = broadcast
         self.now = now
@@ -374,6 +416,8 @@ class Autopilot:
             self.nav = NavTarget("orbit", last, radius=self._loiter_radius())
         self.mission_state = M.MISSION_STATE_COMPLETE
         self.broadcast(self._mission_current_msg())
+        if self.strict and self.mode == PLANE_MODES["AUTO"]:
+            self.set_mode(PLANE_MODES["RTL"])      # ArduPlane at the end of its mission
 
     def _reached(self, seq: int):
         self.reached_log.append((seq, self.t))
@@ -448,6 +492,9 @@ class Autopilot:
         self.t = t
         phi_cmd = self.guidance(dt)
         self.vehicle.step(dt, phi_cmd)
+        if self.strict:
+            s = self.vehicle.s
+            self._hist.append((t, s.x, s.y) + tuple(self.vehicle.velocity))
 
     # -- telemetry ---------------------------------------------------------
     def boot_ms(self) -> int:
@@ -488,7 +535,7 @@ class Autopilot:
         s = self.vehicle.s
         a, g = self.imu.sample(self.vehicle.accel_enu, s.phi, 0.0, ned_yaw(s.psi), s.phi_dot, -s.psi_dot)
         out = []
-        for name in self.imu.p.messages:
+        for name in (STRICT_IMU_MESSAGES if self.strict else self.imu.p.messages):
             if name == "HIGHRES_IMU":
                 out.append(self._highres(a, g))
                 continue
@@ -514,22 +561,27 @@ class Autopilot:
         """GPS_RAW_INT (1e7 deg, mm, cm/s, cdeg): truth + error (+ glitch offset ENU m), or no fix."""
         s = self.vehicle.s
         gp = self.gps.p
+        t_fix, x, y, (vx, vy) = self.t, s.x, s.y, self.vehicle.velocity
+        if self.strict and self._hist:
+            # the newest fix is GPS_LAG_S old, and says so in its time_usec
+            t_fix, x, y, vx, vy = next((h for h in self._hist if h[0] >= self.t - GPS_LAG_S - 1e-9),
+                                       self._hist[-1])
+        usec = int(round((t_fix - self.boot_t) * 1e6))
         if outage:
-            return self.mav.gps_raw_int_encode(self.boot_us(), M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
+            return self.mav.gps_raw_int_encode(usec, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
                                                UINT16_MAX, UINT16_MAX, UINT16_MAX, UINT16_MAX, 0,
                                                0, 0, 0, 0, 0, 0)
         ex, ey = self.gps.position_error(dt)
         if glitch is not None:
             ex, ey = ex + glitch[0], ey + glitch[1]
-        lat, lon, alt = self.to_geo(s.x + ex, s.y + ey, self.alt)
-        vx, vy = self.vehicle.velocity
+        lat, lon, alt = self.to_geo(x + ex, y + ey, self.alt)
         nx, ny = self.gps.velocity_error()
         vx, vy = vx + nx, vy + ny
         speed = math.hypot(vx, vy)
         cog = (math.degrees(math.atan2(vx, vy)) + 360.0) % 360.0
         h_acc_mm = int(max(gp.noise, 0.3) * 1000)
         return self.mav.gps_raw_int_encode(
-            self.boot_us(), M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            usec, M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round(alt * 1000)), 90, 140, int(round(speed * 100)), int(round(cog * 100)) % 36000,
             gp.satellites, int(round(alt * 1000)), h_acc_mm, int(h_acc_mm * 1.5),
             int(max(gp.vel_noise, 0.05) * 1000), 0, 0)
@@ -634,7 +686,10 @@ class Autopilot:
         res = R.MAV_RESULT_ACCEPTED
         after = None
         if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p[0] >= 0.5:
+            if p[0] >= 0.5 and not self.armed and self.strict and self.t - self.boot_t < ARM_DELAY_S:
+                self.statustext(ARM_REFUSAL_TEXT, M.MAV_SEVERITY_CRITICAL)
+                res = R.MAV_RESULT_FAILED        # ArduPlane's pre-arm checks, until EKF and GPS settle
+            elif p[0] >= 0.5:
                 self.armed = True
             elif int(p[1]) == FORCE_DISARM_MAGIC:
                 self.armed = False
@@ -669,8 +724,16 @@ class Autopilot:
             # per link, as ArduPilot does; only ever slower than the world's rate (or off):
             # the world file sets the sensors, a client may thin its own stream
             mid, us = int(p[0]), p[1]
-            if us == 0:
-                link.intervals.pop(mid, None)
+            if self.strict and 0 < us < MIN_INTERVAL_S * 1e6:
+                link.send(self.mav.statustext_encode(
+                    M.MAV_SEVERITY_WARNING, f"Requested rate for message ID {mid} too fast.".encode()[:50]))
+                res = R.MAV_RESULT_DENIED
+            elif us == 0:
+                # back to the port's default: ArduPlane's MAVn_ rate when strict, else the world's
+                if self.strict and mid in STRICT_DEFAULT_INTERVALS:
+                    link.intervals[mid] = STRICT_DEFAULT_INTERVALS[mid]
+                else:
+                    link.intervals.pop(mid, None)
             else:
                 link.intervals[mid] = -1.0 if us < 0 else us / 1e6
         elif cmd == R.MAV_CMD_DO_SET_HOME:
@@ -712,6 +775,23 @@ class Autopilot:
                  M.MAVLINK_MSG_ID_VFR_HUD: self.vfr_hud_msg}
         fn = table.get(mid)
         return fn() if fn else None
+
+    def default_intervals(self) -> dict:
+        """A new link's message intervals (s, -1 off): ArduPlane's port defaults when strict,
+        else none (every stream at the world's rate)."""
+        return dict(STRICT_DEFAULT_INTERVALS) if self.strict else {}
+
+    def _on_REQUEST_DATA_STREAM(self, link, m):
+        """ArduPilot's stream groups at ``req_message_rate`` Hz on this link (0 or stop: off).
+        The world's sensor rate stays the ceiling."""
+        if not self._targets_us(m):
+            return
+        names = STREAM_GROUPS.get(m.req_stream_id)
+        if names is None:
+            return
+        off = m.start_stop == 0 or m.req_message_rate == 0
+        for n in names:
+            link.intervals[getattr(M, f"MAVLINK_MSG_ID_{n}")] = -1.0 if off else 1.0 / m.req_message_rate
 
     def _on_SET_MODE(self, link, m):
         if m.target_system in (0, 1):
@@ -774,11 +854,22 @@ class Autopilot:
 
     # -- mission protocol ----------------------------------------------------
     def mission_items_for_download(self, mtype: int) -> list[Item]:
-        """The stored items of one type; for the mission, item 0 carries the current home."""
+        """The stored items of one type as ArduPlane gives them back: item 0 is the current
+        home (frame GLOBAL, not current); NAV_WAYPOINT without hold time (param1 0), its
+        acceptance radius and pass-by distance in whole metres up to 255; strict: INT frames
+        reported as their float frames."""
         items = list(self.missions.get(mtype, []))
-        if mtype == M.MAV_MISSION_TYPE_MISSION and items:
-            lat, lon, alt = self.home_geo
-            items[0] = replace(items[0], x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=alt)
+        if mtype != M.MAV_MISSION_TYPE_MISSION or not items:
+            return items
+        lat, lon, alt = self.home_geo
+        items[0] = replace(items[0], frame=M.MAV_FRAME_GLOBAL, current=0, x=int(round(lat * 1e7)),
+                           y=int(round(lon * 1e7)), z=alt)
+        for i, it in enumerate(items):
+            if it.command == M.MAV_CMD_NAV_WAYPOINT:
+                it = replace(it, param1=0.0, param2=_wp_byte(it.param2), param3=_wp_byte(it.param3))
+            if self.strict and it.frame in FLOAT_FRAME:
+                it = replace(it, frame=FLOAT_FRAME[it.frame])
+            items[i] = it
         return items
 
     def _mack(self, link, m, result, mtype):
@@ -1042,3 +1133,10 @@ class Autopilot:
                 up.retries += 1
                 self.stats["upload_retries"] += 1
                 self._request_next(link, up, *up.peer)
+
+
+def _wp_byte(v: float) -> float:
+    """A NAV_WAYPOINT metre value as ArduPlane stores it: truncated to 0..255."""
+    if not math.isfinite(v) or v <= 0:
+        return 0.0
+    return float(min(WP_BYTE_MAX, int(v)))

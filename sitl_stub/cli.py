@@ -30,7 +30,13 @@ def extend_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the world's)")
     p.add_argument("--disarmed", action="store_true", help="start disarmed (still airborne, loitering)")
     p.add_argument("--plain-mission-requests", action="store_true",
-                   help="request upload items with plain MISSION_REQUEST, as ArduPilot does")
+                   help="request upload items with plain MISSION_REQUEST, as ArduPilot does (the default)")
+    p.add_argument("--mission-request-int", action="store_true",
+                   help="request upload items with MISSION_REQUEST_INT from clients that send MISSION_ITEM_INT")
+    p.add_argument("--ardupilot-strict", action="store_true",
+                   help="also ArduPlane's behaviours the service may not cope with: 1 Hz streams until "
+                        "requested, RAW_IMU/SCALED_IMU2, GPS lag, arming refused 25 s after boot, RTL at "
+                        "the mission's end (default: the world's [autopilot] ardupilot_strict)")
     g = p.add_argument_group("faults (override the world's [faults])")
     g.add_argument("--packet-loss", type=float, metavar="PCT", help="drop this %% of messages, each direction")
     g.add_argument("--corruption", type=float, metavar="PCT", help="corrupt this %% of messages, each direction")
@@ -117,7 +123,8 @@ def main(args) -> int:
         runner = Simulator(world, speedup=args.speedup or 1.0, endpoints=urls, truth_path=args.truth,
                            duration=getattr(args, "duration", None), signing_key=key,
                            armed=not getattr(args, "disarmed", False), seed=getattr(args, "seed", None),
-                           plain_mission_requests=getattr(args, "plain_mission_requests", False))
+                           plain_mission_requests=not getattr(args, "mission_request_int", False),
+                           ardupilot_strict=True if getattr(args, "ardupilot_strict", False) else None)
     done = threading.Event()
 
     def _stop(signum, frame):

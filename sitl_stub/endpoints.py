@@ -88,6 +88,9 @@ class Link:
         self._turnaround = None
         self.closed = False
         self.backlog = lambda: 0
+        setup = getattr(hub, "setup_link", None)
+        if setup is not None:
+            setup(self)
         self.stats = {"rx_bytes": 0, "tx_bytes": 0, "rx_msgs": 0, "tx_msgs": 0, "bad_frames": 0,
                       "dropped_rx": 0, "dropped_tx": 0, "corrupted_tx": 0, "corrupted_rx_bytes": 0,
                       "rejected_unsigned": 0, "backlog_drops": 0, "stream_skips": 0}

@@ -83,13 +83,18 @@ class Simulator(EndpointHost):
     ``signing_key``: 32 bytes to sign with and require on writes;
     ``keep_truth``: keep ``(t, x, y, heading, bank)`` rows in :attr:`truth`;
     ``armed``: the vehicle starts airborne and armed (default) or disarmed;
-    ``plain_mission_requests``: ask for upload items with MISSION_REQUEST as ArduPilot does.
+    ``plain_mission_requests``: ask for upload items with MISSION_REQUEST as ArduPilot does
+    (default; False: MISSION_REQUEST_INT to clients that send MISSION_ITEM_INT);
+    ``ardupilot_strict``: ArduPlane's measured behaviours that today's service does not cope
+    with yet (1 Hz streams until requested, RAW_IMU/SCALED_IMU2, GPS lag, arming delay, RTL at
+    the end of the mission, ...; docs/ardupilot-vs-stub.md); None: the world's
+    ``[autopilot] ardupilot_strict``.
     """
 
     def __init__(self, world: World, speedup: float = 1.0, endpoints=None, truth_path=None,
                  duration: float | None = None, signing_key: bytes | None = None,
                  keep_truth: bool = False, armed: bool = True, seed: int | None = None,
-                 plain_mission_requests: bool = False):
+                 plain_mission_requests: bool = True, ardupilot_strict: bool | None = None):
         self.world = world
         self.speedup = float(speedup) if speedup and math.isfinite(speedup) and speedup > 0 else math.inf
         self.endpoint_urls = list(endpoints) if endpoints else list(DEFAULT_ENDPOINTS)
@@ -103,8 +108,9 @@ class Simulator(EndpointHost):
         self.t = 0.0
         self.truth: list[tuple] = []
         self.faults = FaultState(world.faults)
+        strict = world.ardupilot_strict if ardupilot_strict is None else bool(ardupilot_strict)
         self.ap = Autopilot(world, self.rng, broadcast=self._broadcast, armed=armed,
-                            plain_requests=plain_mission_requests)
+                            plain_requests=plain_mission_requests, strict=strict)
         if signing_key is not None:
             sg = self.ap.mav.signing
             sg.secret_key = signing_key
@@ -131,6 +137,10 @@ class Simulator(EndpointHost):
         sg.secret_key = self.signing_key
         sg.sign_outgoing = False
         sg.allow_unsigned_callback = _allow_unsigned
+
+    def setup_link(self, link) -> None:
+        """A new link starts with the autopilot's default message intervals."""
+        link.intervals.update(self.ap.default_intervals())
 
     def link_faults(self, url: str) -> tuple[float, float]:
         """(packet loss %, corruption %) for links of endpoint ``url``."""
@@ -370,6 +380,7 @@ class Simulator(EndpointHost):
             lk.uploads.clear()
             lk.out.clear()
             lk.intervals.clear()      # stream rates are back to the defaults after a boot
+            self.setup_link(lk)
 
     def _write_truth(self):
         s = self.ap.vehicle.s

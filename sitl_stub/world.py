@@ -172,6 +172,9 @@ class World:
     faults: Faults
     seed: int = 1
     source: str = "<world>"
+    #: ``[autopilot] ardupilot_strict``: behave as the measured ArduPlane also where today's
+    #: service does not cope yet (docs/ardupilot-vs-stub.md)
+    ardupilot_strict: bool = False
 
 
 def default_world_path() -> Path:
@@ -333,7 +336,7 @@ def parse_world(doc: dict, source: str = "<world>") -> World:
     """Validate a parsed TOML document into a :class:`World`; raises :class:`WorldError`."""
     ctx = _Ctx(source)
     _check_keys(ctx, doc, {"name", "seed", "origin", "vehicle", "wind", "sensors", "mission",
-                           "obstacle", "faults"}, "")
+                           "obstacle", "faults", "autopilot"}, "")
     name = doc.get("name", Path(source).stem)
     if not isinstance(name, str):
         ctx.fail("name", f"must be a string, got {name!r}")
@@ -444,9 +447,15 @@ def parse_world(doc: dict, source: str = "<world>") -> World:
                 ctx.fail(f"obstacle[{i}]", f"overlaps obstacle[{j}]")
 
     faults = _faults(ctx, _table(ctx, doc, "faults", "faults"))
+    ap = _table(ctx, doc, "autopilot", "autopilot")
+    _check_keys(ctx, ap, {"ardupilot_strict"}, "autopilot")
+    strict = ap.get("ardupilot_strict", False)
+    if not isinstance(strict, bool):
+        ctx.fail("autopilot.ardupilot_strict", f"must be true or false, got {strict!r}")
     return World(name=name, origin=origin, vehicle=vehicle, wind=wind,
                  sensors=Sensors(imu, gps, laser, att), route=route, preload_mission=preload,
-                 shapes=shapes, shape_specs=list(obs), faults=faults, seed=seed, source=source)
+                 shapes=shapes, shape_specs=list(obs), faults=faults, seed=seed, source=source,
+                 ardupilot_strict=strict)
 
 
 def _faults(ctx, f) -> Faults:

@@ -75,12 +75,15 @@ def mission_items(sim, n: int, mission_type: int = 0, home_first: bool = True):
 
 
 def same_items(a, b) -> list[str]:
-    """Differences between two MissionItem lists (z to float32 precision)."""
+    """Differences between two MissionItem lists (z to float32 precision). A mission's item 0
+    is home, which ArduPilot gives back as not current whatever was sent."""
     diffs = []
     if len(a) != len(b):
         return [f"length {len(a)} != {len(b)}"]
     for x, y in zip(a, b):
         for f in ("seq", "frame", "command", "current", "autocontinue", "x", "y", "mission_type"):
+            if f == "current" and x.seq == 0 and x.mission_type == 0:
+                continue
             if getattr(x, f) != getattr(y, f):
                 diffs.append(f"item {x.seq}: {f} {getattr(x, f)} != {getattr(y, f)}")
         for f in ("param1", "param2", "param3", "param4", "z"):

@@ -235,7 +235,7 @@ def test_partial_write_clear_set_current_and_a_stalled_upload(monkeypatch):
             seqs, ack = [], None
             deadline = time.monotonic() + 5
             while ack is None and time.monotonic() < deadline:
-                msg = m.recv_match(type=["MISSION_REQUEST_INT", "MISSION_ACK"], blocking=True, timeout=1)
+                msg = m.recv_match(type=["MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK"], blocking=True, timeout=1)
                 if msg is None:
                     continue
                 if msg.get_type() == "MISSION_ACK":
@@ -292,7 +292,7 @@ def _next_request(m, seq, timeout=3.0):
     """Wait for the stub to request ``seq`` (its re-requests of earlier items are skipped)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        r = m.recv_match(type="MISSION_REQUEST_INT", blocking=True, timeout=0.5)
+        r = m.recv_match(type=["MISSION_REQUEST", "MISSION_REQUEST_INT"], blocking=True, timeout=0.5)
         if r is not None and r.seq == seq:
             return True
     return False
@@ -311,7 +311,7 @@ def test_clients_are_served_independently():
                 m.wait_heartbeat(timeout=5)
             # a: start an upload of 3 items, answer only item 0
             a.mav.mission_count_send(1, 1, 3, 0)
-            req = a.recv_match(type="MISSION_REQUEST_INT", blocking=True, timeout=3)
+            req = a.recv_match(type=["MISSION_REQUEST", "MISSION_REQUEST_INT"], blocking=True, timeout=3)
             assert req.seq == 0 and req.target_system == 250
             a.mav.mission_item_int_send(1, 1, 0, 6, 16, 1, 1, 0, 0, 0, 0, 473977000, 85456000, 80.0, 0)
             assert _next_request(a, 1)
