@@ -203,11 +203,13 @@ def _encode_param(value, ptype: int, family: str) -> float:
     return float(value)
 
 
-async def get_params(link, names, family: str, timeout: float = ACK_TIMEOUT_S, tries: int = 2) -> dict:
+async def get_params(link, names, family: str, timeout: float = ACK_TIMEOUT_S, tries: int = 2,
+                     enough=None) -> dict:
     """{name: (value, MAV_PARAM_TYPE)} of those of ``names`` the autopilot has.
 
     All are asked at once and the missing ones once more: an autopilot that
     has none of them costs ``tries * timeout`` wall seconds, not that per name.
+    ``enough(got)``: stop waiting as soon as it is true.
     """
     sysid, compid = link.target()
     want = [str(n) for n in names]
@@ -217,12 +219,13 @@ async def get_params(link, names, family: str, timeout: float = ACK_TIMEOUT_S, t
     try:
         for _ in range(tries):
             missing = [n for n in want if n not in got]
-            if not missing:
+            if not missing or (enough is not None and enough(got)):
                 break
             for n in missing:
                 link.send("param_request_read", sysid, compid, n.encode(), -1)
             end = loop.time() + timeout
-            while (left := end - loop.time()) > 0 and any(n not in got for n in want):
+            while ((left := end - loop.time()) > 0 and any(n not in got for n in want)
+                   and not (enough is not None and enough(got))):
                 try:
                     m = await asyncio.wait_for(q.get(), left)
                 except asyncio.TimeoutError:
@@ -286,8 +289,11 @@ async def gps_latency(link, family: str) -> float:
     in-repo stub) stamps its fixes with their own time: 0.
     """
     if family == "ardupilot":
-        p = await get_params(link, ["SIM_GPS1_LAG_MS", "SIM_GPS_LAG_MS", "SCHED_LOOP_RATE",
-                                    "GPS1_DELAY_MS", "GPS_DELAY_MS"], family)
+        # SITL answers the first two at once; only older or real autopilots
+        # make this wait for the names they lack
+        p = await get_params(link, ["SIM_GPS1_LAG_MS", "SCHED_LOOP_RATE", "SIM_GPS_LAG_MS",
+                                    "GPS1_DELAY_MS", "GPS_DELAY_MS"], family,
+                             enough=lambda got: "SIM_GPS1_LAG_MS" in got and "SCHED_LOOP_RATE" in got)
         lag = p.get("SIM_GPS1_LAG_MS", p.get("SIM_GPS_LAG_MS", (None, None)))[0]
         if lag is not None:
             loop_hz = p.get("SCHED_LOOP_RATE", (0, None))[0]
@@ -306,8 +312,9 @@ async def prepare_telemetry(link, family: str, decoder, report: dict) -> None:
     """In the background, so that the service starts at once: ask for the
     streams (``report`` is filled in place), read the GPS latency into
     ``decoder.gps_latency_s``, then :func:`keep_streams` until cancelled."""
-    report.update(await request_streams(link, family))
+    # the latency first: a fix fused before it is known is fused at the wrong time
     decoder.gps_latency_s = await gps_latency(link, family)
     report["gps_latency_s"] = decoder.gps_latency_s
     log.info("GPS latency %.3f s", decoder.gps_latency_s)
+    report.update(await request_streams(link, family))
     await keep_streams(link, family, decoder.rates, report)
