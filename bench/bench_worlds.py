@@ -66,7 +66,9 @@ def _scored(seed: int, wpath: Path, out: Path, run: dict) -> dict:
     r["seed"] = seed
     r["run"] = run
     if run["timed_out"]:
-        r["failures"].append(f"killed after {run['wall_s']:.0f} s wall (sim cap {run['max_sim_s']:.0f} s)")
+        cap = run.get("max_sim_s")
+        r["failures"].append(f"killed after {run['wall_s']:.0f} s wall"
+                             + (f" (sim cap {cap:.0f} s not honoured)" if cap else ""))
     elif run["returncode"] != 0:
         r["failures"].append(f"demo exit status {run['returncode']}")
     return r
