@@ -16,6 +16,7 @@ produced and consumed here and in ``service/planning/mission.py`` only.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 
@@ -37,6 +38,19 @@ MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 #: commands whose x/y are a place the vehicle flies to (the route)
 NAV_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS,
                           MAV_CMD_NAV_LOITER_TIME, MAV_CMD_NAV_LOITER_TO_ALT})
+
+#: a mission upload that failed in the protocol is sent again this often, after
+#: this long (wall s: the autopilot's final MISSION_ACK repeats pass first)
+UPLOAD_TRIES = 2
+UPLOAD_RETRY_S = 0.3
+_RETRYABLE = ("INVALID_SEQUENCE", "TIMEOUT", "PROTOCOL_ERROR", "TRANSFER_CANCELLED", "BUSY")
+
+
+def _retryable(exc) -> bool:
+    """A transfer that went wrong on the way (not a mission the autopilot refused)."""
+    text = str(exc)
+    return any(k in text for k in _RETRYABLE)
+
 
 #: a downloaded item matches an uploaded one within these (ArduPilot rounds
 #: floats on storage, and lat/lon are integers already)
@@ -201,7 +215,18 @@ class MissionClient:
         Returns what was sent, as :class:`RawItem`.
         """
         mitems = to_mavsdk(items)
-        await self.mission.upload_mission(mitems)
+        for attempt in range(UPLOAD_TRIES):
+            try:
+                await self.mission.upload_mission(mitems)
+                break
+            except Exception as exc:  # noqa: BLE001 - MissionRawError carries the result
+                if attempt + 1 >= UPLOAD_TRIES or not _retryable(exc):
+                    raise
+                # a failed transfer can leave the autopilot holding part of it
+                # (seen on ArduPlane at 5x: INVALID_SEQUENCE, then it held a
+                # 3-item mission the service had not published): send it again
+                log.warning("mission upload failed (%s): once more", str(exc).split(";")[0])
+                await asyncio.sleep(UPLOAD_RETRY_S)
         return from_mavsdk(mitems)
 
     async def download(self) -> list[RawItem]:
