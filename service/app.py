@@ -358,12 +358,11 @@ class Service:
             if self.restored:
                 self._publish_map(force=True)
             await self._initial_route()
-            from service.streams import gps_latency, keep_streams, request_streams
+            from service.streams import prepare_telemetry
 
-            self.streams = await request_streams(self.link, info.family)
-            self.decoder.gps_latency_s = await gps_latency(self.link, info.family)
-            self._tasks.add(asyncio.create_task(
-                keep_streams(self.link, info.family, self.decoder.rates, self.streams)))
+            self.streams = {}
+            self._tasks.add(asyncio.create_task(prepare_telemetry(self.link, info.family, self.decoder,
+                                                                  self.streams)))
             if self.cfg.start:
                 from service.bringup import BringupError, get_airborne
 

@@ -72,9 +72,13 @@ class _Mapper:
         if not hit.any():
             return
         pts = np.column_stack([pos[0] + d[hit] * np.cos(self.angles[hit]), pos[1] + d[hit] * np.sin(self.angles[hit])])
+        # a return stands for the stretch of boundary between it and the next
+        # ray's: half the angle between rays at its range either side
+        half = 0.5 * (self.angles[1] - self.angles[0]) * d[hit] if len(self.angles) > 1 else np.zeros(hit.sum())
+        reach = np.maximum(SEEN_M, half + 1.0)
         for i, ring in enumerate(self.rings):
-            dd = np.hypot(ring[:, None, 0] - pts[None, :, 0], ring[:, None, 1] - pts[None, :, 1]).min(axis=1)
-            self.seen[i] |= dd < SEEN_M
+            dd = np.hypot(ring[:, None, 0] - pts[None, :, 0], ring[:, None, 1] - pts[None, :, 1])
+            self.seen[i] |= (dd < reach[None, :]).any(axis=1)
 
     def obstacles(self):
         out = []

@@ -15,6 +15,9 @@ import numpy as np
 
 __all__ = ["extrapolated_ring"]
 
+#: trust a circle fitted to the seen arc (it underestimates long shapes seen
+#: end-on: an 80 x 40 m ellipse's tip fits a 25 m circle)
+USE_FIT = True
 #: the fitted circle's radius is grown by this for corners not yet seen
 CORNER_GROWTH = 1.3
 #: the cap disc's centre stands this many radii beyond the chord
@@ -70,7 +73,7 @@ def extrapolated_ring(ring, cap: float) -> np.ndarray:
     left = np.array([-u[1], u[0]])   # towards the seen area
     fit = _fit_circle(pts)
     r_cap = max(float(cap), 0.5 * chord)
-    if fit is not None and fit[1] <= r_cap and float((fit[0] - mid) @ left) > -0.25 * fit[1]:
+    if USE_FIT and fit is not None and fit[1] <= r_cap and float((fit[0] - mid) @ left) > -0.25 * fit[1]:
         disc = Point(*fit[0]).buffer(min(r_cap, CORNER_GROWTH * fit[1]), quad_segs=DISC_POINTS // 4)
     else:
         # beyond the chord, away from the seen area, overlapping it a little
