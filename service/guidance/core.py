@@ -54,6 +54,8 @@ UNSEEN_CAP_FRACTION = 0.5
 ORBIT_TRIES = 3
 #: a hold's reason while it waits to try an orbit's entry again
 ORBIT_RETRY = "orbit retry: "
+#: a plan's start this close (m) to the flown path was projected along it
+BRIDGE_TOL_M = 2.0
 #: the guard reacts to a path within the margin plus this (m): before the gate would refuse it
 GUARD_PAD_M = 7.5
 #: the evasion loiter starts this far ahead of the vehicle (sim s): a 2-item upload
@@ -500,7 +502,7 @@ class Guidance:
                     self.wp_state[idx[k]] = "dropped"
                     acts.append(EventAction({"kind": "waypoint_dropped", "index": idx[k],
                                              "why": "within the margin of an obstacle"}))
-        mission = result.mission
+        mission = self._bridged(result.mission, obs)
         if mission.meta.get("unseen") and req.kind == "orbit":
             acts.append(EventAction({"kind": "inlet_unseen", "obstacle_ids": list(req.targets)},
                                     "splinegon: part of the boundary is beyond the laser", SEV_WARNING))
@@ -522,6 +524,30 @@ class Guidance:
         self._refusals = 0
         self.uploading = mission
         return acts + [UploadAction(mission)]
+
+    def _bridged(self, mission: MissionPlan, obs: Observation) -> MissionPlan:
+        """``mission`` with the flown path's waypoints between the vehicle and
+        the planned start put before it: the plan starts ahead of the vehicle
+        along what it flies, and a straight chord to that start could cut
+        across what the path goes round (an orbit's lap)."""
+        if self.flown is None or len(mission.points) == 0:
+            return mission
+        path = self.flown.flown()
+        if len(path) < 2:
+            return mission
+        kv, _sv, dv = _nearest_on(path, obs.pose[:2])
+        if dv > ON_PATH_RADII * self.cfg.turn_radius:
+            return mission
+        start = np.asarray(mission.points[0], float)
+        rest = path[kv:]
+        if len(rest) < 2:
+            return mission
+        ks, _ss, ds = _nearest_on(rest, start)
+        if ds > BRIDGE_TOL_M or ks == 0:
+            return mission
+        prefix = rest[1:ks + 1]
+        loop = None if mission.loop_from is None else mission.loop_from + len(prefix)
+        return replace(mission, points=np.vstack([prefix, mission.points]), loop_from=loop)
 
     def entry_row(self, mission: MissionPlan, pose) -> int:
         """The waypoint row of ``mission`` to fly to first from ``pose``: the
