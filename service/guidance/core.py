@@ -310,14 +310,32 @@ class Guidance:
                           loiter_radius=EVADE_RADIUS_FACTOR * self.cfg.turn_radius)
         from service.planning.avoid import NoSafePath
 
+        ev = EventAction({"kind": "evade", "conflict_in_m": round(float(ahead), 1), "mode": self.mode.name})
         try:
-            res = _hold(req)
+            mission = _hold(req).mission
         except NoSafePath:
+            mission = None
+        verdict = self.check(mission, obs) if mission is not None else None
+        if verdict is None or not verdict.ok:
+            # nothing keeps the margin: turn onto whichever circle stays
+            # farthest, if that is better than flying on (the gate's rule is
+            # never to send what is worse than what is flown)
+            from .solve import best_loiter, grown_rings
+
+            lo = best_loiter(start, grown_rings(req.rings, req.extra), req.loiter_radius)
+            cand = MissionPlan(points=np.array([start[:2]], float), loiter=lo, kind="hold", reason="evade")
+            here = self.check(cand, obs)
+            now = gate(self._remaining(obs), obs.obstacles, self.cfg.margin)
+            if here.clearance_m > now.clearance_m + 1.0:
+                self.pending = None
+                self.uploading = cand
+                self._evading = True
+                return [ev, EventAction({"kind": "evade_best_effort", "clearance_m": round(here.clearance_m, 1),
+                                         "flown_clearance_m": round(now.clearance_m, 1)},
+                                        "splinegon: evading inside the margin", SEV_WARNING), UploadAction(cand)]
+        if mission is None:
             return [EventAction({"kind": "evade_failed", "conflict_in_m": round(ahead, 1)},
                                 "splinegon: no evasion loiter", SEV_WARNING)]
-        mission = res.mission
-        verdict = self.check(mission, obs)
-        ev = EventAction({"kind": "evade", "conflict_in_m": round(float(ahead), 1), "mode": self.mode.name})
         if not verdict.ok:
             self.counts["refused"] += 1
             self.last_refusal = (mission, obs)

@@ -24,7 +24,7 @@ from service.planning.route import Route
 from .gate import _polygon
 from .types import Loiter, MissionPlan, PlanRequest, PlanResult
 
-__all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", "HOLD_RADIUS_FACTOR"]
+__all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter", "HOLD_RADIUS_FACTOR"]
 
 #: loiter circles (route end, hold) have this many planning turn radii
 HOLD_RADIUS_FACTOR = 1.2
@@ -234,6 +234,26 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
         if chord is None or all(chord.distance(p) >= margin for p in polys):
             return lo
     return None
+
+
+def best_loiter(start, rings, radius: float) -> Loiter:
+    """The circle tangent to the heading at ``start`` (either side, ``radius``
+    or a little tighter) that stays farthest from every ring: what to turn
+    onto when no loiter keeps the margin, because flying on is worse."""
+    from shapely.geometry import LineString
+
+    x, y, h = (float(v) for v in start[:3])
+    left = np.array([-math.sin(h), math.cos(h)])
+    polys = [_polygon(r) for r in rings if len(r) >= 3]
+    best = None
+    for rad in (float(radius), 0.85 * float(radius)):
+        for side, cw in ((left, False), (-left, True)):
+            lo = Loiter((x + rad * side[0], y + rad * side[1]), rad, cw)
+            line = LineString(lo.polyline(step=2.0))
+            d = min((line.distance(p) for p in polys), default=math.inf)
+            if best is None or d > best[0]:
+                best = (d, lo)
+    return best[1]
 
 
 def _hold(req: PlanRequest) -> PlanResult:
