@@ -21,6 +21,8 @@ import pytest
 
 from conftest import free_port
 
+pytestmark = pytest.mark.e2e
+
 HERE = Path(__file__).parent
 SMALL_WORLDS = [HERE / "e2e_worlds" / "small_circle_bean.toml", HERE / "e2e_worlds" / "small_ellipse_square.toml"]
 #: the speedup the e2e checks are run at: half the demo's default, so that a

@@ -15,6 +15,8 @@ One flight covers all four to keep the suite's time budget.
 
 from __future__ import annotations
 
+import pytest
+
 import asyncio
 import json
 import os
@@ -29,6 +31,8 @@ import zenoh
 from service.bus import make_config, open_session
 
 from conftest import free_port
+
+pytestmark = pytest.mark.e2e
 
 WORLD = Path(__file__).with_name("e2e_worlds") / "small_circle_bean.toml"
 #: sim/wall: fast, yet slow enough that a 10 s cut lasts 1 s wall (> the link timeout)

@@ -96,13 +96,16 @@ def first_conflict(path_xy, obstacles, margin: float, tolerance: float = CHORD_T
     pts = np.asarray(path_xy, float).reshape(-1, 2)
     polys = [(_polygon(o.ring), o.bound()) for o in obstacles if len(np.asarray(o.ring).reshape(-1, 2)) >= 3]
     need = float(margin) - tolerance
+    zones: dict = {}     # each obstacle grown once, and only if a leg comes near it
     s = 0.0
     for i in range(len(pts) - 1):
         leg = LineString(pts[i:i + 2])
         hit = math.inf
-        for p, b in polys:
+        for j, (p, b) in enumerate(polys):
             if leg.distance(p) - b < need:
-                zone = p.buffer(max(need + b, 0.0), quad_segs=8).intersection(leg)
+                if j not in zones:
+                    zones[j] = p.buffer(max(need + b, 0.0), quad_segs=8)
+                zone = zones[j].intersection(leg)
                 cs = [c for g in getattr(zone, "geoms", [zone]) for c in getattr(g, "coords", [])]
                 hit = min([hit] + [leg.project(Point(c)) for c in cs]) if cs else min(hit, 0.0)
         if math.isfinite(hit):
