@@ -610,7 +610,8 @@ class Service:
         obs0 = self.observation()
         # the gate once more, right before sending: the vehicle moved and the map grew
         verdict = self.guidance.check(mission, obs0, viewed=False)
-        if not verdict.ok:
+        # a best-effort evasion was weighed against what is flown by the core
+        if not verdict.ok and not mission.meta.get("best_effort"):
             self.counts["upload_refused"] += 1
             self._event({"kind": "upload_refused", "plan": mission.kind, "reason": "stale", **verdict.as_event()},
                         "splinegon: unsafe plan refused", SEV_WARNING)

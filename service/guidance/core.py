@@ -323,7 +323,8 @@ class Guidance:
             from .solve import best_loiter, grown_rings
 
             lo = best_loiter(start, grown_rings(req.rings, req.extra), req.loiter_radius)
-            cand = MissionPlan(points=np.array([start[:2]], float), loiter=lo, kind="hold", reason="evade")
+            cand = MissionPlan(points=np.array([start[:2]], float), loiter=lo, kind="hold", reason="evade",
+                               meta={"best_effort": True})
             here = self.check(cand, obs)
             now = gate(self._remaining(obs), obs.obstacles, self.cfg.margin)
             if here.clearance_m > now.clearance_m + 1.0:
