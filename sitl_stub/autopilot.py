@@ -566,7 +566,7 @@ class Autopilot:
             # the newest fix is GPS_LAG_S old, and says so in its time_usec
             t_fix, x, y, vx, vy = next((h for h in self._hist if h[0] >= self.t - GPS_LAG_S - 1e-9),
                                        self._hist[-1])
-        usec = int(round((t_fix - self.boot_t) * 1e6))
+        usec = max(0, int(round((t_fix - self.boot_t) * 1e6)))   # a fix from before a reboot: 0
         if outage:
             return self.mav.gps_raw_int_encode(usec, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
                                                UINT16_MAX, UINT16_MAX, UINT16_MAX, UINT16_MAX, 0,
