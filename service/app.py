@@ -187,8 +187,8 @@ class Service:
         self.est = None
         self.decoder = None
         self.restored = False
-        #: True while the shell is getting the vehicle airborne: guidance waits
-        self.bringing_up = False
+        #: the telemetry streams asked for and what arrives (service.streams)
+        self.streams: dict = {}
         self._saved: dict = {}
         self._state_path: Path | None = None
         self._plan_time = 0.0        # sim s, plan issued -> upload landed (EMA)
@@ -526,7 +526,8 @@ class Service:
         """One guidance step, then whatever planning results came back."""
         g = self.guidance
         obs = self.observation()
-        ready = not self.bringing_up and self.link.connected
+        # the vehicle is got airborne before this loop starts (service.bringup)
+        ready = self.link.connected
         self._execute(g.tick(obs, ready=ready), obs)
         while not self._plans.empty():
             result = self._plans.get_nowait()
@@ -859,7 +860,7 @@ class Service:
                 "waypoint_states": list(g.wp_state) if g is not None else self._saved.get("wp_state"),
                 "route_complete": self.done, "mode": self.mode, "orbit_id": self.orbit_id,
                 "orbit_done_ids": sorted(g.orbit_done) if g is not None else self._saved.get("orbit_done_ids", []),
-                "counts": self.counts}
+                "streams": self.streams, "counts": self.counts}
 
     def _persist(self, force: bool = False) -> None:
         if self._state_path is None:

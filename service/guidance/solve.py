@@ -95,6 +95,12 @@ def _route(req: PlanRequest) -> PlanResult:
                            pads=WIDE_PADS if req.wide else PADS, drop_blocked_waypoints=True)
     pts = np.asarray(sample_route(route, sagitta_tol=req.sagitta).points, float)
     loiter = end_loiter(pts, rings, req.radius, req.gate_margin)
+    if loiter is None and len(pts) >= 2:
+        # never a mission that just ends (ArduPlane switches to RTL): the
+        # circle that stays farthest, and the gate says whether it may fly
+        d = pts[-1] - pts[-2]
+        loiter = best_loiter((pts[-1, 0], pts[-1, 1], math.atan2(d[1], d[0])), rings,
+                             HOLD_RADIUS_FACTOR * req.radius)
     dropped = tuple(int(i) for i in (route.meta.get("dropped") or ()))
     meta = {"length_m": float(route.length), "clearance_m": float(route.meta.get("clearance_m", math.inf)),
             "margin_m": float(margin)}
