@@ -23,8 +23,8 @@ from pathlib import Path
 
 import pytest
 
-from autopilot_sitl import Px4, _home_of, find_px4, fly
-from test_e2e_ardupilot import EKF_WITHIN_GOAL, MARGIN, MEAN_ERROR_GOAL_M, figures
+from autopilot_sitl import Px4, _home_of, assert_service_figures, find_px4, fly
+from test_e2e_ardupilot import MARGIN, MEAN_ERROR_GOAL_M, figures
 
 RUN_PX4, WHY = find_px4()
 pytestmark = pytest.mark.skipif(RUN_PX4 is None, reason=WHY)
@@ -50,15 +50,4 @@ def test_serve_against_px4(tmp_path):
     (tmp_path / "figures.json").write_text(json.dumps(figs, indent=1, default=float))
     print("\npx4: " + json.dumps(figs, default=float))
 
-    assert flight.state is not None, flight.logs.get("serve.err", "")[-3000:]
-    assert not figs["exceptions"], figs["exceptions"]
-    assert figs["route_complete"], figs
-    for ob in figs["obstacles"]:
-        assert ob["mapped_id"] is not None and ob["closed"], figs["obstacles"]
-        assert ob["mean_error_m"] <= MEAN_ERROR_GOAL_M, figs["obstacles"]
-    assert not figs["extra_mapped_ids"], figs
-    assert figs["mission_held"]["matches"], figs["mission_held"]
-    assert figs["ekf"]["within"] >= EKF_WITHIN_GOAL, figs["ekf"]
-    # the autopilot's own track against the margin is guidance's figure (issue
-    # 10): measured and printed, not met on every world yet, so not asserted
-    print(f"\nclearance of the autopilot's own track: {figs['clearance_m']} m (margin {MARGIN} m)")
+    assert_service_figures(flight, figs, MARGIN, MEAN_ERROR_GOAL_M)
