@@ -540,13 +540,6 @@ class Service:
         for a in actions:
             if isinstance(a, EventAction):
                 kind = a.event.get("kind")
-                if kind == "upload_refused" and os.environ.get("SPLINEGON_DEBUG_DIR"):
-                    import pickle
-
-                    d = Path(os.environ["SPLINEGON_DEBUG_DIR"])
-                    d.mkdir(parents=True, exist_ok=True)
-                    (d / f"refused-{len(list(d.glob('refused-*')))}.pkl").write_bytes(
-                        pickle.dumps(self.guidance.last_refusal))
                 if kind in self.counts:
                     self.counts[kind] += 1
                 if kind in ("waypoint_reached", "route_complete", "waypoint_moved", "waypoint_dropped",
