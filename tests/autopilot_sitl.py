@@ -86,7 +86,35 @@ def _lock(kind: str, n: int):
     return f
 
 
-class ArduPlane:
+class _SitlProcess:
+    """A SITL autopilot process we started: stopped by SIGTERM to its PID, its
+    instance lock released; a context manager around start()/stop()."""
+
+    proc = None
+    _lockf = None
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if getattr(self, "_log", None):
+            self._log.close()
+        if self._lockf is not None:
+            self._lockf.close()
+            self._lockf = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+class ArduPlane(_SitlProcess):
     """One ArduPlane SITL process. ``port(k)`` is SERIALk's TCP port."""
 
     def __init__(self, binary: Path, workdir: Path, home, speedup: float = 5.0,
@@ -144,28 +172,9 @@ class ArduPlane:
                 time.sleep(0.2)
         raise RuntimeError(f"ArduPlane did not open its ports within {timeout:.0f} s")
 
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if getattr(self, "_log", None):
-            self._log.close()
-        if self._lockf is not None:
-            self._lockf.close()
-            self._lockf = None
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc):
-        self.stop()
 
 
-class Px4:
+class Px4(_SitlProcess):
     """One PX4 SITL (SIH fixed wing) process on instance N.
 
     ``onboard_port`` (14540+N) is where PX4 sends its onboard link; a client
@@ -213,25 +222,6 @@ class Px4:
             raise RuntimeError(f"PX4 exited ({self.proc.returncode}): {self.log_path.read_text()[-2000:]}")
         return self
 
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if getattr(self, "_log", None):
-            self._log.close()
-        if self._lockf is not None:
-            self._lockf.close()
-            self._lockf = None
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc):
-        self.stop()
 
 
 # ----------------------------------------------------------------------------
