@@ -25,6 +25,7 @@ planning runs in a worker process, and state files are written at most every
 from __future__ import annotations
 
 import asyncio
+import copy
 import dataclasses
 import json
 import logging
@@ -298,7 +299,8 @@ class Service:
 
         c = self.cfg
         gcfg = GuidanceConfig(turn_radius=c.turn_radius, margin=c.margin, standoff=c.standoff,
-                              laser_range=c.laser_range, reach_radius=c.reach_radius, sagitta=c.sagitta)
+                              laser_range=c.laser_range, reach_radius=c.reach_radius, sagitta=c.sagitta,
+                              acceptance=c.acceptance)
         self.guidance = Guidance(gcfg, self.route, home=(0.0, 0.0))
         s = self._saved
         if s:
@@ -611,7 +613,7 @@ class Service:
                         "splinegon: unsafe plan refused", SEV_WARNING)
             self._execute(self.guidance.uploaded(mission, False, obs0), obs0)
             return
-        items = self._items(mission)
+        items = _padded(self._items(mission), self.link.mission_current, len(self.last_items or ()))
         first = 1 if self.client.home_item else 0
         row = self.guidance.entry_row(mission, obs0.pose)
         ok = False
@@ -974,3 +976,22 @@ def _read_route_from_plan(path: str):
     if not ll:
         raise CliError(f"--plan {path}: no waypoints in the mission")
     return np.asarray(ll, float), (alts[0] if alts else None)
+
+
+def _padded(items: list, current: int | None, old_count: int) -> list:
+    """``items`` with copies of their last item (the end loiter, or the lap's
+    DO_JUMP) up to past the autopilot's current item ``current`` (the old
+    mission's length when unknown). ArduPlane keeps flying its current item
+    through an upload; when that item completes before the new current item is
+    set, the next one must exist: with none, the mission is complete and
+    ArduPlane switches itself to RTL (seen at 5x: a 3-item hold uploaded over
+    item 9 of an orbit)."""
+    need = (int(current) + 2) if current is not None else old_count + 1
+    out = list(items)
+    while items and len(out) < need:
+        pad = copy.copy(items[-1])
+        pad.seq = len(out)
+        pad.current = 0
+        out.append(pad)
+    return out
+

@@ -106,7 +106,8 @@ def test_found_obstacle_is_orbited_along_its_contour_then_rejoined():
     assert lap.distance(Polygon(ob.ring)) >= CFG.margin + CFG.tracking_allowance - 3.0
     # closed: keep orbiting for orbit_after_close_s, then rejoin
     closed = obst(1, ob.ring, closed=True, bound=1.5)
-    on_lap = tuple(m.points[m.loop_from]) + (0.0,)
+    d = m.points[m.loop_from + 1] - m.points[m.loop_from]
+    on_lap = tuple(m.points[m.loop_from]) + (math.atan2(d[1], d[0]),)    # on the lap, along it
     o2 = obs(20.0, pose=on_lap, obstacles=[closed])
     assert plans(g.tick(o2)) == [] and g.mode.closed_at == 20.0
     o3 = obs(20.0 + CFG.orbit_after_close_s + 0.1, pose=on_lap, obstacles=[closed])

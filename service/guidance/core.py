@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 from .gate import _polygon, first_conflict, gate
+from .track import TrackModel, flown_path
 from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
                     RouteMode, UploadAction, replace)
@@ -80,6 +81,8 @@ class Guidance:
 
     def __init__(self, cfg: GuidanceConfig, route, home=(0.0, 0.0)):
         self.cfg = cfg
+        self.track_model = TrackModel(turn_radius=cfg.turn_radius, period=cfg.l1_period, damping=cfg.l1_damping,
+                                      acceptance=cfg.acceptance)
         self.route = np.asarray(route, float).reshape(-1, 2)
         self.targets = self.route.copy()
         self.home = (float(home[0]), float(home[1]))
@@ -326,6 +329,9 @@ class Guidance:
             cand = MissionPlan(points=np.array([start[:2]], float), loiter=lo, kind="hold", reason="evade",
                                meta={"best_effort": True})
             here = self.check(cand, obs)
+            if verdict is not None and verdict.clearance_m > here.clearance_m:
+                # the refused loiter, short of the margin, still stays farther
+                cand, here = replace(mission, meta={**mission.meta, "best_effort": True}), verdict
             now = gate(self._remaining(obs), obs.obstacles, self.cfg.margin)
             if here.clearance_m > now.clearance_m + 1.0:
                 self.pending = None
@@ -425,7 +431,11 @@ class Guidance:
             want = 1
         if laps >= self.cfg.hold_skip_laps:
             want = 2
-        if laps >= self.cfg.hold_home_laps or self.next_wp >= len(self.route):
+        if self.next_wp >= len(self.route):
+            # nothing left to fly to: the hold is where the route ends
+            self.mode = DoneMode()
+            return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)]
+        if laps >= self.cfg.hold_home_laps:
             want = 3
         if want > mode.level:
             self.counts["escalations"] += 1
@@ -592,7 +602,7 @@ class Guidance:
         if not viewed:
             obs = self.view(obs)
         row = self.entry_row(mission, obs.pose)
-        here = np.vstack([np.asarray(obs.pose[:2], float)[None, :], mission.flown(row)])
+        here = flown_path(obs.pose, obs.speed, mission, row, self.track_model)
         return gate(here, obs.obstacles, self.cfg.margin)
 
     def _failed(self, req: PlanRequest, result: PlanResult, obs: Observation) -> list:
@@ -607,14 +617,16 @@ class Guidance:
                 return acts + self._request(obs, "orbit", "joint", targets=targets)
             key = tuple(sorted(req.targets))
             self._orbit_tries[key] = self._orbit_tries.get(key, 0) + 1
-            if "entry" in result.error and self._orbit_tries[key] < ORBIT_TRIES:
+            closed = {o.id for o in obs.obstacles if o.closed}
+            if "entry" in result.error and self._orbit_tries[key] < ORBIT_TRIES and not set(req.targets) <= closed:
                 # too close to turn onto the lap from here: loiter clear, then again
                 self._enter_hold(obs, ORBIT_RETRY + result.error, acts)
                 return acts
             self.orbit_done.update(req.targets)
-            acts.append(EventAction({"kind": "orbit_impossible", "obstacle_ids": list(req.targets),
-                                     "reason": result.error},
-                                    "splinegon: cannot circle obstacle", SEV_WARNING))
+            if not set(req.targets) <= closed:
+                acts.append(EventAction({"kind": "orbit_impossible", "obstacle_ids": list(req.targets),
+                                         "reason": result.error},
+                                        "splinegon: cannot circle obstacle", SEV_WARNING))
             if isinstance(self.mode, OrbitMode):
                 # the lap being flown was checked; leave it for the route
                 self.mode = RejoinMode(targets=tuple(req.targets), junction=0)
@@ -697,10 +709,23 @@ class Guidance:
         return self.flown is not None
 
     def _remaining(self, obs: Observation) -> np.ndarray:
-        """The flown mission from the vehicle on (M, 2): its position, then the path."""
-        path = self.flown.flown()
+        """What the vehicle flies of the flown mission from where it is (M, 2):
+        its tracking predicted from its pose toward the autopilot's current
+        waypoint, then the chords."""
+        return flown_path(obs.pose, obs.speed, self.flown, self._current_row(obs), self.track_model)
+
+    def _current_row(self, obs: Observation) -> int:
+        """The flown mission's waypoint row the autopilot steers to: what it
+        reports, else the one after the nearest leg."""
+        n = len(self.flown.points)
+        mc = obs.mission_current
+        if mc is not None and 0 <= int(mc) < n:
+            return int(mc)
+        path = np.asarray(self.flown.points, float)
+        if len(path) < 2:
+            return 0
         k, _s, _d = _nearest_on(path, obs.pose[:2])
-        return np.vstack([np.asarray(obs.pose[:2], float)[None, :], path[k + 1:]])
+        return min(k + 1, n - 1)
 
     def _path_clear(self, obs: Observation) -> bool:
         """Whether the flown path ahead keeps margin + GUARD_PAD_M (a re-plan
@@ -716,12 +741,10 @@ class Guidance:
             lead = min(self.cfg.plan_lead_max_s, max(self.cfg.plan_lead_s, 1.2 * obs.latency_s))
         x, y, h = float(obs.pose[0]), float(obs.pose[1]), float(obs.pose[2])
         dist = max(obs.speed, 1.0) * lead
-        if self.flown is not None:
-            path = self.flown.flown()
+        if self.flown is not None and len(self.flown.points):
+            path = self._remaining(obs)
             if len(path) >= 2:
-                k, s, d = _nearest_on(path, (x, y))
-                if d < ON_PATH_RADII * self.cfg.turn_radius:
-                    return _walk(path, k, s, dist)
+                return _walk(path, 0, 0.0, dist)
         vx, vy = obs.velocity
         return (x + vx * lead, y + vy * lead, h)
 

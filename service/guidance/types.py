@@ -78,6 +78,12 @@ class GuidanceConfig:
     #: what the autopilot's tracking of the sampled chords cuts off (m): planned
     #: paths keep margin + this + the bound; the gate checks margin + the bound
     tracking_allowance: float = 15.0
+    #: the autopilot's waypoint tracking (ArduPlane NAVL1_PERIOD s,
+    #: NAVL1_DAMPING; the waypoints' acceptance radius m), which the gate
+    #: predicts (guidance.track)
+    l1_period: float = 15.0
+    l1_damping: float = 0.75
+    acceptance: float = 15.0
     #: the orbit's standoff stays within this fraction of the laser range
     laser_fraction: float = 0.6
     #: the plan starts where the vehicle will be after this (or the measured latency)
