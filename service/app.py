@@ -434,7 +434,7 @@ class Service:
                 if not started and self.cfg.start and self.last_items:
                     started = await self._start_vehicle()
             self._publish_periodic()
-            if self.done and self.cfg.exit_when_done:
+            if self.cfg.exit_when_done and (self.done or (self.guidance is not None and self.guidance.home_reached)):
                 break
             if self.cfg.max_sim_time and self.t >= self.cfg.max_sim_time:
                 break

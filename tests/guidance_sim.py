@@ -219,7 +219,7 @@ def run(world, plan_latency_s=4.0, upload_latency_s=1.0, dt=0.2, margin=20.0, st
                 else:
                     ap.load(item[2], g.entry_row(item[2], (ap.x, ap.y)))
                     handle(g.uploaded(item[2], True, o), o)
-            if g.route_complete:
+            if g.route_complete or g.home_reached:
                 break
         vel = ap.step(dt)
         traj.append((ap.x, ap.y))

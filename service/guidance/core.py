@@ -36,6 +36,8 @@ from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMo
 
 __all__ = ["Guidance", "AUTO_MODES"]
 
+#: home counts as reached within this many turn radii (its loiter circle)
+HOME_REACHED_RADII = 2.0
 #: autopilot mode names in which the mission is flown (ArduPilot AUTO, PX4 AUTO.MISSION)
 AUTO_MODES = frozenset({"AUTO", "MISSION", "AUTO.MISSION", "AUTO_MISSION"})
 #: STATUSTEXT severities (MAV_SEVERITY) carried with events that a pilot should see
@@ -90,6 +92,8 @@ class Guidance:
         self.wp_moved: list = [None] * len(self.route)
         self.wp_reached_t: list = [None] * len(self.route)
         self.mode = RouteMode()
+        #: HomeMode got there: the flight is over (a give-up was reported)
+        self.home_reached = False
         self.flown: MissionPlan | None = None
         self.pending: PlanRequest | None = None
         #: a mission handed out and not yet confirmed (no new plan meanwhile)
@@ -213,6 +217,12 @@ class Guidance:
         if isinstance(mode, OrbitMode):
             return acts + self._orbit_step(obs)
         if isinstance(mode, HomeMode):
+            d = math.hypot(obs.pose[0] - self.home[0], obs.pose[1] - self.home[1])
+            if not self.home_reached and d <= max(self.cfg.reach_radius, HOME_REACHED_RADII * self.cfg.turn_radius):
+                # the flight is over: home after a reported give-up (it loiters there)
+                self.home_reached = True
+                acts.append(EventAction({"kind": "home_reached", "reason": mode.reason},
+                                        "splinegon: home, route given up", SEV_NOTICE))
             if self.flown is None or self.flown.kind != "home":
                 acts += self._request(obs, "home", mode.reason)
             elif self._path_check_due(obs) and not self._path_clear(obs):

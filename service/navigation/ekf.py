@@ -106,6 +106,13 @@ ATTITUDE_STALE_S = 1.0
 GPS_MAX_AGE_S = 0.5
 #: a run of position rejections this long resets the position to GPS, s (EKF3)
 GPS_RESET_AFTER_S = 5.0
+#: GPS position and Doppler velocity both rejected for this long: it is the
+#: state, not the GPS, that is wrong (a glitch moves the position, not the
+#: Doppler velocity with it), and both are reset to GPS, s. Seen against
+#: ArduPlane at 5x: a hard turn coasted through an IMU gap put the velocity
+#: 6 m/s off; with both gates failing, the position ran 29 m from the truth
+#: before the 5 s reset.
+GPS_JOINT_RESET_AFTER_S = 1.0
 #: no GPS fused for this long: dead reckoning (event), s ...
 GPS_LOST_S = 1.0
 #: ... or this many of the GPS's own intervals, whichever is longer: a 1 Hz
@@ -674,6 +681,7 @@ class GpsEkf:
         y = (zx - (st[0] - st[2] * lag), zy - (st[1] - st[3] * lag))
         ok = self._gate2("gps_pos", t, y, _s2(P, (IX, IVX), (IY, IVY), -lag), r2)
         okv = False
+        zvx = zvy = None
         if vel is not None and math.isfinite(vel[0]) and math.isfinite(vel[1]) and v_acc > 0:
             rv2 = v_acc * v_acc
             # velocity at the fix's time: h(x) = v - a lag, a from the IMU (an input)
@@ -740,6 +748,10 @@ class GpsEkf:
                 self.events.append({"t": t, "kind": "gps_glitch",
                                     "test_ratio": self.last_test_ratio["gps_pos"]})
             elif t - self._reject_since >= GPS_RESET_AFTER_S:
+                self._reset_position(t, z, h_acc, lag)
+            elif (zvx is not None and not okv and self._vel_reject_since is not None
+                  and t - max(self._reject_since, self._vel_reject_since) >= GPS_JOINT_RESET_AFTER_S):
+                self._reset_velocity(t, (zvx, zvy), v_acc)
                 self._reset_position(t, z, h_acc, lag)
         self._record()
 
