@@ -34,9 +34,12 @@ def extend_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mission-request-int", action="store_true",
                    help="request upload items with MISSION_REQUEST_INT from clients that send MISSION_ITEM_INT")
     p.add_argument("--ardupilot-strict", action="store_true",
-                   help="also ArduPlane's behaviours the service may not cope with: 1 Hz streams until "
-                        "requested, RAW_IMU/SCALED_IMU2, GPS lag, arming refused 25 s after boot, RTL at "
-                        "the mission's end (default: the world's [autopilot] ardupilot_strict)")
+                   help="ArduPlane's measured behaviours: 1 Hz streams until requested, RAW_IMU/SCALED_IMU2, "
+                        "GPS lag, arming refused 25 s after boot, RTL at the mission's end (the default, "
+                        "unless the world's [autopilot] ardupilot_strict is false)")
+    p.add_argument("--lenient", action="store_true",
+                   help="not those: every stream at the world's rates from the start, no GPS lag, no arming "
+                        "delay, no RTL at the mission's end (the stub's older behaviour)")
     g = p.add_argument_group("faults (override the world's [faults])")
     g.add_argument("--packet-loss", type=float, metavar="PCT", help="drop this %% of messages, each direction")
     g.add_argument("--corruption", type=float, metavar="PCT", help="corrupt this %% of messages, each direction")
@@ -124,7 +127,8 @@ def main(args) -> int:
                            duration=getattr(args, "duration", None), signing_key=key,
                            armed=not getattr(args, "disarmed", False), seed=getattr(args, "seed", None),
                            plain_mission_requests=not getattr(args, "mission_request_int", False),
-                           ardupilot_strict=True if getattr(args, "ardupilot_strict", False) else None)
+                           ardupilot_strict=(False if getattr(args, "lenient", False)
+                                             else True if getattr(args, "ardupilot_strict", False) else None))
     done = threading.Event()
 
     def _stop(signum, frame):

@@ -83,7 +83,8 @@ def _items(sim, frame=M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
 
 
 def test_default_uploads_with_mission_request_and_downloads_as_arduplane_stores():
-    with running(world("calm"), speedup=5) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(world("calm"), speedup=5, ardupilot_strict=False) as sim:
         m = _link(sim)
         try:
             seen, ack = _upload(m, _items(sim))
@@ -101,7 +102,8 @@ def test_default_uploads_with_mission_request_and_downloads_as_arduplane_stores(
 
 
 def test_default_request_data_stream_thins_a_group_on_its_link_only():
-    with running(world("calm"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"]) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(world("calm"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"], ardupilot_strict=False) as sim:
         a, b = _link(sim, 0), _link(sim, 1)
         try:
             a.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_POSITION, 2, 1)

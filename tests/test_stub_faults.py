@@ -42,7 +42,8 @@ def test_300_item_upload_survives_20_percent_loss():
     """
     from mavsdk.plugins.mission_raw import MissionRawError
 
-    with running(world("calm", packet_loss=LOSS_PCT), speedup=5) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(world("calm", packet_loss=LOSS_PCT), speedup=5, ardupilot_strict=False) as sim:
         before = sim.call(lambda ap: list(ap.missions[0]))
         with mavsdk_gcs(f"tcpout://127.0.0.1:{sim.ports[0]}", timeout=20) as (_, system):
             from mavsdk.plugins.mission_raw import MissionRaw

@@ -150,7 +150,8 @@ def test_mission_uploaded_in_flight_continues_from_the_current_item():
 
 def test_loiter_turns_and_end_of_mission_loiter():
     w = world("calm")
-    with running(w, speedup=0, keep_truth=True) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(w, speedup=0, keep_truth=True, ardupilot_strict=False) as sim:
         m = _connect(sim)
         try:
             pts = [(0.0, -300.0, 16, 0, 0), (0.0, 0.0, 16, 0, 0), (300.0, 0.0, 18, 2, 80.0)]

@@ -24,7 +24,8 @@ FLOAT32_DEG_1E7 = 60
 
 
 def test_mavsdk_telemetry_mission_and_fence_roundtrip():
-    with running(world("default"), speedup=5) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(world("default"), speedup=5, ardupilot_strict=False) as sim:
         with mavsdk_gcs(f"tcpout://127.0.0.1:{sim.ports[0]}") as (_, system):
             from mavsdk.plugins.mission_raw import MissionRaw
             from mavsdk.plugins.telemetry import Telemetry
@@ -127,7 +128,8 @@ def test_mavproxy_upload_is_what_mavsdk_downloads(tmp_path):
 
 
 def test_every_command_is_acknowledged_and_modes_change():
-    with running(world("calm"), speedup=5) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(world("calm"), speedup=5, ardupilot_strict=False) as sim:
         m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
         try:
             m.wait_heartbeat(timeout=5)
@@ -271,7 +273,8 @@ def test_partial_write_clear_set_current_and_a_stalled_upload(monkeypatch):
 
 def test_plain_mission_requests_as_ardupilot_still_serve_mavsdk():
     """ArduPilot asks for items with plain MISSION_REQUEST; MAVSDK answers with MISSION_ITEM_INT."""
-    with running(world("calm"), speedup=5, plain_mission_requests=True) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(world("calm"), speedup=5, plain_mission_requests=True, ardupilot_strict=False) as sim:
         with mavsdk_gcs(f"tcpout://127.0.0.1:{sim.ports[0]}") as (_, system):
             from mavsdk.plugins.mission_raw import MissionRaw
             mr = MissionRaw(system)
@@ -336,7 +339,8 @@ def test_clients_are_served_independently():
 
 def test_set_message_interval_thins_one_link_only():
     M = mavutil.mavlink
-    with running(world("calm"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"]) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(world("calm"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"], ardupilot_strict=False) as sim:
         a = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=250)
         b = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[1]}", source_system=251)
         try:

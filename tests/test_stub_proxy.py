@@ -35,7 +35,8 @@ def _proxy_world():
 
 def test_proxy_passes_everything_and_adds_the_laser(tmp_path):
     truth = tmp_path / "truth.csv"
-    with running(world("calm"), speedup=5, keep_truth=True) as ap_sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(world("calm"), speedup=5, keep_truth=True, ardupilot_strict=False) as ap_sim:
         proxy = Proxy(_proxy_world(), f"tcp:127.0.0.1:{ap_sim.ports[0]}",
                       endpoints=["tcpin:127.0.0.1:0"], truth_path=str(truth), keep_truth=True).start()
         try:

@@ -108,7 +108,8 @@ def test_wire_imu_and_laser_match_the_truth():
     w = world("calm")
     w = dataclasses.replace(w, sensors=dataclasses.replace(
         w.sensors, imu=dataclasses.replace(w.sensors.imu, accel_noise=0.0, accel_bias=0.0)))
-    with running(w, speedup=5) as sim:
+    # the lenient stub (world rates from the start, exact frames, no RTL at the end):
+    with running(w, speedup=5, ardupilot_strict=False) as sim:
         m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
         try:
             m.wait_heartbeat(timeout=5)
