@@ -35,11 +35,11 @@ def extend_parser(p: argparse.ArgumentParser) -> None:
                    help="request upload items with MISSION_REQUEST_INT from clients that send MISSION_ITEM_INT")
     p.add_argument("--ardupilot-strict", action="store_true",
                    help="ArduPlane's measured behaviours: 1 Hz streams until requested, RAW_IMU/SCALED_IMU2, "
-                        "GPS lag, arming refused 25 s after boot, RTL at the mission's end (the default, "
-                        "unless the world's [autopilot] ardupilot_strict is false)")
+                        "GPS lag, arming refused 25 s after boot, RTL at the mission's end (default: the "
+                        "world's [autopilot] ardupilot_strict, false unless set)")
     p.add_argument("--lenient", action="store_true",
-                   help="not those: every stream at the world's rates from the start, no GPS lag, no arming "
-                        "delay, no RTL at the mission's end (the stub's older behaviour)")
+                   help="not those, whatever the world says: every stream at the world's rates from the "
+                        "start, no GPS lag, no arming delay, no RTL at the mission's end")
     g = p.add_argument_group("faults (override the world's [faults])")
     g.add_argument("--packet-loss", type=float, metavar="PCT", help="drop this %% of messages, each direction")
     g.add_argument("--corruption", type=float, metavar="PCT", help="corrupt this %% of messages, each direction")
