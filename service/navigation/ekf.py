@@ -106,6 +106,12 @@ ATTITUDE_STALE_S = 1.0
 GPS_MAX_AGE_S = 0.5
 #: a run of position rejections this long resets the position to GPS, s (EKF3)
 GPS_RESET_AFTER_S = 5.0
+#: the GPS's reported accuracy is floored at ArduPilot EKF3's defaults
+#: (EK3_POSNE_M_NSE 0.5 m, EK3_VELNE_M_NSE 0.3 m/s): ArduPlane SITL reports
+#: h_acc 0.3 m, and its own position (the reference the figures use) then sat
+#: 0.4-0.6 m from ours for seconds with our bound under 0.45 m
+GPS_POS_NOISE_FLOOR_M = 0.5
+GPS_VEL_NOISE_FLOOR_MS = 0.3
 #: GPS position and Doppler velocity both rejected for this long: it is the
 #: state, not the GPS, that is wrong (a glitch moves the position, not the
 #: Doppler velocity with it), and both are reset to GPS, s. Seen against
@@ -649,6 +655,9 @@ class GpsEkf:
         if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and h_acc > 0 and math.isfinite(h_acc)):
             self.counters["gps:bad"] += 1
             return
+        # a receiver's own accuracy is taken no better than EKF3's noise floor
+        h_acc = max(h_acc, GPS_POS_NOISE_FLOOR_M)
+        v_acc = max(v_acc, GPS_VEL_NOISE_FLOOR_MS) if v_acc > 0 else v_acc
         if t <= self._last_gps_t:
             self.counters["gps:late" if t < self._last_gps_t else "gps:duplicate"] += 1
             return
