@@ -66,7 +66,8 @@ def test_the_padding_keeps_the_autopilot_s_current_item_in_the_mission():
     items = mission_items(np.array([[0.0, 0.0], [100.0, 0.0]]), (51.0, -1.0, 100.0), 100.0)
     items.append(loiter_unlim(len(items), 51.0, -1.0, 100.0, 80.0, True))
     out = _padded(items, current=9, old_count=0)
-    assert len(out) == 11 and [it.seq for it in out] == list(range(11))
+    assert len(out) == 15 and [it.seq for it in out] == list(range(15))
     assert all(it.command == items[-1].command and it.current == 0 for it in out[len(items):])
-    assert _padded(items, current=1, old_count=0) == items
+    assert len(_padded(items, current=2, old_count=0)) == 8      # what it may pass during the upload
     assert len(_padded(items, current=None, old_count=7)) == 8
+    assert len(_padded(items, current=None, old_count=70)) == len(items) + 6
