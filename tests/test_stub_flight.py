@@ -31,10 +31,21 @@ SETTLE_S = 60.0
 LOITER_TOL = 3.0
 
 
+#: wall s a reply may wait behind the telemetry backlog (see _cmd)
+BACKLOG_S = 30.0
+#: sim/wall of the flight tests. Free-running (0) the sim thread held the GIL
+#: so much that the client parsed ~370 msg/s: replies waited behind seconds of
+#: telemetry, and the stub cancelled an upload answered too late (1 file run in 6)
+FLIGHT_SPEEDUP = 40.0
+
+
 def _cmd(m, c, *p):
     p = list(p) + [0] * (7 - len(p))
     m.mav.command_long_send(1, 1, c, 0, *p)
-    deadline = time.monotonic() + 5
+    # the ack can sit behind seconds of telemetry streamed before _connect's
+    # QUIET took effect (a free-running sim streams ~10,000 msg/s; the client,
+    # sharing the GIL with it, parses a few hundred a second): CI once waited > 5 s
+    deadline = time.monotonic() + BACKLOG_S
     while time.monotonic() < deadline:
         a = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=1)
         if a is not None and a.command == c:
@@ -60,9 +71,10 @@ def _connect(sim):
 def _upload(m, sim, items, alt=80.0):
     """Serve the stub's item requests (re-requests included) until MISSION_ACK; items (x, y, cmd, p1, p3)."""
     m.mav.mission_count_send(1, 1, len(items), 0)
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 20 + BACKLOG_S
     while time.monotonic() < deadline:
-        msg = m.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], blocking=True, timeout=5)
+        msg = m.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], blocking=True,
+                           timeout=BACKLOG_S)
         assert msg is not None
         if msg.get_type() == "MISSION_ACK":
             return msg.type
@@ -86,7 +98,7 @@ def _reached(m, sim, n, timeout=60):
 def test_auto_flies_items_in_order_on_track_within_turn_limits():
     w = world("calm")
     wps = np.vstack([w.route])        # the preloaded mission: home + these
-    with running(w, speedup=0, keep_truth=True) as sim:
+    with running(w, speedup=FLIGHT_SPEEDUP, keep_truth=True) as sim:
         m = _connect(sim)
         try:
             assert _cmd(m, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
@@ -151,7 +163,7 @@ def test_mission_uploaded_in_flight_continues_from_the_current_item():
 def test_loiter_turns_and_end_of_mission_loiter():
     w = world("calm")
     # the lenient stub (world rates from the start, exact frames, no RTL at the end):
-    with running(w, speedup=0, keep_truth=True, ardupilot_strict=False) as sim:
+    with running(w, speedup=FLIGHT_SPEEDUP, keep_truth=True, ardupilot_strict=False) as sim:
         m = _connect(sim)
         try:
             pts = [(0.0, -300.0, 16, 0, 0), (0.0, 0.0, 16, 0, 0), (300.0, 0.0, 18, 2, 80.0)]
@@ -180,7 +192,7 @@ def test_loiter_turns_and_end_of_mission_loiter():
 
 def test_loiter_unlimited_holds_and_rtl_orbits_home():
     w = world("calm")
-    with running(w, speedup=0, keep_truth=True) as sim:
+    with running(w, speedup=FLIGHT_SPEEDUP, keep_truth=True) as sim:
         m = _connect(sim)
         try:
             pts = [(0.0, -300.0, 16, 0, 0), (300.0, 0.0, 17, 0, -70.0)]     # CCW, radius 70
