@@ -983,12 +983,13 @@ PAD_AHEAD_ITEMS = 6
 
 def _padded(items: list, current: int | None, old_count: int) -> list:
     """``items`` with copies of their last item (the end loiter, or the lap's
-    DO_JUMP) up to PAD_AHEAD_ITEMS past the autopilot's ``current`` item (past
-    the old mission's ``old_count`` items, at most that many more, when unknown). ArduPlane keeps flying its current item
-    through an upload; when that item completes before the new current item is
-    set, the next one must exist: with none, the mission is complete and
-    ArduPlane switches itself to RTL (seen at 5x: a 3-item hold uploaded over
-    item 9 of an orbit)."""
+    DO_JUMP) up to PAD_AHEAD_ITEMS past the autopilot's ``current`` item (when
+    unknown: past the old mission's ``old_count`` items, at most that many more).
+
+    ArduPlane keeps flying its current item through an upload; when that item
+    completes before the new current item is set, the next one must exist:
+    with none, the mission is complete and ArduPlane switches itself to RTL
+    (seen at 5x: a 3-item hold uploaded over item 9 of an orbit)."""
     # the vehicle may pass several waypoints while the upload runs (seen: three
     # in 0.5 s at 5x), so a few past its current one; padding to the whole old
     # mission instead made evasion uploads ten times longer, and late
