@@ -58,6 +58,10 @@ FENCE_MAX_VERTICES = 8
 #: transfer arriving during the next one for a protocol error (seen: uploads
 #: 0.1 s apart failed with PROTOCOL_ERROR and held the link for seconds)
 ACK_SETTLE_S = 0.15
+#: sim s between two guidance ticks: each one snapshots the map (refitting
+#: every splinegon that changed) and may check the flown path; at 20x the
+#: loop wakes for every few messages, tens of times per sim second
+GUIDE_PERIOD_S = 0.2
 #: ring spacing (m) of the obstacles guidance plans against
 RING_SPACING_M = 1.0
 #: DO_JUMP repeats of an orbit's lap (the service re-plans long before)
@@ -195,6 +199,11 @@ class Service:
         self._plan_time = 0.0        # sim s, plan issued -> upload landed (EMA)
         self._plans: asyncio.Queue | None = None
         self._plan_issued_t = 0.0
+        self._guide_t = -math.inf    # sim s of the last guidance tick
+        self._guide_now = False      # tick at once (an obstacle found or closed)
+        #: (wall s, sim s) each planning job and each upload took: at a speedup
+        #: the sim s are what guidance must lead the vehicle by
+        self.timings: dict = {"plan": [], "upload": [], "transfer": []}
         self._last_transfer_end = -math.inf
         self._pool = None
         self._ring_cache: dict = {}
@@ -474,6 +483,8 @@ class Service:
     def _on_pipeline_event(self, ev: dict) -> None:
         kind = ev.get("kind")
         oid = ev.get("obstacle_id", ev.get("id"))
+        if kind in ("obstacle_found", "boundary_closed"):
+            self._guide_now = True
         if kind == "obstacle_found":
             self.counts["obstacles_found"] += 1
             self._event(ev, f"splinegon: obstacle {oid} found", SEV_NOTICE)
@@ -525,8 +536,13 @@ class Service:
             latency_s=self._plan_time, link_ok=bool(self.link is not None and self.link.connected))
 
     def _guide(self) -> None:
-        """One guidance step, then whatever planning results came back."""
+        """One guidance step (at most every GUIDE_PERIOD_S sim s, at once when
+        a plan came back or the map changed shape), then the planning results."""
         g = self.guidance
+        if (self.t - self._guide_t < GUIDE_PERIOD_S and self._plans.empty()
+                and not self._guide_now):
+            return
+        self._guide_t, self._guide_now = self.t, False
         obs = self.observation()
         # the vehicle is got airborne before this loop starts (service.bringup)
         ready = self.link.connected
@@ -555,6 +571,20 @@ class Service:
             elif isinstance(a, CommandAction):
                 self._spawn(self._command(a.name))
 
+    def timing_summary(self) -> dict:
+        """Per kind (plan, upload): count, p50/p90/max wall ms and sim s."""
+        out = {}
+        for kind, rows in self.timings.items():
+            a = np.asarray(rows, float).reshape(-1, 2)
+            if not len(a):
+                out[kind] = {"n": 0}
+                continue
+            q = {f"{name}_p50": float(np.percentile(a[:, i], 50)) for i, name in ((0, "wall_s"), (1, "sim_s"))}
+            q.update({f"{name}_p90": float(np.percentile(a[:, i], 90)) for i, name in ((0, "wall_s"), (1, "sim_s"))})
+            q.update({"wall_s_max": float(a[:, 0].max()), "sim_s_max": float(a[:, 1].max())})
+            out[kind] = {"n": int(len(a)), **{k: round(v, 3) for k, v in q.items()}}
+        return out
+
     def _spawn(self, coro) -> None:
         task = asyncio.ensure_future(coro)
         self._tasks.add(task)
@@ -565,11 +595,13 @@ class Service:
         from service.guidance import PlanResult
 
         self._plan_issued_t = self.t
+        wall0, sim0 = time.monotonic(), self.t
         fut = asyncio.get_running_loop().run_in_executor(self._pool, _solve_job, request)
 
         def done(f):
             if f.cancelled():
                 return
+            self.timings["plan"].append((time.monotonic() - wall0, self.t - sim0))
             exc = f.exception()
             if exc is not None:
                 self._error(f"planning failed: {type(exc).__name__}: {exc}")
@@ -604,6 +636,7 @@ class Service:
 
     async def _upload(self, mission) -> None:
         obs0 = self.observation()
+        wall0 = time.monotonic()
         # the gate once more, right before sending: the vehicle moved and the map grew
         verdict = self.guidance.check(mission, obs0, viewed=False)
         # a best-effort evasion was weighed against what is flown by the core
@@ -620,10 +653,12 @@ class Service:
         try:
             async with self._transfer:
                 await self._settle()
+                wall1, sim1 = time.monotonic(), self.t
                 try:
                     await self.client.upload(items)
                 finally:
                     self._transfer_done()
+                self.timings["transfer"].append((time.monotonic() - wall1, self.t - sim1))
                 # to the first waypoint still ahead (the upload took wall time)
                 row = self.guidance.entry_row(mission, self.observation().pose)
                 await self.client.set_current(first + row)
@@ -633,6 +668,7 @@ class Service:
             self._error(f"mission upload failed: {exc}")
         obs = self.observation()
         if ok:
+            self.timings["upload"].append((time.monotonic() - wall0, obs.t - obs0.t))
             # sim s from the plan's issue to the upload landing: the next plan
             # starts that far ahead of the vehicle
             self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, obs.t - self._plan_issued_t)

@@ -86,7 +86,15 @@ def _load(modname: str):
         raise
 
 
+#: the interpreter's thread switch interval, s (CPython's default is 0.005).
+#: Every MAVLink reply crosses threads here (the link's reader, MAVSDK's
+#: callbacks, the asyncio loop): each crossing waits up to one interval for
+#: the busy thread to let go, and a mission transfer makes tens of them
+GIL_SWITCH_S = 0.0005
+
+
 def main(argv: list[str] | None = None) -> int:
+    sys.setswitchinterval(GIL_SWITCH_S)
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

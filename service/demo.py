@@ -159,8 +159,10 @@ def _read_truth(path) -> list:
 def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval):  # pragma: no cover - child
     import threading
 
+    from service.cli import GIL_SWITCH_S
     from sitl_stub.sim import Simulator
 
+    sys.setswitchinterval(GIL_SWITCH_S)
     try:
         world = _load_world(world_path)
         if link_cut:
@@ -482,7 +484,8 @@ def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> di
                                    "p99": float(np.percentile(lat, 99) * 1e3) if len(lat) else None,
                                    "n": int(len(lat))},
         "service": {"counts": svc.counts, "errors": svc.errors[:50], "link": svc.link.stats.as_dict()
-                    if svc.link is not None else None, "pipeline": _jsonable(svc.est.stats)},
+                    if svc.link is not None else None, "pipeline": _jsonable(svc.est.stats),
+                    "timing": svc.timing_summary()},
         "stub": _jsonable({k: v for k, v in sim.stats.items()}),
         "events": [e for e in svc.events_log if e.get("kind") != "waypoint_reached"][:500],
     }

@@ -77,14 +77,27 @@ def gate(path_xy, obstacles, margin: float, tolerance: float = CHORD_TOLERANCE_M
     ok = worst[0] >= float(margin) - tolerance
     leg = None
     if not ok:
-        from shapely.geometry import LineString
-
         pts = np.asarray(path_xy, float).reshape(-1, 2)
         ring = next(o.ring for o in obstacles if o.id == worst[1])
-        poly = _polygon(ring)
-        ds = [LineString(pts[i:i + 2]).distance(poly) for i in range(len(pts) - 1)]
-        leg = int(np.argmin(ds)) if ds else 0
+        ds = _leg_distances(pts, _polygon(ring))
+        leg = int(np.argmin(ds)) if len(ds) else 0
     return GateResult(ok=ok, clearance_m=worst[0], obstacle_id=worst[1], leg=leg)
+
+
+def _legs(pts: np.ndarray):
+    """The polyline's legs as an array of two-point LineStrings."""
+    import shapely
+
+    return shapely.linestrings(np.stack([pts[:-1], pts[1:]], axis=1))
+
+
+def _leg_distances(pts: np.ndarray, poly) -> np.ndarray:
+    """Distance (m) from each leg of the polyline ``pts`` to ``poly``, in one vectorised call."""
+    import shapely
+
+    if len(pts) < 2:
+        return np.zeros(0)
+    return shapely.distance(_legs(pts), poly)
 
 
 def first_conflict(path_xy, obstacles, margin: float, tolerance: float = CHORD_TOLERANCE_M) -> float:
@@ -94,21 +107,23 @@ def first_conflict(path_xy, obstacles, margin: float, tolerance: float = CHORD_T
     from shapely.geometry import LineString, Point
 
     pts = np.asarray(path_xy, float).reshape(-1, 2)
+    if len(pts) < 2:
+        return math.inf
     polys = [(_polygon(o.ring), o.bound()) for o in obstacles if len(np.asarray(o.ring).reshape(-1, 2)) >= 3]
     need = float(margin) - tolerance
-    zones: dict = {}     # each obstacle grown once, and only if a leg comes near it
-    s = 0.0
-    for i in range(len(pts) - 1):
-        leg = LineString(pts[i:i + 2])
-        hit = math.inf
-        for j, (p, b) in enumerate(polys):
-            if leg.distance(p) - b < need:
-                if j not in zones:
-                    zones[j] = p.buffer(max(need + b, 0.0), quad_segs=8)
-                zone = zones[j].intersection(leg)
-                cs = [c for g in getattr(zone, "geoms", [zone]) for c in getattr(g, "coords", [])]
-                hit = min([hit] + [leg.project(Point(c)) for c in cs]) if cs else min(hit, 0.0)
-        if math.isfinite(hit):
-            return s + hit
-        s += float(np.hypot(*(pts[i + 1] - pts[i])))
-    return math.inf
+    # the first leg near any obstacle, all legs against each obstacle at once
+    near = np.zeros(len(pts) - 1, bool)
+    for p, b in polys:
+        near |= _leg_distances(pts, p) - b < need
+    if not near.any():
+        return math.inf
+    i = int(np.argmax(near))
+    leg = LineString(pts[i:i + 2])
+    hit = math.inf
+    for p, b in polys:
+        if leg.distance(p) - b < need:
+            zone = p.buffer(max(need + b, 0.0), quad_segs=8).intersection(leg)
+            cs = [c for g in getattr(zone, "geoms", [zone]) for c in getattr(g, "coords", [])]
+            hit = min([hit] + [leg.project(Point(c)) for c in cs]) if cs else min(hit, 0.0)
+    s = float(np.sum(np.hypot(*(pts[1:i + 1] - pts[:i]).T))) if i else 0.0
+    return s + (hit if math.isfinite(hit) else 0.0)
