@@ -62,6 +62,8 @@ ACK_SETTLE_S = 0.15
 #: every splinegon that changed) and may check the flown path; at 20x the
 #: loop wakes for every few messages, tens of times per sim second
 GUIDE_PERIOD_S = 0.2
+#: uploads whose phases the summary lists
+UPLOAD_LOG_MAX = 200
 #: ring spacing (m) of the obstacles guidance plans against
 RING_SPACING_M = 1.0
 #: DO_JUMP repeats of an orbit's lap (the service re-plans long before)
@@ -204,6 +206,7 @@ class Service:
         #: (wall s, sim s) each planning job and each upload took: at a speedup
         #: the sim s are what guidance must lead the vehicle by
         self.timings: dict = {"plan": [], "upload": [], "transfer": []}
+        self.upload_log: list = []
         self._last_transfer_end = -math.inf
         self._pool = None
         self._ring_cache: dict = {}
@@ -652,13 +655,15 @@ class Service:
         ok = False
         try:
             async with self._transfer:
+                wall_lock, sim_lock = time.monotonic(), self.t
                 await self._settle()
                 wall1, sim1 = time.monotonic(), self.t
                 try:
                     await self.client.upload(items)
                 finally:
                     self._transfer_done()
-                self.timings["transfer"].append((time.monotonic() - wall1, self.t - sim1))
+                wall2, sim2 = time.monotonic(), self.t
+                self.timings["transfer"].append((wall2 - wall1, sim2 - sim1))
                 # to the first waypoint still ahead (the upload took wall time)
                 row = self.guidance.entry_row(mission, self.observation().pose)
                 await self.client.set_current(first + row)
@@ -669,6 +674,13 @@ class Service:
         obs = self.observation()
         if ok:
             self.timings["upload"].append((time.monotonic() - wall0, obs.t - obs0.t))
+            if len(self.upload_log) < UPLOAD_LOG_MAX:
+                # where an upload's sim seconds went: the lock, the settle, the
+                # transfer, the set-current command
+                self.upload_log.append({"t": round(obs0.t, 2), "kind": mission.kind, "reason": mission.reason,
+                                        "items": len(items), "lock_s": round(sim_lock - obs0.t, 2),
+                                        "settle_s": round(sim1 - sim_lock, 2), "transfer_s": round(sim2 - sim1, 2),
+                                        "current_s": round(obs.t - sim2, 2)})
             # sim s from the plan's issue to the upload landing: the next plan
             # starts that far ahead of the vehicle
             self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, obs.t - self._plan_issued_t)

@@ -485,7 +485,7 @@ def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> di
                                    "n": int(len(lat))},
         "service": {"counts": svc.counts, "errors": svc.errors[:50], "link": svc.link.stats.as_dict()
                     if svc.link is not None else None, "pipeline": _jsonable(svc.est.stats),
-                    "timing": svc.timing_summary()},
+                    "timing": svc.timing_summary(), "uploads": svc.upload_log},
         "stub": _jsonable({k: v for k, v in sim.stats.items()}),
         "events": [e for e in svc.events_log if e.get("kind") != "waypoint_reached"][:500],
     }

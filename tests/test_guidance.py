@@ -274,3 +274,80 @@ def test_the_plan_starts_ahead_of_the_vehicle_along_the_flown_path():
     assert k == 0 and s == pytest.approx(0.5) and d == pytest.approx(3.0)
     x, y, h = _walk(path, k, s, 80.0)
     assert (x, y) == pytest.approx((100.0, 30.0)) and h == pytest.approx(math.pi / 2)
+
+
+def test_signed_clearance_tells_a_graze_from_a_crossing():
+    from service.guidance.gate import clearances, signed_clearance
+
+    ob = obst(1, circle(0.0, 0.0, 50.0), closed=True, bound=1.0)
+    through, graze, clear = ([[-200.0, y], [200.0, y]] for y in (0.0, 45.0, 80.0))
+    # clearances says 0 - bound for any crossing; the signed figure goes as deep as the path does
+    assert clearances(through, [ob])[0][1] == pytest.approx(clearances(graze, [ob])[0][1])
+    assert signed_clearance(through, [ob]) == pytest.approx(-51.0, abs=0.5)
+    assert signed_clearance(graze, [ob]) == pytest.approx(-(50.0 - 45.0) - 1.0, abs=0.5)
+    assert signed_clearance(clear, [ob]) == pytest.approx(29.0, abs=0.5)
+    # only the first ``length`` m count
+    assert signed_clearance(through, [ob], length=100.0) == pytest.approx(50.0 - 1.0, abs=1.0)
+
+
+def test_escape_circles_are_tangent_to_the_heading_on_both_sides():
+    from service.guidance.solve import ESCAPE_RADII, escape_loiters
+
+    start = (10.0, 20.0, math.pi / 2)
+    los = escape_loiters(start, 40.0)
+    assert len(los) == 2 * len(ESCAPE_RADII)
+    for lo in los:
+        c = np.asarray(lo.center) - np.asarray(start[:2])
+        assert float(np.hypot(*c)) == pytest.approx(lo.radius)
+        assert abs(c[1]) < 1e-9                                # the centre lies abeam: tangent at start
+        assert lo.clockwise == (c[0] > 0)                       # right of a northbound heading: clockwise
+
+
+def _into_the_wall():
+    """A vehicle flying north at a wall of obstacle 60 m ahead, with no loiter
+    near it that keeps the margin: only a least-bad escape is left."""
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    wall = np.array([[-400.0, 300.0], [400.0, 300.0], [400.0, 340.0], [-400.0, 340.0]])
+    side_l = np.array([[-120.0, 0.0], [-70.0, 0.0], [-70.0, 300.0], [-120.0, 300.0]])
+    side_r = np.array([[70.0, 0.0], [120.0, 0.0], [120.0, 300.0], [70.0, 300.0]])
+    obstacles = [obst(1, wall, closed=True, bound=0.0), obst(2, side_l, closed=True, bound=0.0),
+                 obst(3, side_r, closed=True, bound=0.0)]
+    return g, obstacles
+
+
+def test_with_no_safe_loiter_the_least_deep_escape_is_flown_not_the_wall():
+    from service.guidance.gate import signed_clearance
+
+    g, obstacles = _into_the_wall()
+    o = obs(10.0, pose=(0.0, 200.0, math.pi / 2), obstacles=obstacles)
+    acts = g.tick(o)
+    assert "evade_best_effort" in kinds(acts), kinds(acts)
+    (m,) = uploads(acts)
+    assert m.meta.get("best_effort")
+    ev = next(a.event for a in acts if isinstance(a, EventAction) and a.event["kind"] == "evade_best_effort")
+    assert ev["clearance_m"] > ev["flown_clearance_m"] + 1.0
+    # flying on crosses the 40 m thick wall (20 m deep at its middle)
+    assert ev["flown_clearance_m"] < -15.0
+    assert signed_clearance(m.flown(), obstacles) > ev["flown_clearance_m"]
+
+
+def test_a_best_effort_escape_is_not_swapped_for_a_marginally_better_one():
+    from service.guidance.gate import signed_clearance
+
+    g, obstacles = _into_the_wall()
+    o = obs(10.0, pose=(0.0, 200.0, math.pi / 2), obstacles=obstacles)
+    start, lead = (0.0, 230.0, math.pi / 2), 1.5
+    best = g._least_bad(o, start, None, np.array([[0.0, 200.0], [0.0, 400.0]]), lead)
+    assert best is not None
+    _m, score, _now = best
+    # what is flown: a path 5 m worse than the best escape (a line 60 m long,
+    # 40 m from the side walls, at a known depth or gap from the wall)
+    y = 300.0 - (score - 5.0)
+    flown_line = np.array([[-30.0, y], [30.0, y]])
+    assert signed_clearance(flown_line, obstacles) == pytest.approx(score - 5.0, abs=0.2)
+    # flying a route: a 5 m gain is worth an escape
+    assert g._least_bad(o, start, None, flown_line, lead) is not None
+    # flying an escape already: 5 m is not worth another upload
+    g.flown = MissionPlan(points=flown_line[:1], kind="hold", reason="evade", meta={"best_effort": True})
+    assert g._least_bad(o, start, None, flown_line, lead) is None

@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from .gate import _polygon, first_conflict, gate
+from .gate import _polygon, first_conflict, gate, signed_clearance
 from .track import TrackModel, flown_path
 from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
@@ -68,6 +68,10 @@ EVADE_LEAD_MAX_S = 4.0
 #: carries a wind allowance over the vehicle's minimum (about 1.3x) that the
 #: autopilot's own loiter controller does not need
 EVADE_RADIUS_FACTOR = 0.85
+#: m an escape inside the margin must gain over flying on to be sent
+ESCAPE_GAIN_M = 1.0
+#: m, the same when what is flown is itself such an escape
+ESCAPE_SWITCH_GAIN_M = 10.0
 
 
 class Guidance:
@@ -306,62 +310,84 @@ class Guidance:
         worker, no wait), and the mode's own plan after it. [] when the path
         ahead is clear."""
         horizon = max(obs.speed, 5.0) * max(EVADE_HORIZON_S, EVADE_LATENCY_FACTOR * obs.latency_s)
-        ahead = first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin + GUARD_PAD_M)
+        remaining = self._remaining(obs)
+        ahead = first_conflict(remaining, obs.obstacles, self.cfg.margin + GUARD_PAD_M)
         if ahead > horizon:
             return []
+        from service.planning.avoid import NoSafePath
+
         from .solve import _hold
 
         self._seq += 1
         obstacles = [o for o in obs.obstacles if len(o.ring) >= 3]
         lead = min(EVADE_LEAD_MAX_S, max(EVADE_LEAD_S, 0.5 * obs.latency_s))
-        start = self._projected_start(obs, lead=lead)
+        start = self._projected_start(obs, lead=lead, remaining=remaining)
         req = PlanRequest(id=self._seq, kind="hold", start=start, waypoints=np.zeros((0, 2)),
                           rings=tuple(o.ring for o in obstacles), ids=tuple(o.id for o in obstacles),
                           extra=tuple(o.bound() for o in obstacles), radius=self.cfg.turn_radius,
                           margin=self.cfg.margin + self.cfg.tracking_allowance, sagitta=self.cfg.sagitta,
                           gate_margin=self.cfg.margin, reason="evade",
                           loiter_radius=EVADE_RADIUS_FACTOR * self.cfg.turn_radius)
-        from service.planning.avoid import NoSafePath
-
         ev = EventAction({"kind": "evade", "conflict_in_m": round(float(ahead), 1), "mode": self.mode.name})
         try:
             mission = _hold(req).mission
         except NoSafePath:
             mission = None
         verdict = self.check(mission, obs) if mission is not None else None
-        if verdict is None or not verdict.ok:
-            # nothing keeps the margin: turn onto whichever circle stays
-            # farthest, if that is better than flying on (the gate's rule is
-            # never to send what is worse than what is flown)
-            from .solve import best_loiter, grown_rings
-
-            lo = best_loiter(start, grown_rings(req.rings, req.extra), req.loiter_radius)
-            cand = MissionPlan(points=np.array([start[:2]], float), loiter=lo, kind="hold", reason="evade",
-                               meta={"best_effort": True})
-            here = self.check(cand, obs)
-            if verdict is not None and verdict.clearance_m > here.clearance_m:
-                # the refused loiter, short of the margin, still stays farther
-                cand, here = replace(mission, meta={**mission.meta, "best_effort": True}), verdict
-            now = gate(self._remaining(obs), obs.obstacles, self.cfg.margin)
-            if here.clearance_m > now.clearance_m + 1.0:
-                self.pending = None
-                self.uploading = cand
-                self._evading = True
-                return [ev, EventAction({"kind": "evade_best_effort", "clearance_m": round(here.clearance_m, 1),
-                                         "flown_clearance_m": round(now.clearance_m, 1)},
-                                        "splinegon: evading inside the margin", SEV_WARNING), UploadAction(cand)]
+        if verdict is not None and verdict.ok:
+            self.pending = None          # whatever was being planned started from the old path
+            self.uploading = mission
+            self._evading = True
+            return [ev, UploadAction(mission)]
+        # nothing keeps the margin: of the refused loiter and the circles
+        # tangent to the heading at the start, the one whose first lap stays
+        # farthest out (or goes least deep), if that beats flying on
+        best = self._least_bad(obs, start, mission, remaining, lead)
+        if best is not None:
+            cand, score, now = best
+            self.pending = None
+            self.uploading = cand
+            self._evading = True
+            return [ev, EventAction({"kind": "evade_best_effort", "clearance_m": round(score, 1),
+                                     "flown_clearance_m": round(now, 1)},
+                                    "splinegon: evading inside the margin", SEV_WARNING), UploadAction(cand)]
         if mission is None:
             return [EventAction({"kind": "evade_failed", "conflict_in_m": round(ahead, 1)},
                                 "splinegon: no evasion loiter", SEV_WARNING)]
-        if not verdict.ok:
-            self.counts["refused"] += 1
-            self.last_refusal = (mission, obs)
-            return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
-                                     **verdict.as_event()}, "splinegon: unsafe plan refused", SEV_WARNING)]
-        self.pending = None          # whatever was being planned started from the old path
-        self.uploading = mission
-        self._evading = True
-        return [ev, UploadAction(mission)]
+        self.counts["refused"] += 1
+        self.last_refusal = (mission, obs)
+        return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
+                                 **verdict.as_event()}, "splinegon: unsafe plan refused", SEV_WARNING)]
+
+    def _least_bad(self, obs: Observation, start, refused, remaining, lead: float):
+        """(mission, its score, the flown path's score) for the escape that
+        scores best by :func:`signed_clearance` over its first lap, when it
+        beats the flown path by ESCAPE_GAIN_M; None otherwise."""
+        from .solve import escape_loiters
+
+        speed = max(obs.speed, 5.0)
+        cands = [] if refused is None else [replace(refused, meta={**refused.meta, "best_effort": True})]
+        for lo in escape_loiters(start, self.cfg.turn_radius):
+            cands.append(MissionPlan(points=np.array([start[:2]], float), loiter=lo, kind="hold", reason="evade",
+                                     meta={"best_effort": True}))
+        judged = speed * lead + 2 * math.pi * EVADE_RADIUS_FACTOR * self.cfg.turn_radius
+        now = signed_clearance(remaining, obs.obstacles, judged)
+        best = None
+        for c in cands:
+            row = self.entry_row(c, obs.pose)
+            path = flown_path(obs.pose, obs.speed, c, row, self.track_model)
+            lap = speed * lead + 2 * math.pi * (c.loiter.radius if c.loiter is not None else self.cfg.turn_radius)
+            sc = signed_clearance(path, obs.obstacles, max(judged, lap))
+            if best is None or sc > best[1]:
+                best = (c, sc)
+        # flying a best-effort escape already: switch only for a clear gain,
+        # each upload costs seconds of flying on and the new circle starts
+        # from a point further ahead (churn between near-equal escapes flew
+        # seed 11 of the suite straight into an obstacle)
+        gain = ESCAPE_SWITCH_GAIN_M if self.flown is not None and self.flown.meta.get("best_effort") else ESCAPE_GAIN_M
+        if best is None or best[1] <= now + gain:
+            return None
+        return best[0], best[1], now
 
     def _orbit_candidate(self, obs: Observation):
         best = None
@@ -744,7 +770,7 @@ class Guidance:
             return True
         return first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin + GUARD_PAD_M) == math.inf
 
-    def _projected_start(self, obs: Observation, lead: float | None = None) -> tuple:
+    def _projected_start(self, obs: Observation, lead: float | None = None, remaining=None) -> tuple:
         """Where the vehicle will be when a plan made now lands (x, y, heading):
         along the flown mission when it follows one, else along its velocity."""
         if lead is None:
@@ -752,7 +778,7 @@ class Guidance:
         x, y, h = float(obs.pose[0]), float(obs.pose[1]), float(obs.pose[2])
         dist = max(obs.speed, 1.0) * lead
         if self.flown is not None and len(self.flown.points):
-            path = self._remaining(obs)
+            path = self._remaining(obs) if remaining is None else remaining
             if len(path) >= 2:
                 return _walk(path, 0, 0.0, dist)
         vx, vy = obs.velocity

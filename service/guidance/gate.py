@@ -127,3 +127,33 @@ def first_conflict(path_xy, obstacles, margin: float, tolerance: float = CHORD_T
             hit = min([hit] + [leg.project(Point(c)) for c in cs]) if cs else min(hit, 0.0)
     s = float(np.sum(np.hypot(*(pts[1:i + 1] - pts[:i]).T))) if i else 0.0
     return s + (hit if math.isfinite(hit) else 0.0)
+
+
+def signed_clearance(path_xy, obstacles, length: float | None = None, step: float = 3.0) -> float:
+    """The least signed distance (m) from the polyline ``path_xy`` (its first
+    ``length`` m, all of it when None) to any obstacle grown by its bound:
+    the gap where it stays outside, minus the depth where it goes in. Unlike
+    :func:`clearances` (0 for any crossing) it tells a path that grazes an
+    obstacle from one that flies through it, so that when nothing keeps the
+    margin the least bad path can still be chosen."""
+    import shapely
+
+    pts = np.asarray(path_xy, float).reshape(-1, 2)
+    if len(pts) >= 2:
+        seg = np.hypot(*np.diff(pts, axis=0).T)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        total = float(cum[-1]) if length is None else min(float(length), float(cum[-1]))
+        s = np.linspace(0.0, total, max(2, int(math.ceil(total / step)) + 1))
+        pts = np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])])
+    if not len(pts):
+        return math.inf
+    points = shapely.points(pts)
+    worst = math.inf
+    for o in obstacles:
+        if len(np.asarray(o.ring).reshape(-1, 2)) < 3:
+            continue
+        poly = _polygon(o.ring)
+        d = shapely.distance(points, poly.boundary)
+        d = np.where(shapely.contains(poly, points), -d, d) - o.bound()
+        worst = min(worst, float(d.min()))
+    return worst

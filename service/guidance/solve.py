@@ -24,7 +24,8 @@ from service.planning.route import Route
 from .gate import _polygon
 from .types import Loiter, MissionPlan, PlanRequest, PlanResult
 
-__all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter", "HOLD_RADIUS_FACTOR"]
+__all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter", "escape_loiters",
+           "HOLD_RADIUS_FACTOR"]
 
 #: loiter circles (route end, hold) have this many planning turn radii
 HOLD_RADIUS_FACTOR = 1.2
@@ -260,6 +261,24 @@ def best_loiter(start, rings, radius: float) -> Loiter:
             if best is None or d > best[0]:
                 best = (d, lo)
     return best[1]
+
+
+#: escape circles' radii, in turn radii: tight ones turn away soonest, wide
+#: ones sweep less far to the side
+ESCAPE_RADII = (0.85, 1.2, 2.0)
+
+
+def escape_loiters(start, turn_radius: float) -> list[Loiter]:
+    """The circles tangent to the heading at ``start`` (x, y, heading), either
+    side, of ESCAPE_RADII turn radii: what the vehicle can turn onto at once."""
+    x, y, h = (float(v) for v in start[:3])
+    left = np.array([-math.sin(h), math.cos(h)])
+    out = []
+    for k in ESCAPE_RADII:
+        rad = k * float(turn_radius)
+        for side, cw in ((left, False), (-left, True)):
+            out.append(Loiter((x + rad * side[0], y + rad * side[1]), rad, cw))
+    return out
 
 
 def _hold(req: PlanRequest) -> PlanResult:
