@@ -111,7 +111,7 @@ def run(quick: bool = False) -> list[dict]:
 
     world = SMALL if quick else None
     wname = SMALL.stem if quick else "default"
-    for speedup, label in ((None, f"default speedup {DEFAULT_SPEEDUP:g}x"), (10.0, "10x (e2e tests)"),
+    for speedup, label in ((None, f"default speedup {DEFAULT_SPEEDUP:g}x (e2e tests)"), (20.0, "20x"),
                            (25.0, "25x")):
         with tempfile.TemporaryDirectory() as out:
             s, wall = _demo(world, speedup, out)
@@ -122,7 +122,8 @@ def run(quick: bool = False) -> list[dict]:
         rows.append({"area": "service", "what": f"demo wall time, {label}", "value": round(wall, 1), "unit": "s",
                      "goal": "", "note": note})
         rows.append({"area": "service", "what": f"demo achieved speedup, {label}",
-                     "value": round(s["speedup_achieved"], 1), "unit": "x", "goal": ">= 20x", "note": note})
+                     "value": round(s["speedup_achieved"], 1), "unit": "x",
+                     "goal": f">= {0.95 * (speedup or DEFAULT_SPEEDUP):g}x", "note": note})
         rows.append({"area": "service", "what": f"scan -> zenoh map latency p50, {label}",
                      "value": round(lat["p50"], 1) if lat["p50"] is not None else None, "unit": "ms wall",
                      "goal": "", "note": f"n={lat['n']}; maps coalesced to <= 1 per 100 ms wall"})

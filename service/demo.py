@@ -30,13 +30,14 @@ __all__ = ["main", "extend_parser", "run_demo", "score", "DEFAULT_SPEEDUP"]
 log = logging.getLogger(__name__)
 
 #: default sim/wall ratio. The machine sustains ~24x (stub in a child process,
-#: nothing dropped). The service's reaction costs wall time, so its latency in
-#: sim time grows with the speedup; since a rejoin waits on the orbit for its
-#: planned start (service/app.py, RELEASE_RADIUS_M) that latency no longer
-#: costs clearance: measured on the default world, min clearance 50 m at 10x,
-#: 44 m at 20x, 33 m at 25x against a 20 m margin (before: -5..36 m at 10x,
-#: -58..35 m at 25x).
-DEFAULT_SPEEDUP = 20.0
+#: nothing dropped), but the service's reaction costs wall time: on 2 cores at
+#: 20x a plan took 2.6-5.4 sim s and an upload 1.7-3 sim s (p50; p90 twice
+#: that), 60-170 m flown before a new obstacle's evasion landed, about what
+#: the laser's reach leaves. Measured on seeds 0-11 of the world suite
+#: (tests/worldgen.py, the same code): the true track kept the margin on
+#: 5/12 worlds at 20x (three runs: 5, 5, 5) and 8-9/12 at 10x (two runs), so
+#: the demo runs at 10x; ``--speedup 20`` still works.
+DEFAULT_SPEEDUP = 10.0
 #: a route waypoint counts as reached when the true track passes this close, m
 #: (the stub's default WP_RADIUS is 30 m; the service's reach radius is 40 m)
 WAYPOINT_REACHED_M = 40.0

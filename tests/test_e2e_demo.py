@@ -25,7 +25,7 @@ pytestmark = pytest.mark.e2e
 
 HERE = Path(__file__).parent
 SMALL_WORLDS = [HERE / "e2e_worlds" / "small_circle_bean.toml", HERE / "e2e_worlds" / "small_ellipse_square.toml"]
-#: the speedup the e2e checks are run at: half the demo's default, so that a
+#: the speedup the e2e checks are run at: the demo's default (10x), so that a
 #: CI machine busy with other work still keeps the service's sim-time latency low
 E2E_SPEEDUP = 10.0
 #: wall s for one demo run
