@@ -62,6 +62,8 @@ ACK_SETTLE_S = 0.15
 #: every splinegon that changed) and may check the flown path; at 20x the
 #: loop wakes for every few messages, tens of times per sim second
 GUIDE_PERIOD_S = 0.2
+#: the planner worker's nice increment (it yields the CPU to the loop)
+PLANNER_NICE = 10
 #: uploads whose phases the summary lists
 UPLOAD_LOG_MAX = 200
 #: ring spacing (m) of the obstacles guidance plans against
@@ -952,6 +954,14 @@ def _worker_init(parent_pid: int) -> None:
     import signal
     import threading
 
+    try:
+        # the planner yields the CPU to the service's loop and to anything
+        # else on the machine (a SITL autopilot): a plan that lands a little
+        # later costs less than a mission transfer slowed five times (seen at
+        # 10x on 2 cores: evasion uploads at 0.2 s wall beside a busy planner)
+        os.nice(PLANNER_NICE)
+    except (OSError, AttributeError):
+        pass
     try:
         import ctypes
 

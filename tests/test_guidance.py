@@ -348,6 +348,11 @@ def test_a_best_effort_escape_is_not_swapped_for_a_marginally_better_one():
     assert signed_clearance(flown_line, obstacles) == pytest.approx(score - 5.0, abs=0.2)
     # flying a route: a 5 m gain is worth an escape
     assert g._least_bad(o, start, None, flown_line, lead) is not None
-    # flying an escape already: 5 m is not worth another upload
-    g.flown = MissionPlan(points=flown_line[:1], kind="hold", reason="evade", meta={"best_effort": True})
+    # flying an escape already, as good as when it was chosen: 5 m is not worth another upload
+    g.flown = MissionPlan(points=flown_line[:1], kind="hold", reason="evade",
+                          meta={"best_effort": True, "score": score - 5.0})
     assert g._least_bad(o, start, None, flown_line, lead) is None
+    # ... but it is once that escape has turned out much worse than it scored
+    g.flown = MissionPlan(points=flown_line[:1], kind="hold", reason="evade",
+                          meta={"best_effort": True, "score": score + 20.0})
+    assert g._least_bad(o, start, None, flown_line, lead) is not None

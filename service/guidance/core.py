@@ -384,10 +384,15 @@ class Guidance:
         # each upload costs seconds of flying on and the new circle starts
         # from a point further ahead (churn between near-equal escapes flew
         # seed 11 of the suite straight into an obstacle)
-        gain = ESCAPE_SWITCH_GAIN_M if self.flown is not None and self.flown.meta.get("best_effort") else ESCAPE_GAIN_M
+        # (unless the escape flown has since turned out worse than it scored)
+        flown = self.flown
+        settled = (flown is not None and flown.meta.get("best_effort")
+                   and now >= float(flown.meta.get("score", -math.inf)) - ESCAPE_SWITCH_GAIN_M)
+        gain = ESCAPE_SWITCH_GAIN_M if settled else ESCAPE_GAIN_M
         if best is None or best[1] <= now + gain:
             return None
-        return best[0], best[1], now
+        cand = replace(best[0], meta={**best[0].meta, "score": best[1]})
+        return cand, best[1], now
 
     def _orbit_candidate(self, obs: Observation):
         best = None
