@@ -359,6 +359,13 @@ class Guidance:
         return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
                                  **verdict.as_event()}, "splinegon: unsafe plan refused", SEV_WARNING)]
 
+    def _guarded(self, mission: MissionPlan, obs: Observation) -> bool:
+        """Whether the guard would evade ``mission`` as soon as it is flown:
+        a conflict at margin + GUARD_PAD_M within the evasion horizon."""
+        horizon = max(obs.speed, 5.0) * max(EVADE_HORIZON_S, EVADE_LATENCY_FACTOR * obs.latency_s)
+        path = flown_path(obs.pose, obs.speed, mission, self.entry_row(mission, obs.pose), self.track_model)
+        return first_conflict(path, obs.obstacles, self.cfg.margin + GUARD_PAD_M) <= horizon
+
     def _least_bad(self, obs: Observation, start, refused, remaining, lead: float):
         """(mission, its score, the flown path's score) for the escape that
         scores best by :func:`signed_clearance` over its first lap, when it
@@ -577,6 +584,11 @@ class Guidance:
             acts.append(EventAction({"kind": "inlet_unseen", "obstacle_ids": list(req.targets)},
                                     "splinegon: part of the boundary is beyond the laser", SEV_WARNING))
         verdict = self.check(mission, obs)
+        if verdict.ok and req.kind in ("route", "orbit") and self._guarded(mission, obs):
+            # the guard would evade it the moment it landed (it passes the
+            # margin, not the guard's pad): keep flying what is flown and plan
+            # again, rather than an orbit entry, an evasion, an orbit entry...
+            verdict = replace(verdict, ok=False)
         if not verdict.ok:
             self.counts["refused"] += 1
             self._refusals += 1
