@@ -356,3 +356,21 @@ def test_a_best_effort_escape_is_not_swapped_for_a_marginally_better_one():
     g.flown = MissionPlan(points=flown_line[:1], kind="hold", reason="evade",
                           meta={"best_effort": True, "score": score + 20.0})
     assert g._least_bad(o, start, None, flown_line, lead) is not None
+
+
+def test_a_plan_the_guard_would_evade_at_once_is_refused_and_planned_again():
+    g = Guidance(CFG, ROUTE)
+    o = obs(0.0)
+    (req,) = plans(g.tick(o))
+    # a closed obstacle whose edge the route passes 24 m off, 150 m ahead:
+    # inside the guard's margin + pad (27.5 m), outside the gate's margin (20 m)
+    ob = obst(1, circle(74.0, 150.0, 50.0), closed=True, bound=0.0)
+    o = obs(0.0, obstacles=[ob])
+    mission = MissionPlan(points=np.array([[0.0, 0.0], [0.0, 800.0], [600.0, 800.0]]), kind="route",
+                          reason="start")
+    assert g.check(mission, o, viewed=False).ok
+    acts = g.planned(PlanResult(req.id, "route", mission), o)
+    assert uploads(acts) == []
+    assert "upload_refused" in kinds(acts)
+    (again,) = plans(acts)
+    assert again.kind == "route" and again.reason == "refused"
