@@ -684,8 +684,11 @@ class Service:
                                         "settle_s": round(sim1 - sim_lock, 2), "transfer_s": round(sim2 - sim1, 2),
                                         "current_s": round(obs.t - sim2, 2)})
             # sim s from the plan's issue to the upload landing: the next plan
-            # starts that far ahead of the vehicle
-            self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, obs.t - self._plan_issued_t)
+            # starts that far ahead of the vehicle (an evasion is no plan: timed
+            # from the last plan's issue it read as tens of seconds, and the
+            # guard then evaded conflicts 800 m ahead)
+            if mission.reason != "evade":
+                self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, obs.t - self._plan_issued_t)
             self.counts["uploads"] += 1
             self.counts["replans"] += 1
             self.link.mission_current = None  # the old mission's index means nothing now

@@ -309,7 +309,7 @@ class Guidance:
         """A conflict close ahead on the flown path: a checked loiter now (no
         worker, no wait), and the mode's own plan after it. [] when the path
         ahead is clear."""
-        horizon = max(obs.speed, 5.0) * max(EVADE_HORIZON_S, EVADE_LATENCY_FACTOR * obs.latency_s)
+        horizon = self._evade_horizon(obs)
         remaining = self._remaining(obs)
         ahead = first_conflict(remaining, obs.obstacles, self.cfg.margin + GUARD_PAD_M)
         if ahead > horizon:
@@ -359,10 +359,17 @@ class Guidance:
         return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
                                  **verdict.as_event()}, "splinegon: unsafe plan refused", SEV_WARNING)]
 
+    def _evade_horizon(self, obs: Observation) -> float:
+        """m ahead within which a conflict is evaded at once: EVADE_HORIZON_S
+        of flight, or EVADE_LATENCY_FACTOR plan latencies (capped at
+        plan_lead_max_s) when a plan would land later than that."""
+        lat = min(obs.latency_s, self.cfg.plan_lead_max_s)
+        return max(obs.speed, 5.0) * max(EVADE_HORIZON_S, EVADE_LATENCY_FACTOR * lat)
+
     def _guarded(self, mission: MissionPlan, obs: Observation) -> bool:
         """Whether the guard would evade ``mission`` as soon as it is flown:
         a conflict at margin + GUARD_PAD_M within the evasion horizon."""
-        horizon = max(obs.speed, 5.0) * max(EVADE_HORIZON_S, EVADE_LATENCY_FACTOR * obs.latency_s)
+        horizon = self._evade_horizon(obs)
         path = flown_path(obs.pose, obs.speed, mission, self.entry_row(mission, obs.pose), self.track_model)
         return first_conflict(path, obs.obstacles, self.cfg.margin + GUARD_PAD_M) <= horizon
 
