@@ -220,9 +220,7 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
 
     x, y, h = (float(v) for v in start[:3])
     rad = float(radius)
-    left = np.array([-math.sin(h), math.cos(h)])
-    cands = [(0.0, Loiter((x + rad * left[0], y + rad * left[1]), rad, False)),
-             (0.0, Loiter((x - rad * left[0], y - rad * left[1]), rad, True))]
+    cands = [(0.0, lo) for lo in tangent_loiters(start, (rad,))]
     for k in (2, 3, 4, 6):
         for a in np.arange(16) * (2 * math.pi / 16):
             c = (x + k * rad * math.cos(h + a), y + k * rad * math.sin(h + a))
@@ -249,17 +247,13 @@ def best_loiter(start, rings, radius: float) -> Loiter:
     onto when no loiter keeps the margin, because flying on is worse."""
     from shapely.geometry import LineString
 
-    x, y, h = (float(v) for v in start[:3])
-    left = np.array([-math.sin(h), math.cos(h)])
     polys = [_polygon(r) for r in rings if len(r) >= 3]
     best = None
-    for rad in (float(radius), 0.85 * float(radius)):
-        for side, cw in ((left, False), (-left, True)):
-            lo = Loiter((x + rad * side[0], y + rad * side[1]), rad, cw)
-            line = LineString(lo.polyline(step=2.0))
-            d = min((line.distance(p) for p in polys), default=math.inf)
-            if best is None or d > best[0]:
-                best = (d, lo)
+    for lo in tangent_loiters(start, (float(radius), 0.85 * float(radius))):
+        line = LineString(lo.polyline(step=2.0))
+        d = min((line.distance(p) for p in polys), default=math.inf)
+        if best is None or d > best[0]:
+            best = (d, lo)
     return best[1]
 
 
@@ -268,17 +262,19 @@ def best_loiter(start, rings, radius: float) -> Loiter:
 ESCAPE_RADII = (0.85, 1.2, 2.0)
 
 
+def tangent_loiters(start, radii) -> list[Loiter]:
+    """The circles tangent to the heading at ``start`` (x, y, heading; ENU m,
+    rad) of each radius (m), left (counter-clockwise) then right (clockwise)."""
+    x, y, h = (float(v) for v in start[:3])
+    left = np.array([-math.sin(h), math.cos(h)])
+    return [Loiter((x + rad * side[0], y + rad * side[1]), rad, cw)
+            for rad in (float(r) for r in radii) for side, cw in ((left, False), (-left, True))]
+
+
 def escape_loiters(start, turn_radius: float) -> list[Loiter]:
     """The circles tangent to the heading at ``start`` (x, y, heading), either
     side, of ESCAPE_RADII turn radii: what the vehicle can turn onto at once."""
-    x, y, h = (float(v) for v in start[:3])
-    left = np.array([-math.sin(h), math.cos(h)])
-    out = []
-    for k in ESCAPE_RADII:
-        rad = k * float(turn_radius)
-        for side, cw in ((left, False), (-left, True)):
-            out.append(Loiter((x + rad * side[0], y + rad * side[1]), rad, cw))
-    return out
+    return tangent_loiters(start, [k * float(turn_radius) for k in ESCAPE_RADII])
 
 
 def _hold(req: PlanRequest) -> PlanResult:
