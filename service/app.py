@@ -66,6 +66,8 @@ GUIDE_PERIOD_S = 0.2
 PLANNER_NICE = 10
 #: uploads whose phases the summary lists
 UPLOAD_LOG_MAX = 200
+#: environment variable naming a file for one JSON line per uploaded mission
+TRACE_ENV = "SPLINEGON_TRACE"
 #: ring spacing (m) of the obstacles guidance plans against
 RING_SPACING_M = 1.0
 #: DO_JUMP repeats of an orbit's lap (the service re-plans long before)
@@ -691,6 +693,7 @@ class Service:
                 self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, obs.t - self._plan_issued_t)
             self.counts["uploads"] += 1
             self.counts["replans"] += 1
+            self._trace(mission, obs0, obs)
             self.link.mission_current = None  # the old mission's index means nothing now
             self.last_items = items
             self.last_points = np.asarray(mission.points, float)
@@ -706,6 +709,27 @@ class Service:
             if mission.kind == "route":
                 self._fences_wanted.set()
         self._execute(self.guidance.uploaded(mission, ok, obs), obs)
+
+    def _trace(self, mission, obs0, obs) -> None:
+        """One JSON line per uploaded mission (ENU m: the pose when it was sent
+        and when it landed, its points and loiter, the rings guidance saw) to
+        the file named by SPLINEGON_TRACE; for reading a flight afterwards."""
+        path = os.environ.get(TRACE_ENV)
+        if not path:
+            return
+        view = self.guidance.view(obs)
+        lo = mission.loiter
+        row = {"t0": round(obs0.t, 2), "t": round(obs.t, 2), "kind": mission.kind, "reason": mission.reason,
+               "pose0": [round(float(v), 2) for v in obs0.pose[:3]], "pose": [round(float(v), 2) for v in obs.pose[:3]],
+               "points": np.round(np.asarray(mission.points, float), 1).tolist(), "loop_from": mission.loop_from,
+               "loiter": None if lo is None else {"center": [float(v) for v in lo.center], "radius": float(lo.radius),
+                                                  "clockwise": bool(lo.clockwise)},
+               "meta": {k: v for k, v in mission.meta.items() if isinstance(v, (int, float, str, bool))},
+               "obstacles": [{"id": o.id, "closed": o.closed, "bound_m": round(o.bound_m, 2),
+                              "ring": np.round(o.ring[:: max(1, len(o.ring) // 80)], 1).tolist()}
+                             for o in view.obstacles]}
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(row) + "\n")
 
     async def _command(self, name: str) -> None:
         try:

@@ -12,6 +12,7 @@ from service.guidance import (CommandAction, DoneMode, EventAction, Guidance, Gu
                               MapObstacle, MissionPlan, Observation, OrbitMode, PausedMode, PlanAction,
                               PlanResult, RejoinMode, RouteMode, UploadAction, gate, solve)
 from service.guidance.core import _nearest_on, _walk
+from service.guidance.track import flown_path
 
 CFG = GuidanceConfig(turn_radius=40.0, margin=20.0, standoff=50.0, laser_range=120.0)
 ROUTE = np.array([[0.0, 800.0], [600.0, 800.0]])
@@ -333,29 +334,42 @@ def test_with_no_safe_loiter_the_least_deep_escape_is_flown_not_the_wall():
 
 
 def test_a_best_effort_escape_is_not_swapped_for_a_marginally_better_one():
+    from service.guidance.core import ESCAPE_GAIN_M, ESCAPE_SWITCH_GAIN_M
+
+    g, _obstacles = _into_the_wall()
+    score = -3.0
+    # flying a route: a small gain is worth an escape
+    assert g._escape_gain(score - 5.0) == ESCAPE_GAIN_M
+    # flying an escape already, as good as when it was chosen: 5 m is not worth another upload
+    g.flown = MissionPlan(points=np.zeros((1, 2)), kind="hold", reason="evade",
+                          meta={"best_effort": True, "score": score})
+    assert g._escape_gain(score - 5.0) == ESCAPE_SWITCH_GAIN_M > 5.0
+    # ... but it is once that escape has turned out much worse than it scored
+    g.flown = MissionPlan(points=np.zeros((1, 2)), kind="hold", reason="evade",
+                          meta={"best_effort": True, "score": score + 20.0})
+    assert g._escape_gain(score - 5.0) == ESCAPE_GAIN_M
+
+
+def test_an_evasion_turns_away_from_a_neighbour_not_into_the_gap():
+    """Seed 5 of the suite: orbiting one obstacle (on the vehicle's left), the
+    next one is found ahead. Both tangent circles keep the margin from what is
+    mapped; the left one turns into the gap between the two, the right one
+    into open space. The evasion flies the one that stays farthest out."""
     from service.guidance.gate import signed_clearance
 
-    g, obstacles = _into_the_wall()
-    o = obs(10.0, pose=(0.0, 200.0, math.pi / 2), obstacles=obstacles)
-    start, lead = (0.0, 230.0, math.pi / 2), 1.5
-    best = g._least_bad(o, start, None, np.array([[0.0, 200.0], [0.0, 400.0]]), lead)
-    assert best is not None
-    _m, score, _now = best
-    # what is flown: a path 5 m worse than the best escape (a line 60 m long,
-    # 40 m from the side walls, at a known depth or gap from the wall)
-    y = 300.0 - (score - 5.0)
-    flown_line = np.array([[-30.0, y], [30.0, y]])
-    assert signed_clearance(flown_line, obstacles) == pytest.approx(score - 5.0, abs=0.2)
-    # flying a route: a 5 m gain is worth an escape
-    assert g._least_bad(o, start, None, flown_line, lead) is not None
-    # flying an escape already, as good as when it was chosen: 5 m is not worth another upload
-    g.flown = MissionPlan(points=flown_line[:1], kind="hold", reason="evade",
-                          meta={"best_effort": True, "score": score - 5.0})
-    assert g._least_bad(o, start, None, flown_line, lead) is None
-    # ... but it is once that escape has turned out much worse than it scored
-    g.flown = MissionPlan(points=flown_line[:1], kind="hold", reason="evade",
-                          meta={"best_effort": True, "score": score + 20.0})
-    assert g._least_bad(o, start, None, flown_line, lead) is not None
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    left = obst(1, circle(-170.0, 230.0, 30.0), closed=True, bound=0.0)    # the orbited one, to the left
+    ahead = obst(2, circle(-60.0, 380.0, 45.0), closed=True, bound=0.0)    # just found, ahead and left
+    o = obs(10.0, pose=(0.0, 200.0, math.pi / 2), obstacles=[left, ahead])
+    acts = g.tick(o)
+    assert "evade" in kinds(acts), kinds(acts)
+    (m,) = uploads(acts)
+    assert not m.meta.get("best_effort")
+    assert m.loiter is not None and m.loiter.clockwise and m.loiter.center[0] > 0.0   # turns right
+    row = g.entry_row(m, o.pose)
+    path = flown_path(o.pose, o.speed, m, row, g.track_model)
+    assert signed_clearance(path, [left, ahead]) > CFG.margin + 10.0
 
 
 def test_a_plan_the_guard_would_evade_at_once_is_refused_and_planned_again():

@@ -72,6 +72,8 @@ EVADE_RADIUS_FACTOR = 0.85
 ESCAPE_GAIN_M = 1.0
 #: m, the same when what is flown is itself such an escape
 ESCAPE_SWITCH_GAIN_M = 10.0
+#: escapes fly this many turn radii straight on before their circle
+ESCAPE_STRAIGHT_RADII = (0.0, 1.5, 3.0)
 
 
 class Guidance:
@@ -330,32 +332,32 @@ class Guidance:
                           loiter_radius=EVADE_RADIUS_FACTOR * self.cfg.turn_radius)
         ev = EventAction({"kind": "evade", "conflict_in_m": round(float(ahead), 1), "mode": self.mode.name})
         try:
-            mission = _hold(req).mission
+            held = _hold(req).mission
         except NoSafePath:
-            mission = None
-        verdict = self.check(mission, obs) if mission is not None else None
-        if verdict is not None and verdict.ok:
+            held = None
+        best = self._escape(obs, start, held, remaining, lead)
+        if best is not None and best[3]:
             self.pending = None          # whatever was being planned started from the old path
-            self.uploading = mission
+            self.uploading = best[0]
             self._evading = True
-            return [ev, UploadAction(mission)]
-        # nothing keeps the margin: of the refused loiter and the circles
-        # tangent to the heading at the start, the one whose first lap stays
-        # farthest out (or goes least deep), if that beats flying on
-        best = self._least_bad(obs, start, mission, remaining, lead)
-        if best is not None:
-            cand, score, now = best
+            return [ev, UploadAction(best[0])]
+        # nothing keeps the margin: the escape whose first lap stays farthest
+        # out (or goes least deep), if that beats flying on
+        if best is not None and best[1] > best[2] + self._escape_gain(best[2]):
+            cand, score, now, _ok = best
+            cand = replace(cand, meta={**cand.meta, "best_effort": True, "score": score})
             self.pending = None
             self.uploading = cand
             self._evading = True
             return [ev, EventAction({"kind": "evade_best_effort", "clearance_m": round(score, 1),
                                      "flown_clearance_m": round(now, 1)},
                                     "splinegon: evading inside the margin", SEV_WARNING), UploadAction(cand)]
-        if mission is None:
+        if held is None:
             return [EventAction({"kind": "evade_failed", "conflict_in_m": round(ahead, 1)},
                                 "splinegon: no evasion loiter", SEV_WARNING)]
+        verdict = self.check(held, obs)
         self.counts["refused"] += 1
-        self.last_refusal = (mission, obs)
+        self.last_refusal = (held, obs)
         return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
                                  **verdict.as_event()}, "splinegon: unsafe plan refused", SEV_WARNING)]
 
@@ -373,40 +375,55 @@ class Guidance:
         path = flown_path(obs.pose, obs.speed, mission, self.entry_row(mission, obs.pose), self.track_model)
         return first_conflict(path, obs.obstacles, self.cfg.margin + GUARD_PAD_M) <= horizon
 
-    def _least_bad(self, obs: Observation, start, refused, remaining, lead: float):
-        """(mission, its score, the flown path's score) for the escape that
-        scores best by :func:`signed_clearance` over its first lap, when it
-        beats the flown path by ESCAPE_GAIN_M; None otherwise."""
+    def _escape(self, obs: Observation, start, held, remaining, lead: float):
+        """The evasion to fly: of the hold loiter ``held`` (None: none) and the
+        circles tangent to the heading at ``start``, the one whose predicted
+        first lap scores best by :func:`signed_clearance` among those the gate
+        passes, else the best of all. (mission, its score, the flown path's
+        score, whether the gate passes it); None without candidates.
+
+        Scored rather than first-found: a circle that only just keeps the
+        margin from an obstacle seen a second ago is inside it a second later
+        (the unseen side grows as it is seen), and a hold circle two radii
+        away may need a U-turn towards the obstacle first."""
         from .solve import escape_loiters
 
         speed = max(obs.speed, 5.0)
-        cands = [] if refused is None else [replace(refused, meta={**refused.meta, "best_effort": True})]
-        for lo in escape_loiters(start, self.cfg.turn_radius):
-            cands.append(MissionPlan(points=np.array([start[:2]], float), loiter=lo, kind="hold", reason="evade",
-                                     meta={"best_effort": True}))
+        cands = [] if held is None else [held]
+        x, y, h = (float(v) for v in start[:3])
+        for k in ESCAPE_STRAIGHT_RADII:
+            # straight on for a while first: between two obstacles too close
+            # for a circle, the way out may be through the gap
+            d = k * self.cfg.turn_radius
+            at = (x + d * math.cos(h), y + d * math.sin(h), h)
+            pts = np.array([start[:2], at[:2]], float) if d > 0 else np.array([start[:2]], float)
+            for lo in escape_loiters(at, self.cfg.turn_radius):
+                cands.append(MissionPlan(points=pts, loiter=lo, kind="hold", reason="evade",
+                                         meta={"straight_m": d}))
         judged = speed * lead + 2 * math.pi * EVADE_RADIUS_FACTOR * self.cfg.turn_radius
         now = signed_clearance(remaining, obs.obstacles, judged)
         best = None
         for c in cands:
             row = self.entry_row(c, obs.pose)
             path = flown_path(obs.pose, obs.speed, c, row, self.track_model)
-            lap = speed * lead + 2 * math.pi * (c.loiter.radius if c.loiter is not None else self.cfg.turn_radius)
+            lap = (speed * lead + float(c.meta.get("straight_m", 0.0))
+                   + 2 * math.pi * (c.loiter.radius if c.loiter is not None else self.cfg.turn_radius))
             sc = signed_clearance(path, obs.obstacles, max(judged, lap))
-            if best is None or sc > best[1]:
-                best = (c, sc)
-        # flying a best-effort escape already: switch only for a clear gain,
-        # each upload costs seconds of flying on and the new circle starts
-        # from a point further ahead (churn between near-equal escapes flew
-        # seed 11 of the suite straight into an obstacle)
-        # (unless the escape flown has since turned out worse than it scored)
+            ok = gate(path, obs.obstacles, self.cfg.margin).ok
+            if best is None or (ok, sc) > (best[3], best[1]):
+                best = (c, sc, now, ok)
+        return best
+
+    def _escape_gain(self, now: float) -> float:
+        """m a best-effort escape must beat the flown path by: ESCAPE_GAIN_M,
+        or ESCAPE_SWITCH_GAIN_M while one is flown and holds about the score it
+        was chosen with (each upload costs seconds of flying on and the new
+        circle starts from further ahead: churn between near-equal escapes
+        flew seed 11 of the suite straight into an obstacle)."""
         flown = self.flown
         settled = (flown is not None and flown.meta.get("best_effort")
                    and now >= float(flown.meta.get("score", -math.inf)) - ESCAPE_SWITCH_GAIN_M)
-        gain = ESCAPE_SWITCH_GAIN_M if settled else ESCAPE_GAIN_M
-        if best is None or best[1] <= now + gain:
-            return None
-        cand = replace(best[0], meta={**best[0].meta, "score": best[1]})
-        return cand, best[1], now
+        return ESCAPE_SWITCH_GAIN_M if settled else ESCAPE_GAIN_M
 
     def _orbit_candidate(self, obs: Observation):
         best = None

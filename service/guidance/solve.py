@@ -24,8 +24,8 @@ from service.planning.route import Route
 from .gate import _polygon
 from .types import Loiter, MissionPlan, PlanRequest, PlanResult
 
-__all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter", "escape_loiters",
-           "HOLD_RADIUS_FACTOR"]
+__all__ = ["solve", "grown_rings", "loiter_gap", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter",
+           "escape_loiters", "HOLD_RADIUS_FACTOR"]
 
 #: loiter circles (route end, hold) have this many planning turn radii
 HOLD_RADIUS_FACTOR = 1.2
@@ -182,12 +182,17 @@ def _orbit(req: PlanRequest) -> PlanResult:
                                                     reason=req.reason, targets=tuple(req.targets), meta=meta))
 
 
-def loiter_clear(lo: Loiter, rings, margin: float) -> bool:
-    """Whether the flown circle keeps ``margin`` from every ring (m)."""
+def loiter_gap(lo: Loiter, rings) -> float:
+    """The least distance (m) from the flown circle to any ring (inf: none)."""
     from shapely.geometry import LineString
 
     circle = LineString(lo.polyline(step=2.0))
-    return all(circle.distance(_polygon(r)) >= margin for r in rings if len(r) >= 3)
+    return min((circle.distance(_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
+
+
+def loiter_clear(lo: Loiter, rings, margin: float) -> bool:
+    """Whether the flown circle keeps ``margin`` from every ring (m)."""
+    return loiter_gap(lo, rings) >= margin
 
 
 def end_loiter(points, rings, radius: float, margin: float) -> Loiter | None:
@@ -215,7 +220,11 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
     """A safe loiter of ``radius`` m near ``start`` (x, y, heading): the two
     circles tangent to the heading at ``start`` first, then centres further
     out in 16 directions, nearest first, each with a clear chord from
-    ``start`` to where it meets the circle."""
+    ``start`` to where it meets the circle. Of the circles equally near, the
+    one that stays farthest from every ring: both tangent circles often keep
+    the margin from what is mapped so far, and the one turning towards a
+    neighbour (an orbit's inside) flew seed 5 of the suite into the gap
+    between two obstacles as the second one grew."""
     from shapely.geometry import LineString
 
     x, y, h = (float(v) for v in start[:3])
@@ -226,10 +235,13 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
             c = (x + k * rad * math.cos(h + a), y + k * rad * math.sin(h + a))
             # a centre to the left of the heading is circled counter-clockwise
             cands.append((k * rad, Loiter(c, rad, bool(math.sin(a) < 0))))
-    cands.sort(key=lambda t: t[0])
     polys = [_polygon(r) for r in rings if len(r) >= 3]
-    for _, lo in cands:
-        if not loiter_clear(lo, rings, margin):
+    best = None
+    for cost, lo in sorted(cands, key=lambda t: t[0]):
+        if best is not None and cost > best[0]:
+            break
+        gap = loiter_gap(lo, rings)
+        if gap < margin:
             continue
         c = np.asarray(lo.center, float)
         d = np.array([x, y]) - c
@@ -237,8 +249,9 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
         meet = c + (d / n * rad if n > 1e-9 else np.array([rad, 0.0]))
         chord = LineString([(x, y), tuple(meet)]) if n > rad + 1e-6 else None
         if chord is None or all(chord.distance(p) >= margin for p in polys):
-            return lo
-    return None
+            if best is None or gap > best[1]:
+                best = (cost, gap, lo)
+    return None if best is None else best[2]
 
 
 def best_loiter(start, rings, radius: float) -> Loiter:
