@@ -3,9 +3,9 @@
 The sample (mapping/data/sample_scan.npz) is one lap of simulated 72-sector
 laser scans round an 80 m x 40 m ellipse (tests/synth.py made it: range noise
 0.1 m, position error 0.5 m). The scans go through the incremental
-ObstacleMap one at a time, as in flight; OUT_DIR gets map.json, map.geojson
-and map.png. The plotting comes from ``service.plot`` (imported only here, in
-the entry point, so the mapping core stays free of matplotlib).
+ObstacleMap one at a time, as in flight; OUT_DIR gets map.json and
+map.geojson. Drawing is the shell's: ``splinegon plot OUT_DIR/map.json``
+(mapping imports nothing of service/).
 """
 
 from __future__ import annotations
@@ -48,12 +48,6 @@ def run(out_dir) -> dict:
     doc = map_document(om.obstacles, ORIGIN, t=scans[-1][0])
     write_map_json(out / "map.json", doc)
     write_map_geojson(out / "map.geojson", doc)
-    from service.plot import plot_map, save_png
-    import matplotlib.pyplot as plt
-
-    ax = plot_map(doc, trajectory=np.array([s for _, s, _, _ in scans]), truth=[truth])
-    save_png(ax.figure, out / "map.png")
-    plt.close(ax.figure)
     return doc
 
 
@@ -66,7 +60,7 @@ def main(argv=None) -> int:
     for ob in doc["obstacles"]:
         print(f"obstacle {ob['id']}: {len(ob['vertices'])} vertices, closed={ob['closed']}, "
               f"bound {ob['bound_m']:.2f} m, {ob['n_measurements']} returns")
-    print(f"wrote {Path(argv[0]) / 'map.json'}, map.geojson, map.png")
+    print(f"wrote {Path(argv[0]) / 'map.json'} and map.geojson; draw it with: splinegon plot {Path(argv[0]) / 'map.json'}")
     return 0
 
 

@@ -41,7 +41,7 @@ class Biarc:
     junction_tangent: float
 
 
-def _as_points(name: str, a, min_rows: int = 0) -> np.ndarray:
+def as_points(name: str, a, min_rows: int = 0) -> np.ndarray:
     try:
         arr = np.asarray(a, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -98,7 +98,7 @@ class Splinegon:
         NaN/inf, a wrong shape, fewer than 3 distinct vertices, or collinear
         vertices (no interior).
         """
-        v = _as_points("vertices", vertices)
+        v = as_points("vertices", vertices)
         tg = None
         if tangents is not None:
             tg = np.asarray(tangents, dtype=float).reshape(-1)

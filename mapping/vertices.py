@@ -40,7 +40,7 @@ import numpy as np
 
 from mapping import biarc
 from mapping.biarc import roll as _roll
-from mapping.splinegon import Splinegon, _as_points
+from mapping.splinegon import Splinegon, as_points
 
 __all__ = ["boundary_ring", "select_vertices", "select_paper", "select_weighted",
            "fit_splinegon", "fit_ring", "ring_curvature", "ring_tangents", "DEFAULT_METHOD"]
@@ -106,7 +106,7 @@ def boundary_ring(points, nbins: int | None = None, center=None):
     """Order and denoise boundary returns: (M, 2) mean point of each non-empty
     angular bin about ``center`` (default: the points' centroid), counter-clockwise,
     and (M,) the number of returns in each."""
-    p = _as_points("points", points, min_rows=3)
+    p = as_points("points", points, min_rows=3)
     c = p.mean(axis=0) if center is None else np.asarray(center, float)
     if nbins is None:
         nbins = int(np.clip(len(p) // POINTS_PER_BIN, MIN_BINS, MAX_BINS))
@@ -360,7 +360,7 @@ def select_vertices(points, max_vertices: int = 20, method: str = DEFAULT_METHOD
 
 def _ring_of(points, max_vertices):
     """Ordered denoised ring (M, 2) of boundary points."""
-    p = _as_points("points", points, min_rows=3)
+    p = as_points("points", points, min_rows=3)
     if int(max_vertices) != max_vertices or max_vertices < 3:
         raise ValueError(f"max_vertices must be an integer >= 3, got {max_vertices!r}")
     nb = int(np.clip(len(p) // POINTS_PER_BIN, max(MIN_BINS, 2 * max_vertices),

@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         rc = mod.main(args)
-    except CliError as exc:
+    except (CliError, *getattr(mod, "CLI_ERRORS", ())) as exc:
         print(f"splinegon {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

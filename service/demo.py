@@ -507,12 +507,13 @@ def _jsonable(d):
 
 
 def _write_plan(path: Path, svc) -> None:
+    from mapping.mapio import atomic_write_text
     from service import planning
 
     if not svc.last_items:
         return
     fences = [np.asarray(r) for r in svc.last_fences]
-    planning.write_plan(path, svc.last_items, svc.est.origin, fences)
+    atomic_write_text(path, planning.plan_json(svc.last_items, svc.est.origin, fences))
 
 
 def _plot(path: Path, doc, rows, world, truth_xy) -> None:

@@ -34,6 +34,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from mapping.mapio import atomic_write_text
 from service.errors import CliError
 from service.pipeline import TRAJECTORY_HEADER, Pipeline
 from service.telemetry import TelemetryDecoder
@@ -361,15 +362,6 @@ def _innovations_csv(rows) -> str:
     return buf.getvalue()
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _jsonable(o):
     if isinstance(o, float) and not math.isfinite(o):
         return None
@@ -440,9 +432,9 @@ def replay(path, out_dir, origin=None, *, progress=None, mapping: bool = True,
         write_map_geojson(out_dir / "map.geojson", doc)
         report["map"] = {"obstacles": len(pipe.map.obstacles),
                          "closed": sum(1 for o in pipe.map.obstacles if o.closed)}
-    _atomic_write(out_dir / "trajectory.csv", _trajectory_csv(pipe.trajectory_rows))
-    _atomic_write(out_dir / "innovations.csv", _innovations_csv(pipe.ekf.innovations))
-    _atomic_write(out_dir / "estimator.json", json.dumps(_jsonable(report), indent=1))
+    atomic_write_text(out_dir / "trajectory.csv", _trajectory_csv(pipe.trajectory_rows))
+    atomic_write_text(out_dir / "innovations.csv", _innovations_csv(pipe.ekf.innovations))
+    atomic_write_text(out_dir / "estimator.json", json.dumps(_jsonable(report), indent=1))
     return report
 
 

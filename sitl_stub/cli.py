@@ -3,7 +3,8 @@
 CONTRACT.md's flags (--world, --mavlink, --speedup, --truth, --attach) are
 declared in service/cli.py; the stub's own (duration, signing, faults) are
 added by :func:`extend_parser`. Bad input ends with a one-line error and
-exit status 2 (service.errors.CliError); runs until SIGINT/SIGTERM or
+exit status 2 (:class:`StubArgumentError`, which the ``splinegon`` dispatcher
+reports as it does its own); runs until SIGINT/SIGTERM or
 ``--duration`` sim seconds.
 """
 
@@ -15,10 +16,18 @@ import signal
 import sys
 import threading
 
-from service.errors import CliError
 from sitl_stub.world import Window, WorldError, load_world
 
-__all__ = ["extend_parser", "main"]
+__all__ = ["extend_parser", "main", "StubArgumentError", "CLI_ERRORS"]
+
+
+class StubArgumentError(ValueError):
+    """A bad flag or world file: the message names the problem (exit status 2).
+    The stub imports nothing of service/, so it has its own."""
+
+
+#: errors the ``splinegon`` dispatcher reports in one line with exit status 2
+CLI_ERRORS = (StubArgumentError,)
 
 
 def extend_parser(p: argparse.ArgumentParser) -> None:
@@ -53,11 +62,11 @@ def _floats(flag, text, n):
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
-        raise CliError(f"{flag}: expected {n} comma-separated numbers, got {text!r}") from None
+        raise StubArgumentError(f"{flag}: expected {n} comma-separated numbers, got {text!r}") from None
     if len(vals) != n:
-        raise CliError(f"{flag}: expected {n} comma-separated numbers, got {text!r}")
+        raise StubArgumentError(f"{flag}: expected {n} comma-separated numbers, got {text!r}")
     if vals[0] < 0 or vals[1] <= 0:
-        raise CliError(f"{flag}: start must be >= 0 and duration > 0, got {text!r}")
+        raise StubArgumentError(f"{flag}: start must be >= 0 and duration > 0, got {text!r}")
     return vals
 
 
@@ -68,7 +77,7 @@ def _apply_fault_flags(world, args):
         v = getattr(args, name, None)
         if v is not None:
             if not 0 <= v <= 100:
-                raise CliError(f"--{name.replace('_', '-')}: must be within 0..100, got {v!r}")
+                raise StubArgumentError(f"--{name.replace('_', '-')}: must be within 0..100, got {v!r}")
             kw[name] = v
     if getattr(args, "gps_glitch", None):
         s, d, dx, dy = _floats("--gps-glitch", args.gps_glitch, 4)
@@ -81,7 +90,7 @@ def _apply_fault_flags(world, args):
         kw["link_cut"] = Window(s, d)
     if getattr(args, "reboot_at", None) is not None:
         if args.reboot_at < 0:
-            raise CliError(f"--reboot-at: must be >= 0, got {args.reboot_at!r}")
+            raise StubArgumentError(f"--reboot-at: must be >= 0, got {args.reboot_at!r}")
         kw["reboot_at"] = args.reboot_at
     if not kw:
         return world
@@ -96,31 +105,31 @@ def main(args) -> int:
     try:
         world = load_world(args.world)
     except WorldError as exc:
-        raise CliError(str(exc)) from None
+        raise StubArgumentError(str(exc)) from None
     world = _apply_fault_flags(world, args)
     urls = args.mavlink or list(DEFAULT_ENDPOINTS)
     for u in urls:
         try:
             parse_url(u)
         except ValueError as exc:
-            raise CliError(f"--mavlink: {exc}") from None
+            raise StubArgumentError(f"--mavlink: {exc}") from None
     if args.speedup is not None and not args.speedup > 0:
-        raise CliError(f"--speedup: must be > 0, got {args.speedup!r}")
+        raise StubArgumentError(f"--speedup: must be > 0, got {args.speedup!r}")
     if getattr(args, "duration", None) is not None and not args.duration > 0:
-        raise CliError(f"--duration: must be > 0, got {args.duration!r}")
+        raise StubArgumentError(f"--duration: must be > 0, got {args.duration!r}")
     key = None
     if getattr(args, "signing_key", None):
         try:
             key = read_signing_key(args.signing_key)
         except OSError as exc:
-            raise CliError(f"--signing-key: cannot read {args.signing_key}: {exc.strerror or exc}") from None
+            raise StubArgumentError(f"--signing-key: cannot read {args.signing_key}: {exc.strerror or exc}") from None
 
     if args.attach:
         from sitl_stub.proxy import Proxy
         try:
             parse_url(args.attach)
         except ValueError as exc:
-            raise CliError(f"--attach: {exc}") from None
+            raise StubArgumentError(f"--attach: {exc}") from None
         runner = Proxy(world, args.attach, endpoints=urls, truth_path=args.truth, duration=args.duration)
     else:
         runner = Simulator(world, speedup=args.speedup or 1.0, endpoints=urls, truth_path=args.truth,
@@ -140,7 +149,7 @@ def main(args) -> int:
         try:
             runner.start()
         except OSError as exc:
-            raise CliError(f"cannot open an endpoint or reach --attach: {exc.strerror or exc}") from None
+            raise StubArgumentError(f"cannot open an endpoint or reach --attach: {exc.strerror or exc}") from None
         print(f"splinegon sitl: {world.name}: serving MAVLink on "
               + ", ".join(ep.bound_url for ep in runner.endpoints), file=sys.stderr, flush=True)
         while runner.is_running() and not done.is_set():

@@ -34,9 +34,8 @@ def sample_dir(tmp_path_factory):
 
 def test_sample_maps_the_bundled_scans(sample_dir):
     out, doc = sample_dir
-    for name in ("map.json", "map.geojson", "map.png"):
+    for name in ("map.json", "map.geojson"):
         assert (out / name).stat().st_size > 0
-    assert (out / "map.png").read_bytes()[:8] == PNG_MAGIC
     (ob,) = doc["obstacles"]
     assert ob["closed"] and 16 <= len(ob["vertices"]) <= 20
     # the sample is an 80 x 40 m ellipse: the map must be one (its scans carry
@@ -94,4 +93,7 @@ def test_sample_module_runs_as_a_command(tmp_path):
                        capture_output=True, text=True, timeout=120, cwd=Path(__file__).parents[1])
     assert r.returncode == 0, r.stderr
     # 16-20: the map spends vertices only on detail above the navigation error
-    assert re.search(r"\b(1[6-9]|20) vertices", r.stdout) and (tmp_path / "o" / "map.png").exists()
+    assert re.search(r"\b(1[6-9]|20) vertices", r.stdout) and (tmp_path / "o" / "map.json").exists()
+    assert not (tmp_path / "o" / "map.png").exists()             # drawing is the shell's
+    assert cli_main(["plot", str(tmp_path / "o" / "map.json")]) == 0
+    assert (tmp_path / "o" / "map.png").exists()

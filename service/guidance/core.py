@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from .gate import _polygon, first_conflict, gate, signed_clearance
+from .gate import ring_polygon, first_conflict, gate, signed_clearance
 from .track import TrackModel, flown_path
 from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
@@ -318,7 +318,7 @@ class Guidance:
             return []
         from service.planning.avoid import NoSafePath
 
-        from .solve import _hold
+        from .solve import plan_hold
 
         self._seq += 1
         obstacles = [o for o in obs.obstacles if len(o.ring) >= 3]
@@ -332,7 +332,7 @@ class Guidance:
                           loiter_radius=EVADE_RADIUS_FACTOR * self.cfg.turn_radius)
         ev = EventAction({"kind": "evade", "conflict_in_m": round(float(ahead), 1), "mode": self.mode.name})
         try:
-            held = _hold(req).mission
+            held = plan_hold(req).mission
         except NoSafePath:
             held = None
         best = self._escape(obs, start, held, remaining, lead)
@@ -484,7 +484,7 @@ class Guidance:
         for o in targets:
             if lap_line is None:
                 return "orbit_missing"
-            d = float(lap_line.distance(_polygon(o.ring)))
+            d = float(lap_line.distance(ring_polygon(o.ring)))
             if d < lo - 0.5 * self.cfg.tracking_allowance:
                 return "orbit_grew"        # the boundary reaches towards the lap
             far = float(lap_line.hausdorff_distance(MultiPoint(o.ring))) if len(o.ring) else 0.0
@@ -829,7 +829,7 @@ class Guidance:
         """Move each pending waypoint that lies within the planning margin of an
         obstacle to the nearest point clear of all of them, or drop it."""
         need = self.cfg.margin + self.cfg.tracking_allowance
-        polys = [(o, _polygon(o.ring).buffer(need + o.bound(), quad_segs=8)) for o in obstacles]
+        polys = [(o, ring_polygon(o.ring).buffer(need + o.bound(), quad_segs=8)) for o in obstacles]
         from shapely.geometry import Point
 
         for i, s in enumerate(self.wp_state):

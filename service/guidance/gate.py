@@ -33,7 +33,7 @@ class GateResult:
         return {"clearance_m": round(float(self.clearance_m), 2), "obstacle_id": self.obstacle_id, "leg": self.leg}
 
 
-def _polygon(ring):
+def ring_polygon(ring):
     """The area a ring encloses, valid (a self-crossing ring of an open track
     becomes every polygon it makes; lines it leaves over are dropped)."""
     import shapely
@@ -59,7 +59,7 @@ def clearances(path_xy, obstacles) -> list[tuple[int, float]]:
         ring = np.asarray(o.ring, float).reshape(-1, 2)
         if len(ring) < 3:
             continue
-        out.append((o.id, float(geom.distance(_polygon(ring))) - o.bound()))
+        out.append((o.id, float(geom.distance(ring_polygon(ring))) - o.bound()))
     return out
 
 
@@ -79,7 +79,7 @@ def gate(path_xy, obstacles, margin: float, tolerance: float = CHORD_TOLERANCE_M
     if not ok:
         pts = np.asarray(path_xy, float).reshape(-1, 2)
         ring = next(o.ring for o in obstacles if o.id == worst[1])
-        ds = _leg_distances(pts, _polygon(ring))
+        ds = _leg_distances(pts, ring_polygon(ring))
         leg = int(np.argmin(ds)) if len(ds) else 0
     return GateResult(ok=ok, clearance_m=worst[0], obstacle_id=worst[1], leg=leg)
 
@@ -109,7 +109,7 @@ def first_conflict(path_xy, obstacles, margin: float, tolerance: float = CHORD_T
     pts = np.asarray(path_xy, float).reshape(-1, 2)
     if len(pts) < 2:
         return math.inf
-    polys = [(_polygon(o.ring), o.bound()) for o in obstacles if len(np.asarray(o.ring).reshape(-1, 2)) >= 3]
+    polys = [(ring_polygon(o.ring), o.bound()) for o in obstacles if len(np.asarray(o.ring).reshape(-1, 2)) >= 3]
     need = float(margin) - tolerance
     # the first leg near any obstacle, all legs against each obstacle at once
     near = np.zeros(len(pts) - 1, bool)
@@ -152,7 +152,7 @@ def signed_clearance(path_xy, obstacles, length: float | None = None, step: floa
     for o in obstacles:
         if len(np.asarray(o.ring).reshape(-1, 2)) < 3:
             continue
-        poly = _polygon(o.ring)
+        poly = ring_polygon(o.ring)
         d = shapely.distance(points, poly.boundary)
         d = np.where(shapely.contains(poly, points), -d, d) - o.bound()
         worst = min(worst, float(d.min()))

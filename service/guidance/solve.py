@@ -21,7 +21,7 @@ from service.planning.circumnav import orbit
 from service.planning.mission import sample_route
 from service.planning.route import Route
 
-from .gate import _polygon
+from .gate import ring_polygon
 from .types import Loiter, MissionPlan, PlanRequest, PlanResult
 
 __all__ = ["solve", "grown_rings", "loiter_gap", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter",
@@ -49,7 +49,7 @@ def grown_rings(rings, extra) -> list[np.ndarray]:
     for ring, e in zip(rings, extra):
         ring = np.asarray(ring, float).reshape(-1, 2)
         if e > 0 and len(ring) >= 3:
-            g = _polygon(ring).buffer(float(e), quad_segs=8)
+            g = ring_polygon(ring).buffer(float(e), quad_segs=8)
             if g.geom_type != "Polygon":
                 g = max(g.geoms, key=lambda p: p.area)
             ring = np.asarray(g.exterior.coords)[:-1]
@@ -70,7 +70,7 @@ def solve(req: PlanRequest) -> PlanResult:
         if req.kind == "orbit":
             return _orbit(req)
         if req.kind == "hold":
-            return _hold(req)
+            return plan_hold(req)
         raise ValueError(f"unknown plan kind {req.kind!r}")
     except NoSafePath as exc:
         return PlanResult(req.id, req.kind, error=exc.reason, details=_details(exc))
@@ -82,7 +82,7 @@ def _start_margin(start, rings, margin: float, floor: float) -> float:
     from shapely.geometry import Point
 
     p = Point(start[0], start[1])
-    have = min((p.distance(_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
+    have = min((p.distance(ring_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
     if have >= margin:
         return margin
     # closer than the planning margin: the way out may dip to the gate's margin
@@ -130,7 +130,7 @@ def _orbit(req: PlanRequest) -> PlanResult:
     if len(tr) == 1:
         ring = tr[0]
     else:
-        hull = shapely.unary_union([_polygon(r) for r in tr]).convex_hull
+        hull = shapely.unary_union([ring_polygon(r) for r in tr]).convex_hull
         ring = np.asarray(hull.exterior.coords)[:-1]
     lo, hi = req.standoffs
     # the sense the vehicle already turns in about the obstacle: one chain to
@@ -187,7 +187,7 @@ def loiter_gap(lo: Loiter, rings) -> float:
     from shapely.geometry import LineString
 
     circle = LineString(lo.polyline(step=2.0))
-    return min((circle.distance(_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
+    return min((circle.distance(ring_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
 
 
 def loiter_clear(lo: Loiter, rings, margin: float) -> bool:
@@ -235,7 +235,7 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
             c = (x + k * rad * math.cos(h + a), y + k * rad * math.sin(h + a))
             # a centre to the left of the heading is circled counter-clockwise
             cands.append((k * rad, Loiter(c, rad, bool(math.sin(a) < 0))))
-    polys = [_polygon(r) for r in rings if len(r) >= 3]
+    polys = [ring_polygon(r) for r in rings if len(r) >= 3]
     best = None
     for cost, lo in sorted(cands, key=lambda t: t[0]):
         if best is not None and cost > best[0]:
@@ -260,7 +260,7 @@ def best_loiter(start, rings, radius: float) -> Loiter:
     onto when no loiter keeps the margin, because flying on is worse."""
     from shapely.geometry import LineString
 
-    polys = [_polygon(r) for r in rings if len(r) >= 3]
+    polys = [ring_polygon(r) for r in rings if len(r) >= 3]
     best = None
     for lo in tangent_loiters(start, (float(radius), 0.85 * float(radius))):
         line = LineString(lo.polyline(step=2.0))
@@ -290,7 +290,7 @@ def escape_loiters(start, turn_radius: float) -> list[Loiter]:
     return tangent_loiters(start, [k * float(turn_radius) for k in ESCAPE_RADII])
 
 
-def _hold(req: PlanRequest) -> PlanResult:
+def plan_hold(req: PlanRequest) -> PlanResult:
     rings = grown_rings(req.rings, req.extra)
     rad = req.loiter_radius or HOLD_RADIUS_FACTOR * req.radius
     # a loiter with the planning margin leaves room to plan out of it; with

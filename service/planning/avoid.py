@@ -38,8 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dubins import _check_pose, _check_radius
-from .route import Route, _parse_waypoints, plan_route
+from .dubins import check_pose, check_radius
+from .route import Route, parse_waypoints, plan_route
 
 __all__ = ["NoSafePath", "plan_safe_path", "prepare_obstacles", "route_clearance", "check_route",
            "PreparedObstacle", "SIMPLIFY_TOL", "CHECK_STEP", "POLYGON_SIDES", "PADS"]
@@ -157,7 +157,7 @@ def route_clearance(route_or_pts, obstacles, step: float = CHECK_STEP) -> float:
     return best
 
 
-def _check_points(pts, prep, need):
+def check_points(pts, prep, need):
     """(ok, worst distance m, obstacle index): every point outside and >= need from every ring."""
     import shapely
 
@@ -191,7 +191,7 @@ def check_route(route: Route, prep, margin: float, step: float = CHECK_STEP):
     The clearance is the smallest sample distance within REPORT_BAND of the
     obstacles' margins (inf if the route never comes that close).
     """
-    return _check_points(route.sample(step)[:, :2], prep, margin + 0.5 * step + CHECK_CUSHION)
+    return check_points(route.sample(step)[:, :2], prep, margin + 0.5 * step + CHECK_CUSHION)
 
 
 # ------------------------------------------------------------ bypass graph
@@ -399,22 +399,22 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
     ValueError
         Malformed arguments.
     """
-    s = _check_pose(pose, "pose")
-    r = _check_radius(radius)
+    s = check_pose(pose, "pose")
+    r = check_radius(radius)
     m = float(margin)
     if not (m >= 0 and math.isfinite(m)):
         raise ValueError(f"margin must be >= 0 m, got {margin!r}")
-    wp = _parse_waypoints(waypoints)
+    wp = parse_waypoints(waypoints)
     prep = prepare_obstacles(obstacles)
     start_xy = np.array(s[:2])
     if prep:
-        ok0, c0, _ = _check_points(start_xy[None], prep, m)
+        ok0, c0, _ = check_points(start_xy[None], prep, m)
         if not ok0:
             raise NoSafePath("start within margin of an obstacle", clearance_m=c0, margin_m=m)
         dropped = []
         keep = []
         for i, w in enumerate(wp):
-            okw, cw, _ = _check_points(w[None, :2], prep, m + 0.5 * check_step + CHECK_CUSHION)
+            okw, cw, _ = check_points(w[None, :2], prep, m + 0.5 * check_step + CHECK_CUSHION)
             if not okw:
                 if not drop_blocked_waypoints:
                     raise NoSafePath(f"waypoint {i} within margin of an obstacle", waypoint=i,
@@ -448,7 +448,7 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
     # starts direct when its straight line keeps the margin (the Dubins
     # route through the same points hugs it), and each leg on which the
     # verification finds a violation moves to the next pad.
-    level = [-1 if _check_points(_densify(np.array([ends[i], ends[i + 1]]), LEG_PROBE_STEP), prep, m)[0]
+    level = [-1 if check_points(_densify(np.array([ends[i], ends[i + 1]]), LEG_PROBE_STEP), prep, m)[0]
              else 0 for i in range(n)]
     mids = [None] * n
 

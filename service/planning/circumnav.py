@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .avoid import NoSafePath, _check_points, plan_safe_path, prepare_obstacles
-from .dubins import _check_pose, _check_radius, path_lengths, shortest_path
+from .avoid import NoSafePath, check_points, plan_safe_path, prepare_obstacles
+from .dubins import check_pose, check_radius, path_lengths, shortest_path
 from .route import Route, plan_route
 
 __all__ = ["Orbit", "orbit", "orbit_curve", "CURVATURE_SLACK"]
@@ -117,7 +117,7 @@ def orbit_curve(obstacle_ring, radius, standoff, margin=None, spacing=None):
     ``spacing``: m between curve points (default radius / 4, within [2, 15]).
     """
     poly = _polygon(np.asarray(obstacle_ring, float))
-    r = _check_radius(radius)
+    r = check_radius(radius)
     s = float(standoff)
     m = s if margin is None else float(margin)
     if not (m >= 0 and s >= m and math.isfinite(s)):
@@ -193,8 +193,8 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
         No safe entry, a lap that would pass within the margin of another
         obstacle, or a boundary that cannot be kept within laser range.
     """
-    s = _check_pose(pose, "pose")
-    r = _check_radius(radius)
+    s = check_pose(pose, "pose")
+    r = check_radius(radius)
     ring = np.asarray(obstacle_ring, float)
     if ring.ndim != 2 or ring.shape[1] != 2 or len(ring) < 3 or not np.all(np.isfinite(ring)):
         raise ValueError("obstacle_ring must be a finite (N, 2) array with N >= 3")
@@ -256,7 +256,7 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
     for dr, (chain, k, n_over, _stretch) in chains.items():
         legs = list(chain.paths[k:2 * k])
         lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
-        ok_lap, clr, who = _check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
+        ok_lap, clr, who = check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
         if not ok_lap:
             lap_fail = (clr, who)
             failed_dirs.add(dr)
@@ -276,11 +276,11 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
         pose_j = chain.poses[k + jj]
         entry = shortest_path(s, pose_j, r)
         probe = Route(paths=[entry], poses=np.array([s, pose_j]))
-        ok, _, _ = _check_points(probe.sample(VERIFY_STEP)[:, :2], prep, need)
+        ok, _, _ = check_points(probe.sample(VERIFY_STEP)[:, :2], prep, need)
         if ok:
             legs = list(chain.paths[sel])
             lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
-            ok_lap, clr, who = _check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
+            ok_lap, clr, who = check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
             if not ok_lap:
                 lap_fail = (clr, who)
                 failed_dirs.add(dr)  # the same lap whatever the entry
@@ -307,7 +307,7 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
                 continue
             legs = list(chain.paths[sel])
             lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
-            ok_lap, clr, who = _check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
+            ok_lap, clr, who = check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
             if not ok_lap:
                 lap_fail = (clr, who)
                 failed_dirs.add(dr)

@@ -94,7 +94,7 @@ def _mod2pi(x: float) -> float:
     return 0.0 if m > TWO_PI - ANGLE_SNAP else m
 
 
-def _check_pose(p, name: str) -> tuple[float, float, float]:
+def check_pose(p, name: str) -> tuple[float, float, float]:
     try:
         x, y, th = (float(v) for v in p)
     except (TypeError, ValueError):
@@ -104,7 +104,7 @@ def _check_pose(p, name: str) -> tuple[float, float, float]:
     return x, y, th
 
 
-def _check_radius(radius) -> float:
+def check_radius(radius) -> float:
     try:
         r = float(radius)
     except (TypeError, ValueError):
@@ -374,18 +374,18 @@ def shortest_path(start, goal, radius) -> DubinsPath:
     >>> shortest_path((0, 0, 0), (10, 0, 0), 5.0).word
     'LSL'
     """
-    s = _check_pose(start, "start")
-    g = _check_pose(goal, "goal")
-    r = _check_radius(radius)
+    s = check_pose(start, "start")
+    g = check_pose(goal, "goal")
+    r = check_radius(radius)
     i, (t, p, q) = _solve(s, g, r)
     return DubinsPath(s, g, r, WORDS[i], (t * r, p * r, q * r))
 
 
 def all_words(start, goal, radius) -> dict[str, DubinsPath]:
     """Every feasible word from ``start`` to ``goal`` (ENU m / rad, radius m), by word."""
-    s = _check_pose(start, "start")
-    g = _check_pose(goal, "goal")
-    r = _check_radius(radius)
+    s = check_pose(start, "start")
+    g = check_pose(goal, "goal")
+    r = check_radius(radius)
     return {WORDS[i]: DubinsPath(s, g, r, WORDS[i], (t * r, p * r, q * r))
             for _, i, t, p, q in _words(s, g, r)}
 

@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from .dubins import ANGLE_SNAP, _check_pose, _check_radius
+from .dubins import ANGLE_SNAP, check_pose, check_radius
 from .segments import Segment, sample_path
 
 __all__ = ["CLCPath", "clc_path", "shortest_clc", "CLC_WORDS"]
@@ -91,10 +91,10 @@ def clc_path(start, goal, rho_s, rho_f, word: str) -> CLCPath | None:
     """
     if word not in CLC_WORDS:
         raise ValueError(f"word must be one of {CLC_WORDS}, got {word!r}")
-    xs, ys, ts = _check_pose(start, "start")
-    xf, yf, tf = _check_pose(goal, "goal")
-    rs = _check_radius(rho_s)
-    rf = _check_radius(rho_f)
+    xs, ys, ts = check_pose(start, "start")
+    xf, yf, tf = check_pose(goal, "goal")
+    rs = check_radius(rho_s)
+    rf = check_radius(rho_f)
     ss = 1.0 if word[0] == "L" else -1.0
     sf = 1.0 if word[2] == "L" else -1.0
     # eq. 2: circle centres

@@ -252,7 +252,7 @@ class MissionItemInt:
         return self.y / 1e7
 
 
-def _latlon(points_enu, origin):
+def enu_to_latlon_deg(points_enu, origin):
     import pymap3d
 
     lat0, lon0, alt0 = (float(v) for v in origin)
@@ -262,7 +262,7 @@ def _latlon(points_enu, origin):
     return np.asarray(lat, float), np.asarray(lon, float)
 
 
-def _check_origin(origin):
+def check_origin(origin):
     try:
         lat0, lon0, alt0 = (float(v) for v in origin)
     except (TypeError, ValueError):
@@ -299,7 +299,7 @@ def mission_items(points_enu, origin, altitude: float,
     Items are numbered 0..n-1 with exactly one ``current`` = 1 (the first),
     as MAVSDK's MissionRaw requires.
     """
-    _check_origin(origin)
+    check_origin(origin)
     pts = np.asarray(points_enu, float).reshape(-1, 2)
     if not np.all(np.isfinite(pts)):
         raise ValueError("mission points must be finite ENU metres")
@@ -309,10 +309,10 @@ def mission_items(points_enu, origin, altitude: float,
         raise ValueError(f"bad altitude {altitude!r} or acceptance_radius {acceptance_radius!r}")
     items: list[MissionItemInt] = []
     if home is not None:
-        hlat, hlon, halt = _check_origin(home)
+        hlat, hlon, halt = check_origin(home)
         items.append(MissionItemInt(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
                                     int(round(hlat * 1e7)), int(round(hlon * 1e7)), float(halt)))
-    lat, lon = _latlon(pts, origin) if len(pts) else (np.zeros(0), np.zeros(0))
+    lat, lon = enu_to_latlon_deg(pts, origin) if len(pts) else (np.zeros(0), np.zeros(0))
     if takeoff_altitude is not None:
         x0 = int(round(lat[0] * 1e7)) if len(pts) else 0
         y0 = int(round(lon[0] * 1e7)) if len(pts) else 0

@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .mission import (MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT,
-                      MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionItemInt, _check_origin, _latlon)
+                      MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionItemInt, check_origin, enu_to_latlon_deg)
 
-__all__ = ["Plan", "write_plan", "read_plan", "plan_document", "parse_plan",
+__all__ = ["Plan", "plan_json", "read_plan", "plan_document", "parse_plan",
            "MAV_AUTOPILOT_ARDUPILOTMEGA", "MAV_AUTOPILOT_PX4", "MAV_TYPE_FIXED_WING"]
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -86,7 +86,7 @@ class Plan:
         """(N, 2) ENU m about ``origin`` of the NAV_WAYPOINT items (the route)."""
         import pymap3d
 
-        lat0, lon0, alt0 = _check_origin(origin)
+        lat0, lon0, alt0 = check_origin(origin)
         wps = [it for it in self.items if it.command == MAV_CMD_NAV_WAYPOINT]
         if not wps:
             return np.zeros((0, 2))
@@ -99,7 +99,7 @@ class Plan:
         """Exclusion polygons as (K, 2) ENU m arrays about ``origin``."""
         import pymap3d
 
-        lat0, lon0, alt0 = _check_origin(origin)
+        lat0, lon0, alt0 = check_origin(origin)
         out = []
         for poly in self.fences:
             p = np.asarray(poly, float)
@@ -126,14 +126,14 @@ def plan_document(items, origin, fences=(), home=None, cruise_speed: float = 18.
     rings, (K, 2) ENU m about ``origin`` each; ``fences_latlon``: the same
     already in [lat, lon] degrees.
     """
-    lat0, lon0, alt0 = _check_origin(origin)
+    lat0, lon0, alt0 = check_origin(origin)
     items = list(items)
     if home is None and items and items[0].seq == 0 and items[0].frame == MAV_FRAME_GLOBAL:
         home = (items[0].x / 1e7, items[0].y / 1e7, items[0].z)
         items = items[1:]
     if home is None:
         home = (lat0, lon0, alt0)
-    home = _check_origin(home)
+    home = check_origin(home)
     out_items = []
     for k, it in enumerate(items):
         if it.frame not in _INT_TO_QGC and it.frame != MAV_FRAME_GLOBAL:
@@ -156,7 +156,7 @@ def plan_document(items, origin, fences=(), home=None, cruise_speed: float = 18.
         r = np.asarray(ring, float)
         if r.ndim != 2 or r.shape[1] != 2 or len(r) < 3:
             raise ValueError("each fence must be an (K, 2) ENU ring with K >= 3")
-        lat, lon = _latlon(r, (lat0, lon0, alt0))
+        lat, lon = enu_to_latlon_deg(r, (lat0, lon0, alt0))
         polys.append({"inclusion": False, "polygon": [[float(a), float(b)] for a, b in zip(lat, lon)], "version": 1})
     for poly in fences_latlon:
         polys.append({"inclusion": False, "polygon": [[float(a), float(b)] for a, b in poly], "version": 1})
@@ -179,17 +179,10 @@ def plan_document(items, origin, fences=(), home=None, cruise_speed: float = 18.
     }
 
 
-def write_plan(path, items, origin, fences=(), **kw) -> None:
-    """Write a QGroundControl ``.plan`` file atomically (temp file, fsync, rename).
-
-    Arguments as plan_document; ``fences`` keep-out rings in ENU m about ``origin``.
-    """
-    doc = plan_document(items, origin, fences, **kw)
-    text = json.dumps(doc, indent=4, allow_nan=False)
-    # the same atomic write as map.json: temp file, fsync, rename
-    from mapping.mapio import atomic_write_text
-
-    atomic_write_text(os.fspath(path), text)
+def plan_json(items, origin, fences=(), **kw) -> str:
+    """The text of a QGroundControl ``.plan`` file (arguments as
+    plan_document); the shell writes it atomically."""
+    return json.dumps(plan_document(items, origin, fences, **kw), indent=4, allow_nan=False)
 
 
 def _need(obj, key, kind, where):

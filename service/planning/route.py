@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .dubins import _check_pose, _check_radius, path_lengths, shortest_path
+from .dubins import check_pose, check_radius, path_lengths, shortest_path
 from .segments import Segment, sample_chain, wrap_angle
 
 __all__ = ["Route", "plan_route", "route_from_segments", "HEADING_CANDIDATES"]
@@ -103,7 +103,7 @@ def route_from_segments(segments, meta=None) -> Route:
     return Route(paths=segs, poses=poses, meta=dict(meta or {}))
 
 
-def _parse_waypoints(waypoints):
+def parse_waypoints(waypoints):
     wp = np.asarray(waypoints, float)
     if wp.ndim != 2 or wp.shape[1] not in (2, 3) or len(wp) == 0:
         raise ValueError(f"waypoints must be an (N, 2) or (N, 3) array with N >= 1, got shape {wp.shape}")
@@ -233,9 +233,9 @@ def plan_route(start_pose, waypoints, radius, candidates: int = HEADING_CANDIDAT
         ``paths`` (one DubinsPath per leg), ``poses`` (N + 1, 3) with the
         chosen headings, ``length`` m, ``sample(step)``.
     """
-    s = _check_pose(start_pose, "start_pose")
-    r = _check_radius(radius)
-    wp = _parse_waypoints(waypoints)
+    s = check_pose(start_pose, "start_pose")
+    r = check_radius(radius)
+    wp = parse_waypoints(waypoints)
     heads = optimise_headings(s, wp, r, candidates, refine, guess, spread, sweeps)
     poses = np.vstack([np.array(s)[None], np.column_stack([wp[:, :2], heads])])
     paths = [shortest_path(poses[i], poses[i + 1], r) for i in range(len(wp))]
