@@ -56,8 +56,12 @@ FENCE_MAX_VERTICES = 8
 #: (as a peer on a lossy link may) repeats its final MISSION_ACK about 0.04 s
 #: and 0.12 s after an upload, and MAVSDK takes a late ACK of the previous
 #: transfer arriving during the next one for a protocol error (seen: uploads
-#: 0.1 s apart failed with PROTOCOL_ERROR and held the link for seconds)
-ACK_SETTLE_S = 0.15
+#: 0.1 s apart failed with PROTOCOL_ERROR and held the link for seconds). Past
+#: the first repeat is enough: the stub drops the second once the next
+#: MISSION_COUNT arrives (0.15 s cost an evasion 1.5 sim s at 10x)
+ACK_SETTLE_S = 0.08
+#: sim s a geofence transfer is assumed to hold the link before one is timed
+FENCE_BUSY_MIN_S = 1.0
 #: sim s between two guidance ticks: each one snapshots the map (refitting
 #: every splinegon that changed) and may check the flown path; at 20x the
 #: loop wakes for every few messages, tens of times per sim second
@@ -104,30 +108,38 @@ class ServiceConfig:
     queue_size: int = 20000
 
 
+#: serve's own flags: (flag, ServiceConfig field, help); type and default come from the field
+SERVE_FLAGS = (
+    ("--link-timeout", "link_timeout", "wall seconds without an autopilot HEARTBEAT before the link counts as lost"),
+    ("--turn-radius", "turn_radius", "planning turn radius, m"),
+    ("--margin", "margin", "safety margin around obstacles, m"),
+    ("--standoff", "standoff", "orbit distance from a boundary, m"),
+    ("--laser-range", "laser_range", "laser maximum range, m"),
+    ("--altitude", "altitude", "mission altitude above home, m (default: the route's)"),
+    ("--start", "start", "arm the vehicle and start the mission (off: the operator does)"),
+    ("--exit-when-done", "exit_when_done", "exit once the route is flown"),
+)
+
+
 def extend_parser(p) -> None:
-    p.add_argument("--link-timeout", type=float, default=3.0,
-                   help="wall seconds without an autopilot HEARTBEAT before the link counts as lost")
-    p.add_argument("--turn-radius", type=float, default=60.0, help="planning turn radius, m")
-    p.add_argument("--margin", type=float, default=20.0, help="safety margin around obstacles, m")
-    p.add_argument("--standoff", type=float, default=50.0, help="orbit distance from a boundary, m")
-    p.add_argument("--laser-range", type=float, default=120.0, help="laser maximum range, m")
-    p.add_argument("--altitude", type=float, default=None, help="mission altitude above home, m")
-    p.add_argument("--start", action="store_true",
-                   help="arm the vehicle and start the mission (off: the operator does)")
-    p.add_argument("--exit-when-done", action="store_true", help="exit once the route is flown")
+    fields = {f.name: f for f in dataclasses.fields(ServiceConfig)}
+    for flag, name, help_ in SERVE_FLAGS:
+        default = fields[name].default
+        if isinstance(default, bool):
+            p.add_argument(flag, dest=name, action="store_true", help=help_)
+        else:
+            shown = "" if default is None else " (default %(default)s)"
+            p.add_argument(flag, dest=name, type=float, default=default, help=help_ + shown)
 
 
 def config_from_args(args) -> ServiceConfig:
-    """A :class:`ServiceConfig` from parsed ``serve`` arguments."""
+    """A :class:`ServiceConfig` from parsed ``serve`` arguments (a flag not
+    parsed keeps the dataclass's default)."""
+    own = {name: getattr(args, name) for _flag, name, _h in SERVE_FLAGS if hasattr(args, name)}
     return ServiceConfig(
         mavlink=args.mavlink, plan=args.plan, zenoh_config=args.zenoh_config,
         zenoh_connect=list(args.zenoh_connect or []), zenoh_listen=list(args.zenoh_listen or []),
-        vehicle=args.vehicle, state_dir=args.state_dir,
-        link_timeout=getattr(args, "link_timeout", 3.0),
-        turn_radius=getattr(args, "turn_radius", 60.0), margin=getattr(args, "margin", 20.0),
-        standoff=getattr(args, "standoff", 50.0), laser_range=getattr(args, "laser_range", 120.0),
-        altitude=getattr(args, "altitude", None), start=getattr(args, "start", False),
-        exit_when_done=getattr(args, "exit_when_done", False))
+        vehicle=args.vehicle, state_dir=args.state_dir, **own)
 
 
 def main(args) -> int:
@@ -209,9 +221,10 @@ class Service:
         self._guide_now = False      # tick at once (an obstacle found or closed)
         #: (wall s, sim s) each planning job and each upload took: at a speedup
         #: the sim s are what guidance must lead the vehicle by
-        self.timings: dict = {"plan": [], "upload": [], "transfer": []}
+        self.timings: dict = {"plan": [], "upload": [], "transfer": [], "scan_age": []}
         self.upload_log: list = []
         self._last_transfer_end = -math.inf
+        self._fence_busy_s = 2.0 * FENCE_BUSY_MIN_S
         self._pool = None
         self._ring_cache: dict = {}
         self._fences_wanted = None
@@ -469,10 +482,15 @@ class Service:
                 continue
             if sample is None:
                 continue
+            rx = getattr(m, "_rx_wall", None)
+            if rx is not None:
+                # how long a scan waited between the socket and the estimator:
+                # the vehicle guidance sees is that much older than the real one
+                self.timings["scan_age"].append((time.monotonic() - rx, math.nan))
             v_before = est.map.version
             try:
                 events = est.feed(sample)
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:  # noqa: BLE001 - a sample the estimator cannot take is counted, never fatal
                 self.counts["telemetry_errors"] += 1
                 self._error(f"pipeline rejected {type(sample).__name__}: {exc}")
                 continue
@@ -579,16 +597,17 @@ class Service:
                 self._spawn(self._command(a.name))
 
     def timing_summary(self) -> dict:
-        """Per kind (plan, upload): count, p50/p90/max wall ms and sim s."""
+        """Per kind (plan, upload, transfer, scan_age): count, p50/p90/max wall s and sim s (scan_age: wall only)."""
         out = {}
         for kind, rows in self.timings.items():
             a = np.asarray(rows, float).reshape(-1, 2)
             if not len(a):
                 out[kind] = {"n": 0}
                 continue
-            q = {f"{name}_p50": float(np.percentile(a[:, i], 50)) for i, name in ((0, "wall_s"), (1, "sim_s"))}
-            q.update({f"{name}_p90": float(np.percentile(a[:, i], 90)) for i, name in ((0, "wall_s"), (1, "sim_s"))})
-            q.update({"wall_s_max": float(a[:, 0].max()), "sim_s_max": float(a[:, 1].max())})
+            cols = ((0, "wall_s"), (1, "sim_s")) if np.isfinite(a[:, 1]).all() else ((0, "wall_s"),)
+            q = {f"{name}_p50": float(np.percentile(a[:, i], 50)) for i, name in cols}
+            q.update({f"{name}_p90": float(np.percentile(a[:, i], 90)) for i, name in cols})
+            q.update({f"{name}_max": float(a[:, i].max()) for i, name in cols})
             out[kind] = {"n": int(len(a)), **{k: round(v, 3) for k, v in q.items()}}
         return out
 
@@ -757,10 +776,7 @@ class Service:
         return out
 
     def _pose(self):
-        try:
-            p = self.est.pose()
-        except Exception:  # noqa: BLE001 - no fix yet
-            return None
+        p = self.est.pose()          # None before the first fix
         if p is None or not np.all(np.isfinite(np.asarray(p[:3], float))):
             return None
         return p
@@ -802,8 +818,9 @@ class Service:
             self._fences_wanted.clear()
             # missions first: a fence transfer holds the link for a while, so it
             # waits until no plan is pending and no mapped obstacle is still open
-            while (self.guidance is None or self.guidance.pending is not None or self.mode != "route"
-                   or any(not o.closed for o in self.est.map.obstacles)):
+            while (self.guidance is None or self.mode != "route"
+                   or any(not o.closed for o in self.est.map.obstacles)
+                   or not self.guidance.quiet(self.observation(), self._fence_busy_s)):
                 await asyncio.sleep(0.05)
             if self.link.connected and self.est.origin is not None:
                 await self._upload_fences()
@@ -817,11 +834,16 @@ class Service:
         try:
             async with self._transfer:
                 await self._settle()
+                if not self.guidance.quiet(self.observation(), self._fence_busy_s):
+                    self._fences_wanted.set()     # something came up while waiting: later
+                    return
+                t0 = self.t
                 try:
                     await self.client.upload_fences(polys)
                 finally:
                     self._transfer_done()
-        except Exception as exc:  # noqa: BLE001
+                    self._fence_busy_s = max(FENCE_BUSY_MIN_S, self.t - t0)
+        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors; the old fence stays
             self.counts["fence_errors"] += 1
             self._error(f"geofence upload failed: {exc}")
             return
@@ -839,7 +861,7 @@ class Service:
             await self.client.start_mission()
             if self.last_items:
                 await self.client.set_current(self.mission_first)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - MAVSDK's ActionError: refused, asked again
             self._error(f"cannot start the mission: {exc}")
             await asyncio.sleep(0.5)
             return False
@@ -873,7 +895,7 @@ class Service:
                     theirs = await self.client.download()
                 finally:
                     self._transfer_done()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors; planned anew
             self._error(f"mission re-check failed: {exc}")
             self.guidance.invalidate("link_back")
             return
@@ -908,11 +930,8 @@ class Service:
         self._publish_map()
         if self.t - self._last_state_t >= STATE_PERIOD_S and self.est.origin is not None:
             self._last_state_t = self.t
-            try:
-                st = dict(self.est.state())
-            except Exception:  # noqa: BLE001 - no estimate yet
-                st = None
-            if st is not None:
+            st = dict(self.est.state())     # its values None before the first estimate
+            if st:
                 st.update(mode=self.mode, next_wp=self.next_wp, route_complete=self.done,
                           link=self.link.connected,
                           dropped=self.link.stats.dropped, bad_frames=self.link.stats.bad_frames)

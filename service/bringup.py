@@ -189,7 +189,7 @@ async def get_airborne(link, client, altitude: float, *, intake=None, event=None
             try:
                 await client.start_mission()
                 started = True
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:  # noqa: BLE001 - MAVSDK's ActionError: refused until ready
                 report["refusals"].append(f"mode: {exc}".split("; params:")[0][:120])
                 await tick(RETRY_S)
         say("takeoff", "splinegon: taking off")

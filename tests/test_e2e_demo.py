@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import free_port
+from conftest import free_port, wait_listening
 
 pytestmark = pytest.mark.e2e
 
@@ -89,7 +89,7 @@ def test_demo_default_world_with_watchers(tmp_path):
     demo = _demo(tmp_path / "out", zport)
     early = late = None
     try:
-        time.sleep(3.0)  # the demo's router comes up
+        wait_listening(zport, proc=demo)  # the demo's router comes up
         early = subprocess.Popen([sys.executable, "-m", "service", "watch", "--zenoh-connect", ep, "--json",
                                   "--count", "3", "--duration", str(DEMO_WALL_S)],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

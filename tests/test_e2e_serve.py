@@ -30,7 +30,7 @@ import zenoh
 
 from service.bus import make_config, open_session
 
-from conftest import free_port
+from conftest import free_port, wait_listening
 
 pytestmark = pytest.mark.e2e
 
@@ -126,7 +126,8 @@ def test_serve_against_sitl_cut_kill_restart(tmp_path):
     serve = None
     watcher = None
     try:
-        time.sleep(1.0)  # the stub binds its ports
+        wait_listening(p1, proc=sitl)  # the stub binds its ports
+        wait_listening(p2, proc=sitl)
         serve = subprocess.Popen(serve_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
         # our own zenoh session, connected to the service's listener
         watcher = open_session(make_config(connect=[zep]))

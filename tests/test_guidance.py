@@ -388,3 +388,22 @@ def test_a_plan_the_guard_would_evade_at_once_is_refused_and_planned_again():
     assert "upload_refused" in kinds(acts)
     (again,) = plans(acts)
     assert again.kind == "route" and again.reason == "refused"
+
+
+def test_a_geofence_transfer_waits_until_guidance_is_quiet():
+    """A fence upload holds the link for seconds: it may start only when no
+    plan or upload is out and the flown path stays clear for that long plus the
+    evasion horizon (an evasion queued behind one flew into an obstacle)."""
+    g = Guidance(CFG, ROUTE)
+    o = obs(0.0)
+    assert not g.quiet(o, 2.0)                                # nothing flown yet
+    fly(g, o, g.tick(o))
+    assert g.quiet(o, 2.0)
+    # an obstacle whose edge the route passes 10 m off, 300 m ahead
+    near = obst(1, circle(-70.0, 300.0, 60.0), closed=True, bound=0.0)
+    o2 = obs(1.0, obstacles=[near])
+    assert not g.quiet(o2, 10.0)                              # 180 m of transfer + the horizon reach it
+    far = obst(1, circle(-70.0, 700.0, 60.0), closed=True, bound=0.0)
+    assert g.quiet(obs(1.0, obstacles=[far]), 2.0)            # 36 m + the horizon do not
+    g.pending = object()
+    assert not g.quiet(o, 2.0)                                # a plan is out

@@ -804,6 +804,19 @@ class Guidance:
         k, _s, _d = _nearest_on(path, obs.pose[:2])
         return min(k + 1, n - 1)
 
+    def quiet(self, obs: Observation, busy_s: float) -> bool:
+        """Whether a transfer that holds the link for ``busy_s`` sim s (a
+        geofence) may start now: nothing planned, sent or evaded, and the flown
+        path keeps margin + GUARD_PAD_M for that long plus the evasion horizon
+        (an evasion behind a fence transfer waited 3 sim s and flew into seed
+        4's obstacle)."""
+        if (self.flown is None or self.flown.reason == "evade" or self.pending is not None
+                or self.uploading is not None or self._evading):
+            return False
+        obs = self.view(obs)
+        reach = max(obs.speed, 5.0) * max(0.0, busy_s) + self._evade_horizon(obs)
+        return first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin + GUARD_PAD_M) > reach
+
     def _path_clear(self, obs: Observation) -> bool:
         """Whether the flown path ahead keeps margin + GUARD_PAD_M (a re-plan
         comes before the gate would refuse what is flown)."""
