@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from .gate import ring_polygon, first_conflict, gate, signed_clearance
+from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
 from .track import TrackModel, flown_path
 from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
@@ -74,6 +74,12 @@ ESCAPE_GAIN_M = 1.0
 ESCAPE_SWITCH_GAIN_M = 10.0
 #: escapes fly this many turn radii straight on before their circle
 ESCAPE_STRAIGHT_RADII = (0.0, 1.5, 3.0)
+#: the best-scoring escapes, in order, whose predicted track the gate checks
+ESCAPE_GATED = 3
+#: escapes are scored against rings simplified by this (m, added to the bound)
+#: at points this far apart (m): the gate checks the chosen one exactly
+ESCAPE_SIMPLIFY_M = 0.5
+ESCAPE_STEP_M = 5.0
 
 
 class Guidance:
@@ -401,18 +407,30 @@ class Guidance:
                 cands.append(MissionPlan(points=pts, loiter=lo, kind="hold", reason="evade",
                                          meta={"straight_m": d}))
         judged = speed * lead + 2 * math.pi * EVADE_RADIUS_FACTOR * self.cfg.turn_radius
-        now = signed_clearance(remaining, obs.obstacles, judged)
-        best = None
-        for c in cands:
-            row = self.entry_row(c, obs.pose)
-            path = flown_path(obs.pose, obs.speed, c, row, self.track_model)
+        polys = clearance_polygons(obs.obstacles, ESCAPE_SIMPLIFY_M)
+        now = signed_clearance(remaining, obs.obstacles, judged, polygons=polys)
+        here = np.asarray(obs.pose[:2], float)
+        scored = []
+        for i, c in enumerate(cands):
+            # a circle tangent to the heading is flown as drawn: scored on its
+            # drawing; the autopilot's predicted track (a few ms each, 20 of
+            # them held the loop for 1.5 sim s at 10x) only for the hold loiter
+            # and for the gate below
+            path = (_tangent_path(here, c) if "straight_m" in c.meta
+                    else flown_path(obs.pose, obs.speed, c, self.entry_row(c, obs.pose), self.track_model))
             lap = (speed * lead + float(c.meta.get("straight_m", 0.0))
                    + 2 * math.pi * (c.loiter.radius if c.loiter is not None else self.cfg.turn_radius))
-            sc = signed_clearance(path, obs.obstacles, max(judged, lap))
-            ok = gate(path, obs.obstacles, self.cfg.margin).ok
-            if best is None or (ok, sc) > (best[3], best[1]):
-                best = (c, sc, now, ok)
-        return best
+            scored.append((signed_clearance(path, obs.obstacles, max(judged, lap), step=ESCAPE_STEP_M,
+                                            polygons=polys), -i, c))
+        if not scored:
+            return None
+        scored.sort(key=lambda t: t[:2], reverse=True)
+        for sc, _i, c in scored[:ESCAPE_GATED]:
+            path = flown_path(obs.pose, obs.speed, c, self.entry_row(c, obs.pose), self.track_model)
+            if gate(path, obs.obstacles, self.cfg.margin).ok:
+                return c, sc, now, True
+        sc, _i, c = scored[0]
+        return c, sc, now, False
 
     def _escape_gain(self, now: float) -> float:
         """m a best-effort escape must beat the flown path by: ESCAPE_GAIN_M,
@@ -880,6 +898,20 @@ class Guidance:
                 acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
                                          "by_m": round(float(best[0]), 1)},
                                         f"splinegon: waypoint {i} moved", SEV_NOTICE))
+
+
+def _tangent_path(here, mission: MissionPlan, step: float = 3.0) -> np.ndarray:
+    """The drawn path (K, 2) of an escape: from ``here`` through the mission's
+    points, then once round its loiter from the last point (where the circle
+    is tangent to the heading), in the loiter's sense. ENU m."""
+    lo = mission.loiter
+    c = np.asarray(lo.center, float)
+    p = np.asarray(mission.points, float)[-1]
+    a0 = math.atan2(p[1] - c[1], p[0] - c[0])
+    n = max(24, int(math.ceil(2 * math.pi * lo.radius / step)))
+    a = a0 + (-1.0 if lo.clockwise else 1.0) * np.linspace(0.0, 2 * math.pi, n + 1)
+    lap = np.column_stack([c[0] + lo.radius * np.cos(a), c[1] + lo.radius * np.sin(a)])
+    return np.vstack([np.asarray(here, float)[None, :], np.asarray(mission.points, float), lap[1:]])
 
 
 def _nearest_on(path: np.ndarray, p) -> tuple[int, float, float]:

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GateResult", "gate", "clearances", "first_conflict"]
+__all__ = ["GateResult", "gate", "clearances", "first_conflict", "signed_clearance", "clearance_polygons",
+           "ring_polygon"]
 
 #: the chords between sampled points cut inside the planned arcs by up to the
 #: sampling sagitta; the gate tolerates that much less than the margin (m)
@@ -129,13 +130,32 @@ def first_conflict(path_xy, obstacles, margin: float, tolerance: float = CHORD_T
     return s + (hit if math.isfinite(hit) else 0.0)
 
 
-def signed_clearance(path_xy, obstacles, length: float | None = None, step: float = 3.0) -> float:
+def clearance_polygons(obstacles, simplify_m: float = 0.0) -> list:
+    """(polygon, its boundary, bound m) of each obstacle with a ring, for scoring
+    many paths against one map with :func:`signed_clearance` (built once, not
+    per path). ``simplify_m`` > 0: each ring simplified by up to that much and
+    its bound grown by as much, so that scores stay on the safe side (a 1 m
+    ring costs every point distance hundreds of segments)."""
+    out = []
+    for o in obstacles:
+        if len(np.asarray(o.ring).reshape(-1, 2)) < 3:
+            continue
+        poly = ring_polygon(o.ring)
+        if simplify_m > 0:
+            poly = poly.simplify(simplify_m, preserve_topology=True)
+        out.append((poly, poly.boundary, o.bound() + max(0.0, simplify_m)))
+    return out
+
+
+def signed_clearance(path_xy, obstacles, length: float | None = None, step: float = 3.0,
+                     polygons=None) -> float:
     """The least signed distance (m) from the polyline ``path_xy`` (its first
     ``length`` m, all of it when None) to any obstacle grown by its bound:
     the gap where it stays outside, minus the depth where it goes in. Unlike
     :func:`clearances` (0 for any crossing) it tells a path that grazes an
     obstacle from one that flies through it, so that when nothing keeps the
-    margin the least bad path can still be chosen."""
+    margin the least bad path can still be chosen. ``polygons``: the
+    obstacles from :func:`clearance_polygons`, when already built."""
     import shapely
 
     pts = np.asarray(path_xy, float).reshape(-1, 2)
@@ -149,11 +169,8 @@ def signed_clearance(path_xy, obstacles, length: float | None = None, step: floa
         return math.inf
     points = shapely.points(pts)
     worst = math.inf
-    for o in obstacles:
-        if len(np.asarray(o.ring).reshape(-1, 2)) < 3:
-            continue
-        poly = ring_polygon(o.ring)
-        d = shapely.distance(points, poly.boundary)
-        d = np.where(shapely.contains(poly, points), -d, d) - o.bound()
+    for poly, edge, bound in (clearance_polygons(obstacles) if polygons is None else polygons):
+        d = shapely.distance(points, edge)
+        d = np.where(shapely.contains(poly, points), -d, d) - bound
         worst = min(worst, float(d.min()))
     return worst

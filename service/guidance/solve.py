@@ -183,11 +183,23 @@ def _orbit(req: PlanRequest) -> PlanResult:
 
 
 def loiter_gap(lo: Loiter, rings) -> float:
-    """The least distance (m) from the flown circle to any ring (inf: none)."""
-    from shapely.geometry import LineString
+    """The least distance (m) from the flown circle to any ring, counting a ring
+    inside the circle as in the way (inf: no rings): the disc's distance from
+    each ring, its centre's less the radius."""
+    return float(_disc_gaps([lo.center], float(lo.radius), [ring_polygon(r) for r in rings if len(r) >= 3])[0])
 
-    circle = LineString(lo.polyline(step=2.0))
-    return min((circle.distance(ring_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
+
+def _disc_gaps(centers, radius: float, polys) -> np.ndarray:
+    """(K,) the distance (m) from each disc of ``radius`` about ``centers`` (K, 2)
+    to the nearest polygon, negative when it reaches in; inf without polygons.
+    One vectorised point distance per polygon instead of a circle per call."""
+    import shapely
+
+    pts = shapely.points(np.asarray(centers, float).reshape(-1, 2))
+    out = np.full(len(pts), math.inf)
+    for p in polys:
+        out = np.minimum(out, shapely.distance(pts, p) - radius)
+    return out
 
 
 def loiter_clear(lo: Loiter, rings, margin: float) -> bool:
@@ -225,7 +237,7 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
     the margin from what is mapped so far, and the one turning towards a
     neighbour (an orbit's inside) flew seed 5 of the suite into the gap
     between two obstacles as the second one grew."""
-    from shapely.geometry import LineString
+    import shapely
 
     x, y, h = (float(v) for v in start[:3])
     rad = float(radius)
@@ -236,22 +248,22 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
             # a centre to the left of the heading is circled counter-clockwise
             cands.append((k * rad, Loiter(c, rad, bool(math.sin(a) < 0))))
     polys = [ring_polygon(r) for r in rings if len(r) >= 3]
-    best = None
-    for cost, lo in sorted(cands, key=lambda t: t[0]):
-        if best is not None and cost > best[0]:
-            break
-        gap = loiter_gap(lo, rings)
-        if gap < margin:
-            continue
-        c = np.asarray(lo.center, float)
-        d = np.array([x, y]) - c
-        n = float(np.hypot(*d))
-        meet = c + (d / n * rad if n > 1e-9 else np.array([rad, 0.0]))
-        chord = LineString([(x, y), tuple(meet)]) if n > rad + 1e-6 else None
-        if chord is None or all(chord.distance(p) >= margin for p in polys):
-            if best is None or gap > best[1]:
-                best = (cost, gap, lo)
-    return None if best is None else best[2]
+    gaps = _disc_gaps([lo.center for _, lo in cands], rad, polys)
+    here = np.array([x, y])
+    for cost in sorted({c for c, _ in cands}):
+        ring_ = [(g, i) for i, ((c, _lo), g) in enumerate(zip(cands, gaps)) if c == cost and g >= margin]
+        for g, i in sorted(ring_, key=lambda t: -t[0]):
+            lo = cands[i][1]
+            c = np.asarray(lo.center, float)
+            d = here - c
+            n = float(np.hypot(*d))
+            if n <= rad + 1e-6:
+                return lo
+            meet = c + d / n * rad
+            chord = shapely.linestrings([here, meet])
+            if all(float(shapely.distance(chord, p)) >= margin for p in polys):
+                return lo
+    return None
 
 
 def best_loiter(start, rings, radius: float) -> Loiter:
