@@ -36,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from service.conventions import MAV_CMD_NAV_WAYPOINT, NAV_COMMANDS, e7_to_deg
 from service.errors import CliError
+from service.geodesy import enu_to_latlon, latlon_to_enu
 
 __all__ = ["main", "extend_parser", "Service", "ServiceConfig", "config_from_args"]
 
@@ -147,28 +149,6 @@ def main(args) -> int:
     svc = Service(cfg)
     svc.prepare()
     return asyncio.run(svc.run())
-
-
-# ----------------------------------------------------------------------------
-# geodesy (pymap3d) at the origin
-# ----------------------------------------------------------------------------
-
-def enu_to_latlon(xy, origin):
-    """(N, 2) ENU m about ``origin`` (lat, lon, alt) -> (N, 2) lat, lon degrees."""
-    import pymap3d
-
-    xy = np.asarray(xy, float).reshape(-1, 2)
-    lat, lon, _ = pymap3d.enu2geodetic(xy[:, 0], xy[:, 1], np.zeros(len(xy)), *origin)
-    return np.column_stack([lat, lon])
-
-
-def latlon_to_enu(ll, origin):
-    """(N, 2) lat, lon degrees -> (N, 2) ENU m about ``origin``."""
-    import pymap3d
-
-    ll = np.asarray(ll, float).reshape(-1, 2)
-    e, n, _ = pymap3d.geodetic2enu(ll[:, 0], ll[:, 1], np.full(len(ll), origin[2]), *origin)
-    return np.column_stack([e, n])
 
 
 # ----------------------------------------------------------------------------
@@ -790,8 +770,8 @@ class Service:
         points = np.asarray(mission.flown(), float)
         ll = enu_to_latlon(points, self.est.origin) if len(points) else np.zeros((0, 2))
         return {"t": self.t, "vehicle": self.cfg.vehicle, "mode": self.mode, "orbit_id": self.orbit_id,
-                "items": [{"seq": i, "command": int(getattr(it, "command", 16)),
-                           "lat": int(getattr(it, "x", 0)) * 1e-7, "lon": int(getattr(it, "y", 0)) * 1e-7,
+                "items": [{"seq": i, "command": int(getattr(it, "command", MAV_CMD_NAV_WAYPOINT)),
+                           "lat": e7_to_deg(int(getattr(it, "x", 0))), "lon": e7_to_deg(int(getattr(it, "y", 0))),
                            "alt": float(getattr(it, "z", 0.0))} for i, it in enumerate(items)],
                 "plan": {"kind": mission.kind, "reason": mission.reason, "points": points.tolist(),
                          "latlon": ll.tolist(), "loop_from": mission.loop_from,
@@ -1055,7 +1035,6 @@ def _same_route(a, b, tol_deg: float = 1e-6) -> bool:
 def _read_route_from_plan(path: str):
     """The route (lat, lon) and altitude of a QGroundControl .plan; CliError when unusable."""
     from service import planning
-    from service.missions import NAV_COMMANDS
 
     p = Path(path)
     if not p.is_file():
@@ -1069,10 +1048,10 @@ def _read_route_from_plan(path: str):
     items = getattr(plan, "items", plan)
     ll, alts = [], []
     for it in items:
-        cmd = int(getattr(it, "command", 16))
+        cmd = int(getattr(it, "command", MAV_CMD_NAV_WAYPOINT))
         if cmd not in NAV_COMMANDS:
             continue
-        lat, lon = int(getattr(it, "x")) * 1e-7, int(getattr(it, "y")) * 1e-7
+        lat, lon = e7_to_deg(int(getattr(it, "x"))), e7_to_deg(int(getattr(it, "y")))
         if lat == 0 and lon == 0:
             continue
         ll.append((lat, lon))

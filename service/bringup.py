@@ -28,17 +28,15 @@ import logging
 import math
 import time
 
+from service.conventions import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL,
+                                 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, deg_to_e7, e7_to_deg)
+from service.geodesy import offset_latlon
 from service.planning.mission import MissionItemInt
 
 __all__ = ["get_airborne", "takeoff_items", "BringupError"]
 
 log = logging.getLogger(__name__)
 
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_LOITER_UNLIM = 17
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_FRAME_GLOBAL = 0
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 #: takeoff pitch, deg (NAV_TAKEOFF param1; ArduPlane's autotest uses 15)
 TAKEOFF_PITCH_DEG = 15.0
 #: where the takeoff item and the loiter are put ahead of the vehicle, m
@@ -54,9 +52,6 @@ UPLOAD_RETRY_S = 1.0
 #: wall s allowed for the whole bring-up (boot refusals last 20-25 s of sim
 #: time, i.e. less wall time at a speedup)
 DEFAULT_TIMEOUT_S = 180.0
-#: a degree of latitude, m (for placing the takeoff point; the planner's
-#: geodesy is pymap3d, this needs only a point some 300 m ahead)
-M_PER_DEG_LAT = 111_320.0
 
 
 class BringupError(RuntimeError):
@@ -73,13 +68,12 @@ def takeoff_items(lat: float, lon: float, alt_amsl: float, heading_ned_rad: floa
     """
     dn = TAKEOFF_AHEAD_M * math.cos(heading_ned_rad)
     de = TAKEOFF_AHEAD_M * math.sin(heading_ned_rad)
-    tlat = lat + dn / M_PER_DEG_LAT
-    tlon = lon + de / (M_PER_DEG_LAT * max(0.01, math.cos(math.radians(lat))))
-    x, y = int(round(tlat * 1e7)), int(round(tlon * 1e7))
+    tlat, tlon = offset_latlon(lat, lon, de, dn)
+    x, y = deg_to_e7(tlat), deg_to_e7(tlon)
     items = []
     if home_item:
         items.append(MissionItemInt(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
-                                    int(round(lat * 1e7)), int(round(lon * 1e7)), float(alt_amsl)))
+                                    deg_to_e7(lat), deg_to_e7(lon), float(alt_amsl)))
     items.append(MissionItemInt(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_TAKEOFF, 0, 1,
                                 TAKEOFF_PITCH_DEG, 0.0, 0.0, math.nan, x, y, float(altitude)))
     items.append(MissionItemInt(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_LOITER_UNLIM, 0, 1,
@@ -159,7 +153,7 @@ async def get_airborne(link, client, altitude: float, *, intake=None, event=None
             if not await set_param(link, "MIS_TKO_LAND_REQ", 0, family):
                 log.warning("could not set MIS_TKO_LAND_REQ=0; PX4 may refuse the missions")
         g = latest.gpi
-        items = takeoff_items(g.lat * 1e-7, g.lon * 1e-7, g.alt * 1e-3, latest.att.yaw, altitude,
+        items = takeoff_items(e7_to_deg(g.lat), e7_to_deg(g.lon), g.alt * 1e-3, latest.att.yaw, altitude,
                               client.home_item)
         while True:
             report["upload_attempts"] += 1

@@ -359,15 +359,11 @@ class _Progress:
 # ----------------------------------------------------------------------------
 
 def _to_world_enu(xy, from_origin, world_origin):
-    """ENU m about ``from_origin`` -> ENU m about ``world_origin`` (through WGS84, pymap3d)."""
-    import pymap3d
+    """ENU m about ``from_origin`` -> ENU m about ``world_origin`` (through WGS84)."""
+    from service.geodesy import enu_between
 
     xy = np.asarray(xy, float).reshape(-1, 2)
-    if not len(xy):
-        return xy
-    lat, lon, h = pymap3d.enu2geodetic(xy[:, 0], xy[:, 1], np.zeros(len(xy)), *from_origin)
-    e, n, _ = pymap3d.geodetic2enu(lat, lon, h, *world_origin)
-    return np.column_stack([e, n])
+    return xy if not len(xy) else enu_between(xy, from_origin, world_origin)
 
 
 def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float = WAYPOINT_REACHED_M,
@@ -507,13 +503,12 @@ def _jsonable(d):
 
 
 def _write_plan(path: Path, svc) -> None:
-    from mapping.mapio import atomic_write_text
     from service import planning
 
     if not svc.last_items:
         return
     fences = [np.asarray(r) for r in svc.last_fences]
-    atomic_write_text(path, planning.plan_json(svc.last_items, svc.est.origin, fences))
+    planning.write_plan(path, svc.last_items, svc.est.origin, fences)
 
 
 def _plot(path: Path, doc, rows, world, truth_xy) -> None:

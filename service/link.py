@@ -25,23 +25,13 @@ import asyncio
 import collections
 import dataclasses
 import logging
-import os
 import select
 import threading
 import time
 from typing import Callable
 
-os.environ.setdefault("MAVLINK20", "1")  # STATUSTEXT and MISSION_*_INT need MAVLink 2 framing
-
-from pymavlink import mavutil  # noqa: E402
-
-if getattr(mavutil.mavlink, "WIRE_PROTOCOL_VERSION", "2.0") != "2.0":
-    # pymavlink was imported before this module (and so before MAVLINK20 was
-    # set): its dialect speaks MAVLink 1 and cannot decode an autopilot's
-    # MAVLink 2 frames (COMMAND_ACK's target fields, MISSION_ITEM_INT)
-    mavutil.set_dialect(mavutil.current_dialect)
-
-from service.errors import CliError  # noqa: E402
+from service.conventions import use_mavlink2
+from service.errors import CliError
 
 __all__ = ["MavLink", "LinkStats", "AutopilotInfo", "open_transport", "check_url",
            "TELEMETRY_TYPES", "MAV_AUTOPILOT_ARDUPILOTMEGA", "MAV_AUTOPILOT_PX4"]
@@ -167,6 +157,7 @@ def open_transport(url: str, source_system: int = SOURCE_SYSTEM,
         kwargs["baud"] = int(baud)
     if url.startswith(_STREAM_PREFIXES):
         dev = url
+    mavutil = use_mavlink2()
     conn = mavutil.mavlink_connection(dev, **kwargs)
     conn.mav.robust_parsing = True
     return conn

@@ -20,6 +20,7 @@ import asyncio
 import logging
 import math
 
+from service.conventions import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, NAV_COMMANDS, e7_to_deg
 from service.link import MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4, AutopilotInfo
 from service.planning.mission import MissionItemInt
 
@@ -28,16 +29,6 @@ __all__ = ["MissionClient", "RawItem", "mode_name", "mode_number", "route_from_i
 
 log = logging.getLogger(__name__)
 
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_LOITER_UNLIM = 17
-MAV_CMD_NAV_LOITER_TURNS = 18
-MAV_CMD_NAV_LOITER_TIME = 19
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_NAV_LOITER_TO_ALT = 31
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
-#: commands whose x/y are a place the vehicle flies to (the route)
-NAV_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS,
-                          MAV_CMD_NAV_LOITER_TIME, MAV_CMD_NAV_LOITER_TO_ALT})
 
 #: a mission upload that failed in the protocol is sent again this often, after
 #: this long (wall s: the autopilot's final MISSION_ACK repeats pass first)
@@ -122,7 +113,7 @@ def route_from_items(items, autopilot: int) -> list[tuple[float, float, float]]:
     out = []
     for it in list(items)[start:]:
         if int(it.command) in NAV_COMMANDS and (it.x or it.y):
-            out.append((it.x * 1e-7, it.y * 1e-7, float(it.z)))
+            out.append((e7_to_deg(it.x), e7_to_deg(it.y), float(it.z)))
     return out
 
 

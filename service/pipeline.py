@@ -23,8 +23,8 @@ import math
 from collections import Counter
 
 import numpy as np
-import pymap3d
 
+from service.geodesy import enu_to_latlon, geodetic_to_enu
 from service.navigation.ekf import EkfConfig, GpsEkf
 from service.navigation.samples import (
     AttitudeSample,
@@ -97,7 +97,7 @@ class Pipeline:
         self.trajectory_interval = float(trajectory_interval)
         self.map = None
         if mapping:
-            from mapping import MapConfig, ObstacleMap
+            from mapping import ObstacleMap
 
             self.map = ObstacleMap(config=map_config if map_config is not None else service_map_config())
         self.counters: Counter = Counter()
@@ -170,7 +170,7 @@ class Pipeline:
                 return out
             self.origin = (s.lat, s.lon, s.alt)
             out.append({"t": s.t, "kind": "origin_set", "lat": s.lat, "lon": s.lon, "alt": s.alt})
-        e, n, _ = pymap3d.geodetic2enu(s.lat, s.lon, s.alt, *self.origin)
+        e, n, _ = geodetic_to_enu(s.lat, s.lon, s.alt, self.origin)
         vel = None
         if math.isfinite(s.speed) and math.isfinite(s.course):
             vel = (s.speed * math.cos(s.course), s.speed * math.sin(s.course))
@@ -254,7 +254,7 @@ class Pipeline:
             return {"t": None, "lat": None, "lon": None, "x": None, "y": None, "heading": None,
                     "vx": None, "vy": None, "sigma_x": None, "sigma_y": None, "bound_m": None,
                     "initialized": False}
-        lat, lon, _ = pymap3d.enu2geodetic(p.x, p.y, 0.0, *self.origin)
+        (lat, lon), = enu_to_latlon([[p.x, p.y]], self.origin)
         st = self.ekf.status()
         return {
             "t": p.t, "lat": float(lat), "lon": float(lon), "x": p.x, "y": p.y,
@@ -281,9 +281,8 @@ class Pipeline:
         if not self._rows or self.origin is None:
             return []
         a = self.trajectory_arrays
-        lat, lon, _ = pymap3d.enu2geodetic(a["x"], a["y"], np.zeros_like(a["x"]), *self.origin)
-        return [tuple(r) for r in zip(a["t"].tolist(), np.atleast_1d(lat).tolist(),
-                                      np.atleast_1d(lon).tolist(), a["x"].tolist(), a["y"].tolist(),
+        ll = enu_to_latlon(np.column_stack([a["x"], a["y"]]), self.origin)
+        return [tuple(r) for r in zip(a["t"].tolist(), ll[:, 0].tolist(), ll[:, 1].tolist(), a["x"].tolist(), a["y"].tolist(),
                                       a["heading"].tolist(), a["sigma_x"].tolist(),
                                       a["sigma_y"].tolist())]
 

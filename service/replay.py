@@ -26,7 +26,6 @@ import csv
 import io
 import json
 import math
-import os
 import struct
 import sys
 import time
@@ -297,8 +296,9 @@ def _stamp(data, ofs) -> float:
 
 def _read_log_mavutil(path: Path, sink, progress=None) -> DecodeReport:
     """``read_log`` through mavutil's byte-stream parser (the reference reader)."""
-    from pymavlink import mavutil
+    from service.conventions import use_mavlink2
 
+    mavutil = use_mavlink2()
     path = Path(path)
     rep = DecodeReport(str(path), file_bytes=path.stat().st_size)
     t0 = time.perf_counter()

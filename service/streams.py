@@ -27,7 +27,7 @@ import logging
 import math
 import struct
 
-from service.link import MAV_AUTOPILOT_PX4
+from service.conventions import MAV_CMD_SET_MESSAGE_INTERVAL
 
 __all__ = ["request_streams", "keep_streams", "prepare_telemetry", "wanted_streams", "get_param",
            "get_params", "set_param", "gps_latency",
@@ -35,7 +35,6 @@ __all__ = ["request_streams", "keep_streams", "prepare_telemetry", "wanted_strea
 
 log = logging.getLogger(__name__)
 
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 0, 2, 3, 4
 #: MAVLink message ids of what is asked for
 MSG_IDS = {"HEARTBEAT": 0, "SYSTEM_TIME": 2, "GPS_RAW_INT": 24, "RAW_IMU": 27, "ATTITUDE": 30,

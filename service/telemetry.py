@@ -1,8 +1,9 @@
 """MAVLink message -> telemetry sample: the inbound link boundary.
 
-Every MAVLink convention (NED, yaw clockwise from north, lat/lon in 1e7
-degrees, cm, mm, milli-g, milli-rad/s, UINT16_MAX "unknown") is converted
-here and nowhere else; what leaves is a sample of
+Every MAVLink message the service reads is converted here (NED, yaw
+clockwise from north, lat/lon in 1e7 degrees, cm, mm, milli-g,
+milli-rad/s, UINT16_MAX "unknown"), with the enums, scalings and heading
+conversions of ``service.conventions``; what leaves is a sample of
 ``service.navigation.samples`` in SI units and ENU angles.
 
 Time: every sample's ``t`` is the message's own timestamp (``time_usec`` or
@@ -45,6 +46,8 @@ from collections import Counter
 
 import numpy as np
 
+from service.conventions import (MAV_FRAME_BODY_FRD, MAV_FRAME_GLOBAL, MAV_FRAME_LOCAL_NED, cdeg_heading_to_enu,
+                                 e7_to_deg, yaw_ned_to_enu)
 from service.navigation.samples import (
     AttitudeSample,
     GlobalPositionSample,
@@ -87,10 +90,6 @@ DEFAULT_H_ACC_M = 5.0
 DEFAULT_VEL_ACC_MS = 0.5
 UINT16_MAX = 65535
 UINT8_MAX = 255
-#: MAV_FRAME values of OBSTACLE_DISTANCE
-MAV_FRAME_GLOBAL = 0
-MAV_FRAME_LOCAL_NED = 1
-MAV_FRAME_BODY_FRD = 12
 #: MAV_AUTOPILOT_INVALID: a heartbeat from a GCS/companion, not an autopilot
 MAV_AUTOPILOT_INVALID = 8
 #: MAV_SENSOR_ORIENTATION 0..7: yaw 0, 45, ..., 315 deg (clockwise from forward)
@@ -323,9 +322,7 @@ class TelemetryDecoder:
         if abs(r) > math.pi + 1e-3 or abs(p) > math.pi / 2 + 1e-3 or abs(y) > 2 * math.pi + 1e-3:
             self.counters[mtype + ":absurd"] += 1
             return None
-        # NED yaw (clockwise from north) -> ENU (counter-clockwise from east)
-        yaw = math.remainder(math.pi / 2 - y, 2 * math.pi)
-        return AttitudeSample(t, r, p, yaw)
+        return AttitudeSample(t, r, p, yaw_ned_to_enu(y))
 
     # -- GPS ------------------------------------------------------------
     def _gps_raw_int(self, m, mtype):
@@ -344,7 +341,7 @@ class TelemetryDecoder:
             t = self._usec_time(mtype, m.time_usec)
         if t is None:
             return None
-        lat, lon = m.lat * 1e-7, m.lon * 1e-7
+        lat, lon = e7_to_deg(m.lat), e7_to_deg(m.lon)
         alt = m.alt * 1e-3
         if fix >= 3 and (abs(lat) > 90.0 or abs(lon) > 180.0 or (m.lat == 0 and m.lon == 0)):
             self.counters[mtype + ":absurd"] += 1
@@ -359,8 +356,7 @@ class TelemetryDecoder:
         vel_acc_mm = getattr(m, "vel_acc", 0)
         v_acc = vel_acc_mm * 1e-3 if vel_acc_mm else DEFAULT_VEL_ACC_MS
         speed = m.vel * 1e-2 if m.vel != UINT16_MAX else math.nan
-        course = (math.remainder(math.pi / 2 - math.radians(m.cog * 1e-2), 2 * math.pi)
-                  if m.cog != UINT16_MAX else math.nan)
+        course = cdeg_heading_to_enu(m.cog) if m.cog != UINT16_MAX else math.nan
         if fix >= 3 and (h_acc > MAX_GPS_ACC_M or (speed == speed and speed > MAX_GPS_SPEED_MS)):
             self.counters[mtype + ":absurd"] += 1
             return None
@@ -374,12 +370,11 @@ class TelemetryDecoder:
         t = self._time(mtype, m.time_boot_ms * 1e-3)
         if t is None:
             return None
-        lat, lon = m.lat * 1e-7, m.lon * 1e-7
+        lat, lon = e7_to_deg(m.lat), e7_to_deg(m.lon)
         if abs(lat) > 90.0 or abs(lon) > 180.0:
             self.counters[mtype + ":absurd"] += 1
             return None
-        hdg = (math.remainder(math.pi / 2 - math.radians(m.hdg * 1e-2), 2 * math.pi)
-               if m.hdg != UINT16_MAX else math.nan)
+        hdg = cdeg_heading_to_enu(m.hdg) if m.hdg != UINT16_MAX else math.nan
         return GlobalPositionSample(t, lat, lon, m.alt * 1e-3, m.relative_alt * 1e-3,
                                     m.vy * 1e-2, m.vx * 1e-2, -m.vz * 1e-2, hdg)
 

@@ -26,7 +26,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl_stub.endpoints import EndpointHost, Link, open_endpoint, parse_url
+from sitl_stub.endpoints import EndpointHost, open_endpoint, parse_url
 from sitl_stub.faults import FaultState
 from sitl_stub.sensors import Laser
 from sitl_stub.sim import DEFAULT_ENDPOINTS, TRUTH_RATE_HZ

@@ -7,6 +7,12 @@ import time
 
 import pytest
 
+from service.conventions import use_mavlink2
+
+# the tests' own pymavlink clients speak MAVLink 2, as the service does: set
+# up once, here, before any test module imports mavutil
+use_mavlink2()
+
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     """An ephemeral port on 127.0.0.1 that was free a moment ago."""

@@ -4,6 +4,7 @@ poses: no MAVLink, no subprocess, no sleeps. Planning runs inline (solve)."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from service.guidance import (CommandAction, DoneMode, EventAction, Guidance, Gu
                               PlanResult, RejoinMode, RouteMode, UploadAction, gate, solve)
 from service.guidance.core import _nearest_on, _walk
 from service.guidance.track import flown_path
+from service.guidance.types import Loiter
 
 CFG = GuidanceConfig(turn_radius=40.0, margin=20.0, standoff=50.0, laser_range=120.0)
 ROUTE = np.array([[0.0, 800.0], [600.0, 800.0]])
@@ -407,3 +409,22 @@ def test_a_geofence_transfer_waits_until_guidance_is_quiet():
     assert g.quiet(obs(1.0, obstacles=[far]), 2.0)            # 36 m + the horizon do not
     g.pending = object()
     assert not g.quiet(o, 2.0)                                # a plan is out
+
+
+def test_an_evasion_that_keeps_the_margin_is_not_evaded_again():
+    """The guard reacts at margin + pad on a route, but an evasion loiter that
+    keeps the gate's margin is left alone for the mode's plan: otherwise each
+    new one that only just keeps it is replaced as soon as it lands."""
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    # an obstacle 30 m beside a loiter circle (the predicted track swings out a few m
+    # on entering it): inside margin + pad, outside the margin
+    lo = Loiter((34.0, 220.0), 34.0, True)          # tangent to the heading at (0, 220), turning right
+    g.flown = MissionPlan(points=np.array([[0.0, 220.0]]), loiter=lo, kind="hold", reason="evade")
+    ob = obst(1, circle(34.0 + 34.0 + 30.0 + 30.0, 220.0, 30.0), closed=True, bound=0.0)
+    o = obs(10.0, pose=(0.0, 200.0, math.pi / 2), obstacles=[ob])
+    assert "evade" not in kinds(g.tick(o))
+    # the same circle flown as a route would be evaded
+    g.flown = replace(g.flown, kind="route", reason="start")
+    g._last_guard = -math.inf
+    assert "evade" in kinds(g.tick(o))

@@ -18,12 +18,7 @@ import math
 import numpy as np
 import pytest
 
-from mapping.mapio import atomic_write_text
-from service.planning import mission_items, plan_document, plan_json, read_plan
-
-
-def write_plan(path, items, origin, fences=(), **kw):
-    atomic_write_text(path, plan_json(items, origin, fences, **kw))
+from service.planning import mission_items, plan_document, read_plan, write_plan
 
 ORIGIN = (51.6044, -1.6375, 100.0)
 

@@ -16,8 +16,11 @@ ALLOWED = {
     "mapping": ("mapping",),
     "sitl_stub": ("sitl_stub",),
     "service.navigation": ("service.navigation",),
-    "service.planning": ("service.planning",),
+    "service.planning": ("service.planning", "service.conventions", "service.geodesy"),
     "service.guidance": ("service.guidance", "service.planning"),
+    # leaves: the MAVLink conventions, the geodesy
+    "service.conventions": ("service.conventions",),
+    "service.geodesy": ("service.geodesy",),
 }
 PROJECT = ("mapping", "sitl_stub", "service")
 

@@ -55,6 +55,9 @@ EVADE_LATENCY_FACTOR = 2.0
 UNSEEN_CAP_FRACTION = 0.5
 #: orbit plans with no safe entry tried (from a hold loiter between) before giving up
 ORBIT_TRIES = 3
+#: at most this many obstacles orbited together (their hull): the suite's
+#: worlds have up to 5, and a cluster of 5 with 3 in one lap left 4 open
+JOINT_MAX = 5
 #: a hold's reason while it waits to try an orbit's entry again
 ORBIT_RETRY = "orbit retry: "
 #: a plan's start this close (m) to the flown path was projected along it
@@ -319,7 +322,13 @@ class Guidance:
         ahead is clear."""
         horizon = self._evade_horizon(obs)
         remaining = self._remaining(obs)
-        ahead = first_conflict(remaining, obs.obstacles, self.cfg.margin + GUARD_PAD_M)
+        # an evasion loiter is left to the mode's plan while it keeps the gate's
+        # margin: against margin + pad, each one that only just kept the margin
+        # was evaded in turn as soon as it landed (seed 1: four in 8 s, each
+        # costing 1.5-2.5 sim s of flying on)
+        evading = self.flown is not None and self.flown.reason == "evade"
+        need = self.cfg.margin if evading else self.cfg.margin + GUARD_PAD_M
+        ahead = first_conflict(remaining, obs.obstacles, need)
         if ahead > horizon:
             return []
         from service.planning.avoid import NoSafePath
@@ -706,7 +715,7 @@ class Guidance:
                              "details": result.details}, "splinegon: no safe path", SEV_WARNING)]
         if req.kind == "orbit":
             nb = result.details.get("neighbour_id")
-            if nb is not None and int(nb) not in req.targets and len(req.targets) < 3:
+            if nb is not None and int(nb) not in req.targets and len(req.targets) < JOINT_MAX:
                 targets = tuple(req.targets) + (int(nb),)
                 acts.append(EventAction({"kind": "orbit_joint", "obstacle_ids": list(targets)}))
                 return acts + self._request(obs, "orbit", "joint", targets=targets)

@@ -20,6 +20,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from service.conventions import (MAV_CMD_DO_JUMP, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_TAKEOFF,
+                                 MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT,
+                                 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_FRAME_MISSION, MAV_MISSION_TYPE_MISSION,
+                                 deg_to_e7, e7_to_deg, loiter_param3)
+from service.geodesy import enu_to_latlon
+
 __all__ = [
     "SampledMission",
     "sample_route",
@@ -37,16 +43,6 @@ __all__ = [
     "DEFAULT_ACCEPTANCE_RADIUS",
 ]
 
-# MAVLink enum values (common.xml)
-MAV_FRAME_GLOBAL = 0
-MAV_FRAME_GLOBAL_INT = 5
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_NAV_LOITER_UNLIM = 17
-MAV_CMD_DO_JUMP = 177
-MAV_FRAME_MISSION = 2
-MAV_MISSION_TYPE_MISSION = 0
 
 #: default largest chord sagitta (m) when cutting arcs into items
 DEFAULT_SAGITTA_TOL = 2.0
@@ -244,22 +240,12 @@ class MissionItemInt:
     @property
     def lat(self) -> float:
         """Latitude, degrees."""
-        return self.x / 1e7
+        return e7_to_deg(self.x)
 
     @property
     def lon(self) -> float:
         """Longitude, degrees."""
-        return self.y / 1e7
-
-
-def enu_to_latlon_deg(points_enu, origin):
-    import pymap3d
-
-    lat0, lon0, alt0 = (float(v) for v in origin)
-    e = np.asarray(points_enu, float)[:, 0]
-    n = np.asarray(points_enu, float)[:, 1]
-    lat, lon, _ = pymap3d.enu2geodetic(e, n, np.zeros_like(e), lat0, lon0, alt0)
-    return np.asarray(lat, float), np.asarray(lon, float)
+        return e7_to_deg(self.y)
 
 
 def check_origin(origin):
@@ -311,16 +297,17 @@ def mission_items(points_enu, origin, altitude: float,
     if home is not None:
         hlat, hlon, halt = check_origin(home)
         items.append(MissionItemInt(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
-                                    int(round(hlat * 1e7)), int(round(hlon * 1e7)), float(halt)))
-    lat, lon = enu_to_latlon_deg(pts, origin) if len(pts) else (np.zeros(0), np.zeros(0))
+                                    deg_to_e7(hlat), deg_to_e7(hlon), float(halt)))
+    ll = enu_to_latlon(pts, check_origin(origin)) if len(pts) else np.zeros((0, 2))
+    lat, lon = ll[:, 0], ll[:, 1]
     if takeoff_altitude is not None:
-        x0 = int(round(lat[0] * 1e7)) if len(pts) else 0
-        y0 = int(round(lon[0] * 1e7)) if len(pts) else 0
+        x0 = deg_to_e7(lat[0]) if len(pts) else 0
+        y0 = deg_to_e7(lon[0]) if len(pts) else 0
         items.append(MissionItemInt(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_TAKEOFF, 0, 1,
                                     0.0, 0.0, 0.0, 0.0, x0, y0, float(takeoff_altitude)))
     for la, lo in zip(lat, lon):
         items.append(MissionItemInt(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_WAYPOINT, 0, 1,
-                                    0.0, acc, 0.0, 0.0, int(round(la * 1e7)), int(round(lo * 1e7)), alt))
+                                    0.0, acc, 0.0, 0.0, deg_to_e7(la), deg_to_e7(lo), alt))
     if items:
         items[0].current = 1
     return items
@@ -337,10 +324,8 @@ def loiter_unlim(seq: int, lat: float, lon: float, altitude: float, radius: floa
     """MAV_CMD_NAV_LOITER_UNLIM item ``seq`` about (lat, lon) degrees at ``altitude``
     m relative to home; ``radius`` m; param3's sign is the sense (ArduPilot and
     PX4: positive clockwise)."""
-    r = abs(float(radius))
     return MissionItemInt(int(seq), MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_CMD_NAV_LOITER_UNLIM, 0, 1, 0.0, 0.0,
-                          r if clockwise else -r, 0.0, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                          float(altitude))
+                          loiter_param3(radius, clockwise), 0.0, deg_to_e7(lat), deg_to_e7(lon), float(altitude))
 
 
 def items_as_dicts(items) -> list[dict]:
@@ -348,8 +333,8 @@ def items_as_dicts(items) -> list[dict]:
     out = []
     for it in items:
         d = asdict(it)
-        d["lat"] = it.x / 1e7
-        d["lon"] = it.y / 1e7
+        d["lat"] = e7_to_deg(it.x)
+        d["lon"] = e7_to_deg(it.y)
         d["alt"] = it.z
         out.append(d)
     return out

@@ -23,13 +23,17 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from .mission import (MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT,
-                      MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionItemInt, check_origin, enu_to_latlon_deg)
+from service.conventions import deg_to_e7, e7_to_deg
+from service.geodesy import enu_to_latlon, latlon_to_enu
 
-__all__ = ["Plan", "plan_json", "read_plan", "plan_document", "parse_plan",
+from .mission import (MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT,
+                      MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionItemInt, check_origin)
+
+__all__ = ["Plan", "plan_json", "write_plan", "read_plan", "plan_document", "parse_plan",
            "MAV_AUTOPILOT_ARDUPILOTMEGA", "MAV_AUTOPILOT_PX4", "MAV_TYPE_FIXED_WING"]
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -74,7 +78,7 @@ class Plan:
             if self.home is None:
                 raise ValueError("plan has no plannedHomePosition to make item 0 from")
             out.append(MissionItemInt(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
-                                      int(round(self.home[0] * 1e7)), int(round(self.home[1] * 1e7)),
+                                      deg_to_e7(self.home[0]), deg_to_e7(self.home[1]),
                                       float(self.home[2])))
         for it in self.items:
             out.append(replace(it, seq=len(out), current=0))
@@ -84,27 +88,18 @@ class Plan:
 
     def waypoints_enu(self, origin) -> np.ndarray:
         """(N, 2) ENU m about ``origin`` of the NAV_WAYPOINT items (the route)."""
-        import pymap3d
-
-        lat0, lon0, alt0 = check_origin(origin)
+        origin = check_origin(origin)
         wps = [it for it in self.items if it.command == MAV_CMD_NAV_WAYPOINT]
         if not wps:
             return np.zeros((0, 2))
-        lat = np.array([it.x / 1e7 for it in wps])
-        lon = np.array([it.y / 1e7 for it in wps])
-        e, n, _ = pymap3d.geodetic2enu(lat, lon, np.full(len(lat), alt0), lat0, lon0, alt0)
-        return np.column_stack([e, n])
+        return latlon_to_enu([(e7_to_deg(it.x), e7_to_deg(it.y)) for it in wps], origin)
 
     def fences_enu(self, origin) -> list[np.ndarray]:
         """Exclusion polygons as (K, 2) ENU m arrays about ``origin``."""
-        import pymap3d
-
-        lat0, lon0, alt0 = check_origin(origin)
+        origin = check_origin(origin)
         out = []
         for poly in self.fences:
-            p = np.asarray(poly, float)
-            e, n, _ = pymap3d.geodetic2enu(p[:, 0], p[:, 1], np.full(len(p), alt0), lat0, lon0, alt0)
-            out.append(np.column_stack([e, n]))
+            out.append(latlon_to_enu(poly, origin))
         return out
 
 
@@ -129,7 +124,7 @@ def plan_document(items, origin, fences=(), home=None, cruise_speed: float = 18.
     lat0, lon0, alt0 = check_origin(origin)
     items = list(items)
     if home is None and items and items[0].seq == 0 and items[0].frame == MAV_FRAME_GLOBAL:
-        home = (items[0].x / 1e7, items[0].y / 1e7, items[0].z)
+        home = (e7_to_deg(items[0].x), e7_to_deg(items[0].y), items[0].z)
         items = items[1:]
     if home is None:
         home = (lat0, lon0, alt0)
@@ -139,7 +134,7 @@ def plan_document(items, origin, fences=(), home=None, cruise_speed: float = 18.
         if it.frame not in _INT_TO_QGC and it.frame != MAV_FRAME_GLOBAL:
             raise ValueError(f"item {it.seq}: frame {it.frame} has no QGC equivalent")
         qf = _INT_TO_QGC.get(it.frame, 0)
-        lat, lon = it.x / 1e7, it.y / 1e7
+        lat, lon = e7_to_deg(it.x), e7_to_deg(it.y)
         out_items.append({
             "AMSLAltAboveTerrain": None,
             "Altitude": float(it.z),
@@ -156,7 +151,8 @@ def plan_document(items, origin, fences=(), home=None, cruise_speed: float = 18.
         r = np.asarray(ring, float)
         if r.ndim != 2 or r.shape[1] != 2 or len(r) < 3:
             raise ValueError("each fence must be an (K, 2) ENU ring with K >= 3")
-        lat, lon = enu_to_latlon_deg(r, (lat0, lon0, alt0))
+        ll = enu_to_latlon(r, (lat0, lon0, alt0))
+        lat, lon = ll[:, 0], ll[:, 1]
         polys.append({"inclusion": False, "polygon": [[float(a), float(b)] for a, b in zip(lat, lon)], "version": 1})
     for poly in fences_latlon:
         polys.append({"inclusion": False, "polygon": [[float(a), float(b)] for a, b in poly], "version": 1})
@@ -180,9 +176,19 @@ def plan_document(items, origin, fences=(), home=None, cruise_speed: float = 18.
 
 
 def plan_json(items, origin, fences=(), **kw) -> str:
-    """The text of a QGroundControl ``.plan`` file (arguments as
-    plan_document); the shell writes it atomically."""
+    """The text of a QGroundControl ``.plan`` file (arguments as plan_document:
+    MAVLink items, ``fences`` keep-out rings in ENU m about ``origin``)."""
     return json.dumps(plan_document(items, origin, fences, **kw), indent=4, allow_nan=False)
+
+
+def write_plan(path, items, origin, fences=(), **kw) -> None:
+    """Write a QGroundControl ``.plan`` file atomically: a temporary file
+    beside it, then a rename over it (arguments as plan_document: MAVLink
+    items, keep-out rings in ENU m)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(plan_json(items, origin, fences, **kw), encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def _need(obj, key, kind, where):
@@ -269,7 +275,7 @@ def parse_plan(doc, where: str = "plan") -> Plan:
         items.append(MissionItemInt(
             seq=k, frame=_QGC_TO_INT[frame], command=cmd, current=1 if k == 0 else 0,
             autocontinue=int(auto), param1=vals[0], param2=vals[1], param3=vals[2], param4=vals[3],
-            x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=0.0 if math.isnan(alt) else alt))
+            x=deg_to_e7(lat), y=deg_to_e7(lon), z=0.0 if math.isnan(alt) else alt))
     fences, incl = [], []
     if "geoFence" in doc:
         gf = _need(doc, "geoFence", dict, where)
