@@ -117,7 +117,7 @@ def make_config(config_file: str | None = None, connect: list[str] | None = None
             multicast = None if config_file else (False if (connect or listen) else None)
         if multicast is not None:
             cfg.insert_json5("scouting/multicast/enabled", "true" if multicast else "false")
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - zenoh's ZError: a bad endpoint or config, said at the CLI
         raise CliError(f"zenoh endpoints {connect + listen}: {_one_line(exc)}") from None
     return cfg
 
@@ -133,7 +133,7 @@ def open_session(cfg):
 
     try:
         return zenoh.open(cfg)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - zenoh's ZError: no port, no router, said at the CLI
         raise CliError(f"cannot open zenoh session: {_one_line(exc)}") from None
 
 
@@ -197,12 +197,6 @@ class Bus:
         self._put("map", payload)
         return payload
 
-    def set_latest_map(self, doc) -> None:
-        """Answer ``get`` with ``doc`` without publishing it (a restored map)."""
-        payload = doc if isinstance(doc, bytes) else dumps(doc)
-        with self._lock:
-            self._latest_map = payload
-
     def publish_state(self, state: dict) -> None:
         self._put("state", dumps(state))
 
@@ -221,5 +215,5 @@ class Bus:
                 pass
         try:
             self.session.close()
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - zenoh's ZError: a session closed already
             pass

@@ -243,11 +243,6 @@ class MissionClient:
             for ring in polygons], circles=[])
         await self.geofence.upload_geofence(data)
 
-    async def download_fences(self) -> list[list[tuple[float, float]]]:
-        """Exclusion polygons on the autopilot, ``[(lat, lon), ...]`` rings, degrees."""
-        data = await self.geofence.download_geofence()
-        return [[(p.latitude_deg, p.longitude_deg) for p in poly.points] for poly in data.polygons]
-
     async def arm(self) -> None:
         await self.action.arm()
 
