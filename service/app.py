@@ -83,6 +83,24 @@ SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
 STATE_SCHEMA = "splinegon.state/1"
 
 
+#: how long the service waits at exit for a plan already running in the worker
+POOL_CLOSE_S = 20.0
+
+
+async def _close_pool(pool) -> None:
+    """Shut the planner's worker down and wait for its manager thread.
+
+    shutdown(wait=False) leaves the manager thread closing its wake-up pipe
+    while the interpreter's exit hook writes to it (CPython 3.11: "Exception
+    ignored in: <module 'threading'> ... OSError: [Errno 9] Bad file
+    descriptor" at exit, seen in a PX4 run); waiting for it closes that race.
+    A plan already running is let finish, up to POOL_CLOSE_S."""
+    try:
+        await asyncio.wait_for(asyncio.to_thread(pool.shutdown, True, cancel_futures=True), POOL_CLOSE_S)
+    except TimeoutError:
+        log.warning("the planner worker did not stop within %.0f s", POOL_CLOSE_S)
+
+
 @dataclasses.dataclass
 class ServiceConfig:
     """Everything ``serve`` needs. Distances m, times s (sim unless named wall)."""
@@ -403,7 +421,7 @@ class Service:
                 self.bus.close()
             if not warm.done():
                 warm.cancel()
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            await _close_pool(self._pool)
         return 0
 
     async def _initial_route(self) -> None:
