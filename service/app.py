@@ -25,6 +25,7 @@ planning runs in a worker process, and state files are written at most every
 from __future__ import annotations
 
 import asyncio
+import collections
 import copy
 import dataclasses
 import json
@@ -72,6 +73,8 @@ GUIDE_PERIOD_S = 0.2
 PLANNER_NICE = 10
 #: uploads whose phases the summary lists
 UPLOAD_LOG_MAX = 200
+#: scan ages kept for the timing summary (the newest)
+SCAN_AGE_KEEP = 20000
 #: environment variable naming a file for one JSON line per uploaded mission
 TRACE_ENV = "SPLINEGON_TRACE"
 #: ring spacing (m) of the obstacles guidance plans against
@@ -219,7 +222,9 @@ class Service:
         self._guide_now = False      # tick at once (an obstacle found or closed)
         #: (wall s, sim s) each planning job and each upload took: at a speedup
         #: the sim s are what guidance must lead the vehicle by
-        self.timings: dict = {"plan": [], "upload": [], "transfer": [], "scan_age": []}
+        #: (scan_age: the newest SCAN_AGE_KEEP only, one per scan would grow without bound in a long flight)
+        self.timings: dict = {"plan": [], "upload": [], "transfer": [],
+                              "scan_age": collections.deque(maxlen=SCAN_AGE_KEEP)}
         self.upload_log: list = []
         self._last_transfer_end = -math.inf
         self._fence_busy_s = 2.0 * FENCE_BUSY_MIN_S

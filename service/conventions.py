@@ -24,8 +24,8 @@ __all__ = [
     "MAV_CMD_NAV_WAYPOINT", "MAV_CMD_NAV_LOITER_UNLIM", "MAV_CMD_NAV_LOITER_TURNS", "MAV_CMD_NAV_LOITER_TIME",
     "MAV_CMD_NAV_TAKEOFF", "MAV_CMD_NAV_LOITER_TO_ALT", "MAV_CMD_DO_JUMP", "MAV_CMD_SET_MESSAGE_INTERVAL",
     "MAV_FRAME_GLOBAL", "MAV_FRAME_LOCAL_NED", "MAV_FRAME_MISSION", "MAV_FRAME_GLOBAL_INT",
-    "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT", "MAV_FRAME_BODY_FRD", "MAV_MISSION_TYPE_MISSION", "MAV_MISSION_TYPE_FENCE",
-    "NAV_COMMANDS", "deg_to_e7", "e7_to_deg", "yaw_ned_to_enu", "yaw_enu_to_ned", "cdeg_heading_to_enu",
+    "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT", "MAV_FRAME_BODY_FRD", "MAV_MISSION_TYPE_MISSION",
+    "NAV_COMMANDS", "deg_to_e7", "e7_to_deg", "yaw_ned_to_enu", "cdeg_heading_to_enu",
     "loiter_param3", "use_mavlink2",
 ]
 
@@ -46,7 +46,6 @@ MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = _mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 MAV_FRAME_BODY_FRD = _mav.MAV_FRAME_BODY_FRD
 
 MAV_MISSION_TYPE_MISSION = _mav.MAV_MISSION_TYPE_MISSION
-MAV_MISSION_TYPE_FENCE = _mav.MAV_MISSION_TYPE_FENCE
 
 #: commands whose x/y are a place the vehicle flies to (a route's points)
 NAV_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS,
@@ -71,11 +70,6 @@ def e7_to_deg(v):
 def yaw_ned_to_enu(yaw_ned: float) -> float:
     """A heading clockwise from north (rad) -> counter-clockwise from east (rad, -pi..pi)."""
     return math.remainder(math.pi / 2 - float(yaw_ned), 2 * math.pi)
-
-
-def yaw_enu_to_ned(yaw_enu: float) -> float:
-    """The inverse of :func:`yaw_ned_to_enu` (the same reflection)."""
-    return math.remainder(math.pi / 2 - float(yaw_enu), 2 * math.pi)
 
 
 def cdeg_heading_to_enu(cdeg: float) -> float:

@@ -392,9 +392,10 @@ class Guidance:
 
     def _escape(self, obs: Observation, start, held, remaining, lead: float):
         """The evasion to fly: of the hold loiter ``held`` (None: none) and the
-        circles tangent to the heading at ``start``, the one whose predicted
-        first lap scores best by :func:`signed_clearance` among those the gate
-        passes, else the best of all. (mission, its score, the flown path's
+        circles tangent to the heading at ``start`` (and further straight on),
+        scored by :func:`signed_clearance` over their first lap, the best of
+        the ESCAPE_GATED best whose predicted track the gate passes, else the
+        best of all. (mission, its score, the flown path's
         score, whether the gate passes it); None without candidates.
 
         Scored rather than first-found: a circle that only just keeps the
@@ -425,14 +426,12 @@ class Guidance:
             # drawing; the autopilot's predicted track (a few ms each, 20 of
             # them held the loop for 1.5 sim s at 10x) only for the hold loiter
             # and for the gate below
-            path = (_tangent_path(here, c) if "straight_m" in c.meta
+            path = (np.vstack([here[None, :], c.flown()]) if "straight_m" in c.meta
                     else flown_path(obs.pose, obs.speed, c, self.entry_row(c, obs.pose), self.track_model))
             lap = (speed * lead + float(c.meta.get("straight_m", 0.0))
                    + 2 * math.pi * (c.loiter.radius if c.loiter is not None else self.cfg.turn_radius))
             scored.append((signed_clearance(path, obs.obstacles, max(judged, lap), step=ESCAPE_STEP_M,
                                             polygons=polys), -i, c))
-        if not scored:
-            return None
         scored.sort(key=lambda t: t[:2], reverse=True)
         for sc, _i, c in scored[:ESCAPE_GATED]:
             path = flown_path(obs.pose, obs.speed, c, self.entry_row(c, obs.pose), self.track_model)
@@ -907,20 +906,6 @@ class Guidance:
                 acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
                                          "by_m": round(float(best[0]), 1)},
                                         f"splinegon: waypoint {i} moved", SEV_NOTICE))
-
-
-def _tangent_path(here, mission: MissionPlan, step: float = 3.0) -> np.ndarray:
-    """The drawn path (K, 2) of an escape: from ``here`` through the mission's
-    points, then once round its loiter from the last point (where the circle
-    is tangent to the heading), in the loiter's sense. ENU m."""
-    lo = mission.loiter
-    c = np.asarray(lo.center, float)
-    p = np.asarray(mission.points, float)[-1]
-    a0 = math.atan2(p[1] - c[1], p[0] - c[0])
-    n = max(24, int(math.ceil(2 * math.pi * lo.radius / step)))
-    a = a0 + (-1.0 if lo.clockwise else 1.0) * np.linspace(0.0, 2 * math.pi, n + 1)
-    lap = np.column_stack([c[0] + lo.radius * np.cos(a), c[1] + lo.radius * np.sin(a)])
-    return np.vstack([np.asarray(here, float)[None, :], np.asarray(mission.points, float), lap[1:]])
 
 
 def _nearest_on(path: np.ndarray, p) -> tuple[int, float, float]:

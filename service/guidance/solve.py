@@ -24,7 +24,7 @@ from service.planning.route import Route
 from .gate import ring_polygon
 from .types import Loiter, MissionPlan, PlanRequest, PlanResult
 
-__all__ = ["solve", "grown_rings", "loiter_gap", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter",
+__all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter",
            "escape_loiters", "HOLD_RADIUS_FACTOR"]
 
 #: loiter circles (route end, hold) have this many planning turn radii
@@ -182,13 +182,6 @@ def _orbit(req: PlanRequest) -> PlanResult:
                                                     reason=req.reason, targets=tuple(req.targets), meta=meta))
 
 
-def loiter_gap(lo: Loiter, rings) -> float:
-    """The least distance (m) from the flown circle to any ring, counting a ring
-    inside the circle as in the way (inf: no rings): the disc's distance from
-    each ring, its centre's less the radius."""
-    return float(_disc_gaps([lo.center], float(lo.radius), [ring_polygon(r) for r in rings if len(r) >= 3])[0])
-
-
 def _disc_gaps(centers, radius: float, polys) -> np.ndarray:
     """(K,) the distance (m) from each disc of ``radius`` about ``centers`` (K, 2)
     to the nearest polygon, negative when it reaches in; inf without polygons.
@@ -203,8 +196,10 @@ def _disc_gaps(centers, radius: float, polys) -> np.ndarray:
 
 
 def loiter_clear(lo: Loiter, rings, margin: float) -> bool:
-    """Whether the flown circle keeps ``margin`` from every ring (m)."""
-    return loiter_gap(lo, rings) >= margin
+    """Whether the flown circle keeps ``margin`` from every ring (m), a ring
+    inside the circle counting as in the way."""
+    polys = [ring_polygon(r) for r in rings if len(r) >= 3]
+    return bool(_disc_gaps([lo.center], float(lo.radius), polys)[0] >= margin)
 
 
 def end_loiter(points, rings, radius: float, margin: float) -> Loiter | None:
