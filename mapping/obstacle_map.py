@@ -23,22 +23,19 @@ varying navigation error writes into the bins (each holding the error of the
 moments it was seen); the track keeps one translation, its frame's, and is
 reported at its frame plus the estimated mean of the registered offsets,
 which leaves the navigation error averaged over the whole observation span.
-Measured on the issue's scenario (tests/test_obstacle_map.py): mean error
-0.40 -> 0.31 m.
 
 Data association (per scan): returns are split into clusters where
 consecutive returns (by bearing from the sensor) jump further than a gap that
 grows with range; a cluster within the gate of a known obstacle joins it (one
 touching two obstacles merges them, and so do two whose bin means came within
-the gate of each other: a 5-lobed star's lobes, seen apart across valleys no
-scan sees into, made two open tracks on all 4 flights tried, now one closed
-obstacle on 2 of them); any other cluster of enough returns starts
-a new obstacle, reported once ``confirm_scans`` scans have seen it (a stray
-return or a navigation glitch is not an obstacle; unconfirmed tracks are
-forgotten). Bins assume the boundary is star-shaped about the centre (true of
-the convex and mildly concave shapes tested: ellipse, superellipse, bean,
-peanut); a deeply folded boundary would need the batch
-:func:`mapping.fit_splinegon`, which detects folds.
+the gate of each other: pieces of one obstacle seen apart, a star's lobes
+across valleys no scan sees into, grow together); any other cluster of
+enough returns starts a new obstacle, reported once ``confirm_scans`` scans
+have seen it (a stray return or a navigation glitch is not an obstacle;
+unconfirmed tracks are forgotten). Bins assume the boundary is star-shaped
+about the centre (true of the convex and mildly concave shapes tested:
+ellipse, superellipse, bean, peanut); a deeply folded boundary would need
+the batch :func:`mapping.fit_splinegon`, which detects folds.
 
 ``bound_m`` (CONTRACT: the true boundary within it of the polyline along
 99 % of its length) on all but 1 - ``bound_confidence`` of flights. With
@@ -49,12 +46,11 @@ length bounds the error along the whole boundary: the bound is its Rayleigh
 quantile sqrt(-2 ln(1 - confidence)) times the root sum of that variance,
 what the registration itself left (its mean covariance), the laser noise
 left in the bin means and the fit residual. The data cannot reveal the
-translation's realized size, so per flight the bound is 1.4-22x the
-realized mean error (a flight whose average error happens to be near zero);
-against the mean over flights a translation bound at 99.5 % can be no
-tighter than 4.08x (4.35x with the plain mean's variance), measured 4.1-4.3
-(seeds 0-9) and 4.2-4.5 (seeds 10-39), covering 99 % of the length on all
-160 flights. Without registration the error left is a
+translation's realized size, so the bound follows its claimed sigma, not
+the draw: per flight it may be many times the realized mean error (a flight
+whose average error happens to be near zero), and against the mean over
+flights a translation bound at 99.5 % can be no tighter than 4.08x (4.35x
+with the plain mean's variance). Without registration the error left is a
 field along the boundary with one independent 2-D draw per correlation time
 of the span, k = 1 + span / correlation time, and the bound is its sup at
 ``bound_confidence``: sigma sqrt(2 ln(k / (1 - confidence))) (a union over k
@@ -65,11 +61,15 @@ the obstacle's size.
 Refit is lazy twice over: an obstacle's splinegon is due for a rebuild when it
 has gathered new data for ``refit_every`` scans, when its coverage grew
 markedly, or when it closes (``obstacle_updated`` is reported then); the fit
-itself (~3 ms) is done when the map is next read (``obstacles``, ``refit``),
-on the data as it is then. Association tests returns against the ring of bin
-means (never the splinegon), so the map does not depend on when it is read. A
-72-return ``add_scan`` then costs ~0.12 ms (replay: the map is read once, at
-the end); a reader after every scan adds the due fits (bench/bench_mapping.py).
+itself, most of the map's cost, is done when the map is next read
+(``obstacles``, ``refit``), on the data as it is then. Association tests
+returns against the ring of bin means (never the splinegon), so the map does
+not depend on when it is read. A replay, which reads the map once at the end,
+pays for one fit per obstacle; a reader after every scan pays for the fits
+that fell due.
+
+The figures behind the constants and choices here are in bench/RESULTS.md,
+"Mapping: measurements behind the constants".
 """
 
 from __future__ import annotations
@@ -80,8 +80,8 @@ import numpy as np
 
 from mapping.biarc import roll as _roll
 from mapping.splinegon import Splinegon
-from mapping.registration import (MAX_BIN_SIGMA_RATIO, RESET_AFTER_SCANS, RESET_SIGMAS, bin_normals,
-                                  placement_variance, update_offset)
+from mapping.registration import (HOLD_OUT, MAX_BIN_SIGMA_RATIO, MIN_SIGMA2, REFILL, Registration,
+                                  bin_normals, placement_variance)
 from mapping.vertices import DETAIL_FRACTION, fit_ring
 
 __all__ = ["MapConfig", "Obstacle", "MapEvent", "ObstacleMap"]
@@ -120,24 +120,16 @@ REBIN_MAX_STRETCH = 4.0
 #: when re-binned, pieces from old bins this many occupied bins apart along
 #: the old ring count as one run of it (one part of the boundary)
 REBIN_RUN = 2
-#: floor of a return's claimed variance (m^2) in its weight 1 / sigma^2
-MIN_SIGMA2 = 1e-4
-#: floats of a track's registration state: offset, covariance, time, and what
-#: places its frame (first offset and weight, last weight, interior sums,
-#: count, summed covariance), the span that placement averages, and the
-#: offsets' first and second moments
-REG_STATE_FLOATS = 2 + 4 + 1 + 2 + 1 + 1 + 2 + 1 + 1 + 4 + 1 + 1 + 1 + 1 + 2 + 3
 #: 1-sigma of a return about the map's bin means in registration, as a
 #: multiple of the laser's (the bin means and the tangents between them add some)
 REG_SIGMA_FACTOR = 1.5
 #: For any stationary navigation error, E[variance of the registered offsets
 #: about their mean] = sigma^2 - Var(their mean), and the model expects
-#: sigma^2 - placement_variance. Measured under the model (20 s error, 4
-#: shapes x 10 flights) the offsets varied 0.31-2.9 times that (median 0.86);
-#: under a constant bias -0.06-0, and 0.11-1.3 under a 60 s error. Below this
-#: ratio the map takes Var(mean) >= sigma^2 - variation / ratio (sigma^2 at
-#: none, the model's at this ratio): with the model alone a constant 0.5 m
-#: bias lost bound_m coverage on 4 of those 40 flights
+#: sigma^2 - placement_variance. Offsets that vary less than this ratio of
+#: that betray an error slower than modelled (at worst a constant bias, which
+#: the model alone under-claims): the map then takes Var(mean) >= sigma^2 -
+#: variation / ratio (sigma^2 at none, the model's at this ratio). Set just
+#: under what flights that follow the model show, far above what a bias shows
 SLOW_ERROR_RATIO = 0.3
 #: the fit residual's quantile, by length, that bound_m covers (the coverage asked)
 CORNER_QUANTILE = 0.99
@@ -256,8 +248,7 @@ class _Track:
         # the second layer: returns that fell in a bin holding another part of
         # the boundary (a ray from the centre that crosses it twice: a kidney's
         # hollow, a peanut's neck seen before the centre settled). Averaged into
-        # the bin they would pull its mean across the hollow (a kidney mapped
-        # 12 m off along its hollow, bound_m covering 79 %); kept apart they are
+        # the bin they would pull its mean across the hollow; kept apart they are
         # re-binned with the rest when the centre moves, join association, and
         # whatever no centre can represent enters bound_m (count, weight, two
         # weighted sums relative to the centre, sigma^2)
@@ -278,29 +269,9 @@ class _Track:
         self._ring = None            # cached samples(); None when the bins changed
         self._ring_r = None          # (ring, its bounding box) for association
         self._l2_version = 0         # bumped when the second layer changes
-        # registration (mapping.registration): the current scans' offset from
-        # the track's frame, its covariance, and the running mean that places
-        # the frame (the obstacle is reported at bins + offset(): the best linear
-        # unbiased estimate of the offsets' mean, see offset())
-        self.reg_d = np.zeros(2)
-        self.reg_P = np.zeros((2, 2))
-        self.reg_t = None
-        self.reg_first = np.zeros(2)
-        self.reg_first_w = 0.0
-        self.reg_last = np.zeros(2)
-        self.reg_last_w = 0.0
-        self.reg_sum = np.zeros(2)   # weighted sum of the offsets between the first and the last
-        self.reg_n = 0.0             # ... and of their weights
-        self.reg_count = 0
-        self.reg_rejects = 0         # consecutive scans that contradicted the map
-        self.reg_d_sigma = 0.0       # m: claimed 1-sigma of the scan that last set reg_d
-        self.reg_Psum = np.zeros((2, 2))
-        self.reg_span = 0.0          # s: the time those offsets average, see register()
-        # sums of the registered offsets and of their squares (xx, xy, yy): how
-        # much the navigation error varied while the obstacle was in view
-        self.reg_mc = 0
-        self.reg_m1 = np.zeros(2)
-        self.reg_m2 = np.zeros(3)
+        # the bins are in the track's frame; the obstacle is reported at bins
+        # + reg.offset() (mapping.registration)
+        self.reg = Registration()
 
     # -- bins --------------------------------------------------------------
     def bin_of(self, pts):
@@ -413,7 +384,7 @@ class _Track:
         if not sup.any():
             return 0.0
         n, w, sx, sy, _ = self.layer2[:, sup]
-        d = np.sort(sg.distance(self.center + self.offset() + np.stack([sx / w, sy / w], 1)))[::-1]
+        d = np.sort(sg.distance(self.center + self.reg.offset() + np.stack([sx / w, sy / w], 1)))[::-1]
         allowed = int(spare * max(int(np.count_nonzero(self.n)) + len(d), 1))
         return float(d[allowed]) if allowed < len(d) else 0.0
 
@@ -441,117 +412,25 @@ class _Track:
 
     def register(self, pts, sig, t, cfg: MapConfig):
         """The returns ``pts`` (K, 2) of one scan moved into the track's frame
-        by the offset registration estimates (ENU m); ``sig`` (K,) their claimed
-        1-sigma, ``t`` s the scan's time."""
+        by the offset registration estimates (ENU m), or None when the scan
+        contradicts the map and is kept out of it; ``sig`` (K,) m their
+        claimed 1-sigma, ``t`` s the scan's time."""
         s = float(np.sqrt(np.mean(sig * sig)))
-        dt = 0.0
-        if self.reg_t is not None:
-            dt = max(float(t) - self.reg_t, 0.0)
-            # Gauss-Markov prediction: the offset reverts towards the placement
-            # (the offsets' mean) with the claimed sigma as its spread. As a
-            # random walk it slid along faces the scans could not pin: a
-            # 240 m bean drifted 2.9 m and bound_m covered 88 % of it (with
-            # this: 100 %; the issue's four shapes unchanged, 4.14x)
-            a = float(np.exp(-dt / cfg.pos_corr_time_s))
-            m = self.offset()
-            self.reg_d = m + a * (self.reg_d - m)
-            self.reg_P = a * a * self.reg_P + (s * s * (1.0 - a * a)) * np.eye(2)
-        # the span the offsets' mean averages, as the continuous look with the
-        # same information (the BLUE's, 1 + sum tanh(dt / 2 tau)): dt while the
-        # track is in view, 2 tau (one more independent draw) for a gap much
-        # longer than tau, however long (t_last - t_first counted a revisit
-        # after 600 s as 30 draws: bound_m missed the truth on 10 of 16 flights);
-        # only time past the latest seen counts (a clock that steps back adds none)
-        seen = [x for x in (self.t_last, self.reg_t) if x is not None]
-        ds = max(float(t) - max(seen), 0.0) if seen else 0.0
-        self.reg_span += 2.0 * cfg.pos_corr_time_s * float(np.tanh(0.5 * ds / cfg.pos_corr_time_s))
-        self.reg_t = float(t)
+        dt = self.reg.predict(t, s, cfg.pos_corr_time_s, self.t_last)
         lim2 = (MAX_BIN_SIGMA_RATIO * s) ** 2
         usable = self.n <= lim2 * self.w          # the bins' harmonic-mean variance
         idx, nrm, res, bins = bin_normals(pts, self.center, self.n, self.w, self.sx, self.sy, usable=usable)
-        if len(idx):
-            sr = REG_SIGMA_FACTOR * max(cfg.laser_sigma_m, 0.01)
-            d, P, k = update_offset(self.reg_d, self.reg_P, nrm, res, sr)
-            if k < 0:
-                # the scan contradicts what the map holds: its returns are kept
-                # out of the bins (a glitch of a few scans leaves no trace) until
-                # RESET_AFTER_SCANS in a row say the same, then the offset is
-                # re-set to what they say
-                self.reg_rejects += 1
-                if self.reg_rejects < RESET_AFTER_SCANS:
-                    return None
-                hit = np.unique(bins)
-                # what the scans say alone (least squares, no prior)
-                d_ls, _, _ = update_offset(self.reg_d, 1e6 * np.eye(2), nrm, res, sr, gate_m=np.inf,
-                                           innovation_gate=np.inf)
-                if float(np.hypot(*(d_ls - self.reg_d))) > RESET_SIGMAS * np.hypot(s, self.reg_d_sigma):
-                    # a lasting change beyond what the navigation claims it can
-                    # err by, now and when the offset was last set: the bins are
-                    # what is wrong (filled by a glitch, or a glitch's copy merged
-                    # in); they are emptied and refilled
-                    for arr in (self.n, self.w, self.sx, self.sy, self.ss):
-                        arr[hit] = 0.0
-                    self.mom[:, hit] = 0.0
-                    self._ring = None
-                    self.reg_rejects = 0
-                    k = 0
-                else:
-                    # the navigation error changed for good, within its claimed
-                    # size: re-set the offset (along a face the scans cannot see,
-                    # a straight wall, the prior still holds)
-                    P0 = self.reg_P + (RESET_SIGMAS * s) ** 2 * np.eye(2)
-                    d, P, k = update_offset(self.reg_d, P0, nrm, res, sr, gate_m=np.inf,
-                                            innovation_gate=np.inf)
-            if k > 0:
-                self.reg_rejects = 0
-                self.reg_d_sigma = s
-            self.reg_d, self.reg_P = d, P
-        # the frame's placement weighs each scan as its returns weigh in the bins
-        wt = 1.0 / max(s * s, MIN_SIGMA2)
-        if self.reg_count == 0:
-            self.reg_first, self.reg_first_w = self.reg_d.copy(), wt
-        elif self.reg_count >= 2:
-            # the previous last offset is now an interior one: weight 1 - a
-            # (AR(1) coefficient a over the spacing), see offset()
-            u = self.reg_last_w * -np.expm1(-dt / cfg.pos_corr_time_s)
-            self.reg_sum += u * self.reg_last
-            self.reg_n += u
-        self.reg_last, self.reg_last_w = self.reg_d.copy(), wt
-        self.reg_count += 1
-        self.reg_Psum += self.reg_P
-        dx, dy = self.reg_d
-        self.reg_mc += 1
-        self.reg_m1 += self.reg_d
-        self.reg_m2 += (dx * dx, dx * dy, dy * dy)
-        return pts - self.reg_d
-
-    def offset(self) -> np.ndarray:
-        """(2,) m from the track's frame to the world.
-
-        The navigation error is zero-mean and first-order Gauss-Markov; the
-        registered offsets are it less the frame's own, so their mean places
-        the frame. The best linear unbiased estimate of a Gauss-Markov mean
-        weighs the first and the last sample 1 and each one between 1 - a
-        (a = exp(-dt / tau), continuous limit (x(0) + x(T) + integral x dt /
-        tau) / (2 + T / tau), variance 2 sigma^2 / (2 + T / tau)), each also
-        times its scan's weight."""
-        if self.reg_count == 0:
-            return np.zeros(2)
-        if self.reg_count == 1:
-            return self.reg_first.copy()
-        num = self.reg_first_w * self.reg_first + self.reg_last_w * self.reg_last + self.reg_sum
-        return num / (self.reg_first_w + self.reg_last_w + self.reg_n)
-
-    def offset_variation(self) -> float:
-        """Per-axis variance (m^2) of the registered offsets about their mean,
-        less what the registration's own error adds to it: how much of the
-        navigation error varied while the obstacle was in view."""
-        c = self.reg_mc
-        if c < 2:
-            return 0.0
-        m = self.reg_m1 / c
-        var = 0.5 * (self.reg_m2[0] / c - m[0] ** 2 + self.reg_m2[2] / c - m[1] ** 2)
-        return max(var - 0.5 * float(np.trace(self.reg_Psum)) / max(self.reg_count, 1), 0.0)
+        sr = REG_SIGMA_FACTOR * max(cfg.laser_sigma_m, 0.01)
+        verdict = self.reg.update(nrm, res, s, sr, dt, cfg.pos_corr_time_s)
+        if verdict == HOLD_OUT:
+            return None
+        if verdict == REFILL:
+            hit = np.unique(bins)
+            for arr in (self.n, self.w, self.sx, self.sy, self.ss):
+                arr[hit] = 0.0
+            self.mom[:, hit] = 0.0
+            self._ring = None
+        return pts - self.reg.d
 
     def scatter_var(self):
         """Variance (m^2) of single returns across the boundary about their bin's
@@ -650,8 +529,8 @@ class _Track:
         # no spreading along a chord much longer than the ring's usual spacing:
         # neighbours about the old centre that are far apart (a face seen
         # edge-on from it, a hollow's bottom next to its horn) are no one
-        # stretch of boundary, and pieces on the chord between them were
-        # boundary nobody saw (a dent mapped 12 m off after a re-centring)
+        # stretch of boundary, and pieces on the chord between them would be
+        # boundary nobody saw
         la, lb = np.hypot(*(a - p).T), np.hypot(*(b - p).T)
         both = np.concatenate([la[la > 0], lb[lb > 0]])
         if len(both):
@@ -717,7 +596,7 @@ class _Track:
         it wherever the fit leaves it out)."""
         ok = other.n > 0
         # the other's bins are in its own frame
-        shift = other.offset() - self.offset()
+        shift = other.reg.offset() - self.reg.offset()
         pts = other.samples() + shift
         n, w, ss = other.n[ok], other.w[ok], other.ss[ok]
         b, rel = self.bin_of(pts)
@@ -751,7 +630,7 @@ class _Track:
         ts = [t for t in (self.t_first, self.t_last, other.t_first, other.t_last) if t is not None]
         if ts:
             self.t_first, self.t_last = min(ts), max(ts)
-        self.reg_span = max(self.reg_span, other.reg_span)
+        self.reg.span = max(self.reg.span, other.reg.span)
         self.dirty = True
 
     def recentre(self, cfg: MapConfig):
@@ -793,7 +672,7 @@ class _Track:
     def fit_splinegon(self, cfg: MapConfig):
         """The splinegon and bound from the bins as they are now (no cadence bookkeeping)."""
         ok = self.n > 0
-        ring = self.samples() + self.offset()
+        ring = self.samples() + self.reg.offset()
         self.fit_due = False
         if len(ring) < cfg.min_fit_bins:
             return
@@ -809,9 +688,8 @@ class _Track:
             # the vertex budget: no vertex for detail finer than the shared
             # error lets the bin means place (mapping.vertices.DETAIL_FRACTION).
             # Closed boundaries only: on an open one the edge across the unseen
-            # gap dominates the fit, and fewer vertices there pulled the
-            # service's orbit circles in (demo: min clearance 14-38 m with,
-            # 42-46 m without, margin 20 m)
+            # gap dominates the fit, and fewer vertices there pull the
+            # service's orbit circles in towards the obstacle
             detail = DETAIL_FRACTION * float(np.sqrt(shared)) if self.closed else None
             sg = fit_ring(ring, cfg.max_vertices, cfg.method, min_vertices=cfg.min_vertices,
                           detail_m=detail)
@@ -821,7 +699,7 @@ class _Track:
         w = self.n[ok]
         rd = sg.distance(ring)
         resid2 = float(np.sum(w * rd ** 2) / w.sum())
-        if cfg.register and self.reg_count:
+        if cfg.register and self.reg.count:
             # registered: the map holds one translation, the navigation error
             # averaged over the span (mapping.registration), one 2-D draw whose
             # length bounds the error along the whole boundary; plus what the
@@ -831,18 +709,14 @@ class _Track:
             # SLOW_ERROR_RATIO): the error is then slower than modelled, at
             # worst a constant bias, and more of it is left in the map
             nav_sig2 = sig2 - cfg.laser_sigma_m ** 2
-            nav = placement_variance(np.sqrt(nav_sig2), self.reg_span, cfg.pos_corr_time_s)
-            nav = max(nav, nav_sig2 - self.offset_variation() / SLOW_ERROR_RATIO)
-            rest = (0.5 * float(np.trace(self.reg_Psum)) / self.reg_count
-                    + cfg.laser_sigma_m ** 2 / max(w.mean(), 1.0))
+            nav = placement_variance(np.sqrt(nav_sig2), self.reg.span, cfg.pos_corr_time_s)
+            nav = max(nav, nav_sig2 - self.reg.variation() / SLOW_ERROR_RATIO)
+            rest = self.reg.own_variance() + cfg.laser_sigma_m ** 2 / max(w.mean(), 1.0)
             z = np.sqrt(-2.0 * np.log(1.0 - cfg.bound_confidence))
             # The fit's residual is no noise that averages out: where the
             # splinegon rounds a corner it is the error itself, along that
-            # stretch. It enters at its length quantile CORNER_QUANTILE when
-            # that beats z times its RMS. Measured (4 flights each, 45 m):
-            # worst coverage square 0.968 -> 0.989, 3:1 rectangle 0.973 ->
-            # 0.982, triangle 0.961 -> 0.977 (the bins round the corners too,
-            # which no residual shows); the issue's four shapes unchanged
+            # stretch, which an RMS over the whole boundary dilutes. It enters
+            # at its length quantile CORNER_QUANTILE when that beats z times its RMS
             b = float(np.sqrt(z * z * (nav + rest) + max(_length_quantile(rd, ring, CORNER_QUANTILE) ** 2,
                                                           z * z * resid2)))
         else:
@@ -1021,8 +895,8 @@ class ObstacleMap:
         if ((tr.splinegon is None and not tr.fit_due) or tr.scans_since_fit >= cfg.refit_every
                 or cov - tr.coverage_at_fit >= cfg.refit_coverage_step
                 or tr.closed != was_closed):
-            # lazy refit: the cadence is kept here, the fit itself (~3 ms, most of
-            # the map's cost) waits until someone reads the map (``obstacles``,
+            # lazy refit: the cadence is kept here, the fit itself (most of the
+            # map's cost) waits until someone reads the map (``obstacles``,
             # ``refit``); a replay reads it once, at the end
             tr.scans_since_fit = 0
             tr.coverage_at_fit = cov
@@ -1055,7 +929,8 @@ class ObstacleMap:
             if tr.fit_due and tr.n_seen >= self.config.confirm_scans:
                 tr.fit_splinegon(self.config)
         out = [Obstacle(tr.id, tr.closed, tr.splinegon, tr.bound, tr.n_meas, tr.coverage(),
-                        tuple(float(c) for c in tr.center + tr.offset()), _frozen(tr.samples() + tr.offset()))
+                        tuple(float(c) for c in tr.center + tr.reg.offset()),
+                        _frozen(tr.samples() + tr.reg.offset()))
                for tr in sorted(self._tracks.values(), key=lambda x: x.id)
                if tr.n_seen >= self.config.confirm_scans]
         self._cache = (self.version, out)
@@ -1064,7 +939,7 @@ class ObstacleMap:
     def memory_floats(self) -> int:
         """Number of floats held by all tracks, reported or not (bounded:
         16 n_bins + 2 + the registration state per obstacle)."""
-        return sum(5 * len(tr.n) + tr.mom.size + tr.layer2.size + 2 + REG_STATE_FLOATS
+        return sum(5 * len(tr.n) + tr.mom.size + tr.layer2.size + 2 + tr.reg.floats
                    for tr in self._tracks.values())
 
     def to_dict(self) -> dict:
@@ -1082,13 +957,8 @@ class ObstacleMap:
                 "n_meas": tr.n_meas, "closed": tr.closed, "n_seen": tr.n_seen,
                 "look": tr.look.tolist(),
                 "last_seen": tr.last_seen,
-                "t_first": tr.t_first, "t_last": tr.t_last, "reg_span": tr.reg_span,
-                "reg": {"d": tr.reg_d.tolist(), "P": tr.reg_P.tolist(), "t": tr.reg_t,
-                        "first": tr.reg_first.tolist(), "first_w": tr.reg_first_w,
-                        "last_w": tr.reg_last_w, "sum": tr.reg_sum.tolist(), "n": tr.reg_n,
-                        "count": tr.reg_count, "Psum": tr.reg_Psum.tolist(), "rejects": tr.reg_rejects,
-                        "d_sigma": tr.reg_d_sigma, "mc": tr.reg_mc, "m1": tr.reg_m1.tolist(),
-                        "m2": tr.reg_m2.tolist()},
+                "t_first": tr.t_first, "t_last": tr.t_last, "reg_span": tr.reg.span,
+                "reg": tr.reg.to_dict(),
             } for tr in self._tracks.values()],
         }
 
@@ -1116,23 +986,7 @@ class ObstacleMap:
                     raise ValueError(f"track {tr.id}: 'w' must have {cfg.n_bins} bins")
                 reg = td.get("reg")
                 if reg is not None:
-                    tr.reg_d = np.asarray(reg["d"], float).reshape(2)
-                    tr.reg_P = np.asarray(reg["P"], float).reshape(2, 2)
-                    tr.reg_t = None if reg["t"] is None else float(reg["t"])
-                    tr.reg_first = np.asarray(reg["first"], float).reshape(2)
-                    tr.reg_first_w = float(reg["first_w"])
-                    tr.reg_last = tr.reg_d.copy()
-                    tr.reg_last_w = float(reg["last_w"])
-                    tr.reg_sum = np.asarray(reg["sum"], float).reshape(2)
-                    tr.reg_n = float(reg["n"])
-                    tr.reg_count = int(reg["count"])
-                    tr.reg_rejects = int(reg.get("rejects", 0))
-                    tr.reg_d_sigma = float(reg.get("d_sigma", 0.0))
-                    tr.reg_Psum = np.asarray(reg["Psum"], float).reshape(2, 2)
-                    # a state saved before the moments were kept starts them afresh
-                    tr.reg_mc = int(reg.get("mc", 0))
-                    tr.reg_m1 = np.asarray(reg.get("m1", [0.0, 0.0]), float).reshape(2)
-                    tr.reg_m2 = np.asarray(reg.get("m2", [0.0, 0.0, 0.0]), float).reshape(3)
+                    tr.reg = Registration.from_dict(reg)
                 tr._ring = None
                 mom = np.asarray(td.get("mom", np.zeros((6, cfg.n_bins))), float)
                 if mom.shape != (6, cfg.n_bins):
@@ -1152,7 +1006,7 @@ class ObstacleMap:
                 tr.t_first = None if tf is None else float(tf)
                 tr.t_last = None if tl is None else float(tl)
                 # a state saved before the span was kept: the time between first and last
-                tr.reg_span = float(td.get("reg_span", 0.0 if tf is None or tl is None
+                tr.reg.span = float(td.get("reg_span", 0.0 if tf is None or tl is None
                                            else max(float(tl) - float(tf), 0.0)))
                 tr.fit(cfg)
                 om._tracks[tr.id] = tr
@@ -1209,7 +1063,7 @@ def _overlap(ta: "_Track", tb: "_Track", gate: float) -> bool:
     for inner, outer in ((ta, tb), (tb, ta)):
         ring = outer.samples()
         if outer.closed and len(ring) >= 3 and len(inner.samples()):
-            pts = inner.samples() + (inner.offset() - outer.offset())
+            pts = inner.samples() + (inner.reg.offset() - outer.reg.offset())
             if np.mean(_in_ring(pts, ring)) >= OVERLAP_FRACTION:
                 return True
     return False

@@ -16,8 +16,8 @@ From noisy, unordered boundary returns of one obstacle:
    * ``method="curvature"`` (default): vertices placed uniformly in a
      curvature-weighted arc length (after Susca and Bullo), the weight chosen
      for biarcs, which reproduce constant curvature exactly, so it follows the
-     change of curvature (:func:`select_weighted`). Measured better than the paper's rule
-     (bench/bench_mapping.py, tests/test_vertices.py).
+     change of curvature (:func:`select_weighted`), which is where a biarc's
+     error grows (compared with the paper's rule in bench/RESULTS.md).
 
    How many: the vertex budget. The paper keeps 16-20 vertices, "depending
    upon the size and the curved nature of the obstacle". Told the part of the
@@ -28,10 +28,11 @@ From noisy, unordered boundary returns of one obstacle:
 3. :func:`fit_splinegon`: the splinegon through those vertices, each vertex's
    tangent taken from the ring (the chord of the denoised mean curve across
    the vertex, :func:`ring_tangents`) rather than from the circle through it
-   and its two neighbouring vertices. Measured (bench/bench_mapping.py): laser
-   noise only, mean error 0.050 -> 0.022 m (ellipse), 0.115 -> 0.028 m
-   (superellipse); with the 0.5 m navigation error 1-2 % lower (the fit is
-   at the data's floor there).
+   and its two neighbouring vertices, which knows nothing of the boundary
+   between them.
+
+The figures behind the constants and choices here are in bench/RESULTS.md,
+"Mapping: measurements behind the constants".
 """
 
 from __future__ import annotations
@@ -55,9 +56,8 @@ STENCIL_FRACTION = 1.0 / 48.0
 #: placement weight: ds (1 + KP_GAIN |dk/ds| (L / 2pi)^2)^(1/3). A biarc
 #: reproduces constant curvature exactly, so its error grows with the change of
 #: curvature along an edge (~ |dk/ds| h^3): vertex density ~ |dk/ds|^(1/3).
-#: The 1 keeps vertices on stretches of steady curvature. Gain measured on the
-#: test shapes: 1.0 halves the worst Hausdorff error of 0.03 (peanut waist)
-#: for a few per cent on the mean.
+#: The 1 keeps vertices on stretches of steady curvature; the gain trades the
+#: worst error, where curvature changes fastest, against a little of the mean.
 KP_GAIN = 1.0
 #: box-filter width (ring points) applied to curvature and its derivative
 SMOOTH = 7
@@ -78,27 +78,19 @@ MIN_VERTICES, PAPER_MAX_VERTICES = 16, 20
 #: fewest vertices (from MIN_VERTICES up) are used whose splinegon fits the
 #: denoised ring within DETAIL_FRACTION x the data's 1-sigma (rms, in
 #: quadrature) of the fit on max_vertices: it adds at most
-#: sqrt(1 + DETAIL_FRACTION^2) - 1 = 0.5 % to the error budget. Measured
-#: (tests/test_vertices.py): with the 0.5 m navigation error all four test
-#: shapes take 16 vertices at the same mean error as 20 (0.33-0.41 m, the
-#: data's floor); with laser noise only they keep 17-20.
+#: sqrt(1 + DETAIL_FRACTION^2) - 1 = 0.5 % to the error budget.
 DETAIL_FRACTION = 0.1
 #: vertex tangents from the ring: the chord between the ring points this
 #: fraction of the ring's length before and after the vertex (at least
-#: TANGENT_MIN_SPACINGS ring spacings). Measured on the test shapes (laser
-#: noise only, seeds 0-2): 0.5 % and 1 % within a few mm of each other; 2 %
-#: is 40-60 % worse at the superellipse's corners and the peanut's waist.
+#: TANGENT_MIN_SPACINGS ring spacings): wide enough to average the ring's
+#: noise, narrow enough not to cut across corners and waists.
 TANGENT_HALF_FRACTION = 0.01
 TANGENT_MIN_SPACINGS = 1.5
 #: a ring of fewer than this many points per vertex is sparse: the vertices
 #: are ring points themselves, not points on the chords between them (a
 #: chord's middle lies inside a convex boundary by its sagitta), and when
 #: there are no more ring points than max_vertices they all are, with the
-#: splinegon's own tangents (exact on a circle). Measured (fit_splinegon on
-#: n of the test shapes' boundary points, exact and with 0.1 m noise, mean
-#: error, by shape): n = 20: 1.5-3.3 m -> 0.28-1.6 m; n = 80 (40 ring
-#: points): 0.26-0.45 -> 0.12-0.24 m; n = 639 (79): 0.053-0.077 -> 0.027-0.054
-#: m; from 80 ring points on, as before. 5 exact points of a circle: 22 m -> 0
+#: splinegon's own tangents (exact on a circle).
 SPARSE_POINTS_PER_VERTEX = 4
 
 
@@ -156,8 +148,8 @@ def hull_ring(points, nbins: int):
     from scipy.spatial import cKDTree
 
     ext = orient(hull, 1.0).exterior
-    # locate each return at its nearest point of the densified hull (a k-d tree
-    # is ~20x faster than shapely's line_locate_point here)
+    # locate each return at its nearest point of the densified hull (a k-d
+    # tree: shapely's line_locate_point per return is far slower)
     dense = np.asarray(ext.segmentize(ext.length / (8 * nbins)).coords)[:-1]
     s_dense = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
     _, j = cKDTree(dense).query(p)

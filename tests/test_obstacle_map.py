@@ -17,8 +17,7 @@ import pytest
 
 import synth
 from mapping import MapConfig, ObstacleMap, fit_splinegon
-import mapping.obstacle_map as obstacle_map
-from mapping.obstacle_map import REG_STATE_FLOATS
+from mapping.registration import Registration
 from sitl_stub.shapes import make_bean, make_circle, make_ellipse, make_superellipse
 
 SHAPES = ["ellipse", "superellipse", "bean", "peanut"]
@@ -66,8 +65,9 @@ HAUSDORFF_RATIO_MAX = 0.6
 #: registered map mean error / unregistered, averaged (measured 0.78)
 REGISTRATION_GAIN_MAX = 0.85
 #: a track's memory: 16 arrays of n_bins (count, weight, two weighted sums,
-#: sigma^2, six moments, the second layer's five), its centre and its registration state, whatever the flight
-TRACK_FLOATS = 16 * MapConfig().n_bins + 2 + REG_STATE_FLOATS
+#: sigma^2, six moments, the second layer's five), its centre and its
+#: registration state (counted from the dataclass's fields), whatever the flight
+TRACK_FLOATS = 16 * MapConfig().n_bins + 2 + Registration().floats
 #: a mapped obstacle's mean error in the multi-obstacle scene (m)
 SCENE_MEAN_MAX_M = 0.6
 
@@ -181,7 +181,7 @@ def test_bound_holds_when_the_navigation_error_is_a_constant_bias(monkeypatch):
     assert sum(c < BOUND_COVERAGE_MIN for c in cov.values()) <= 1, cov
     assert min(cov.values()) >= 0.96, cov
     # with the model alone, that draw is missed on every shape (27-73 %)
-    monkeypatch.setattr(obstacle_map._Track, "offset_variation", lambda self: np.inf)
+    monkeypatch.setattr(Registration, "variation", lambda self: np.inf)
     assert all(_bias_flight_coverage(n, 3) < 0.9 for n in SHAPES)
 
 
@@ -234,6 +234,12 @@ def test_memory_does_not_grow_with_the_number_of_scans():
     one, _ = _run(synth.orbit_scans([sh], seed=2, laps=1.1))
     three, _ = _run(synth.orbit_scans([sh], seed=2, laps=3.3))
     assert one.memory_floats() == three.memory_floats() == TRACK_FLOATS
+    for om in (one, three):
+        for tr in om._tracks.values():
+            # the computed count covers whatever the registration state holds
+            # (an attribute set outside the fields too) and does not grow in flight
+            held = sum(int(np.size(v)) for v in vars(tr.reg).values())
+            assert tr.reg.floats == held == Registration().floats, (tr.reg.floats, held)
     (a,), (b,) = one.obstacles, three.obstacles
     assert b.n_measurements > 2.5 * a.n_measurements
     assert len(b.splinegon) <= 20

@@ -33,12 +33,12 @@ BOUND_COVERAGE_MIN = 0.99
 
 def _run(scans, om=None, times=None, trace=None):
     """Feed scans (optionally with other times); ``trace`` collects each
-    track's offset() after every scan."""
+    track's reg.offset() after every scan."""
     om = om or ObstacleMap()
     for i, s in enumerate(scans):
         om.add_scan(s.t if times is None else times[i], s.sensor_xy, s.points, s.sigma)
         if trace is not None:
-            trace.extend(tr.offset().copy() for tr in om._tracks.values())
+            trace.extend(tr.reg.offset().copy() for tr in om._tracks.values())
     om.refit()
     return om
 
@@ -67,8 +67,8 @@ def _assert_finite(om):
             assert np.all(np.isfinite(ob.splinegon.vertices)), ob
             assert np.all(np.isfinite(ob.ring(0.5))), ob
     for tr in om._tracks.values():
-        assert np.all(np.isfinite(tr.offset())) and np.all(np.isfinite(tr.reg_d))
-        assert np.all(np.isfinite(tr.reg_P))
+        assert np.all(np.isfinite(tr.reg.offset())) and np.all(np.isfinite(tr.reg.d))
+        assert np.all(np.isfinite(tr.reg.P))
 
 
 def _shifted(scans, b):
@@ -170,7 +170,7 @@ def test_two_obstacles_seen_in_the_same_scans_register_each_against_its_own_bins
         for ob, j in zip(obs, _nearest(obs, [a, b])):
             sh = (a, b)[j]
             assert ob.closed
-            assert np.abs(om._tracks[ob.id].offset()).max() < 3 * POS_SIGMA
+            assert np.abs(om._tracks[ob.id].reg.offset()).max() < 3 * POS_SIGMA
             scene.append(_mean_error(sh, ob))
             (alone,) = _run(synth.orbit_scans([sh], seed=seed)).obstacles
             single.append(_mean_error(sh, alone))
@@ -197,7 +197,7 @@ def test_a_merged_track_keeps_a_sane_offset_and_an_accurate_boundary():
         events, offsets = [], []
         for s in _merge_scans(seed):
             events += om.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
-            offsets += [tr.offset() for tr in om._tracks.values()]
+            offsets += [tr.reg.offset() for tr in om._tracks.values()]
         om.refit()
         _assert_finite(om)
         assert [e.kind for e in events].count("obstacle_merged") == 1
@@ -276,7 +276,7 @@ def test_without_navigation_error_registration_costs_at_most_a_few_cm(range_sigm
         # since the map's concave-shape changes (second layer, re-binning that
         # keeps the dominant run): registration's own noise is still under 3 cm
         assert _mean_error(sh, reg) <= _mean_error(sh, unreg) + 0.03, name
-        assert np.abs(om._tracks[reg.id].offset()).max() < 0.05, name
+        assert np.abs(om._tracks[reg.id].reg.offset()).max() < 0.05, name
 
 
 # -- 7. the clock -----------------------------------------------------------------
@@ -353,3 +353,21 @@ def test_an_unclaimed_glitch_is_kept_out_of_the_map():
     # (1.24x, 1.33x; before: none), likely a glitch's copy parked in the second
     # layer that rejoins the bins later. The service maps with registration off.
     assert (reg > 1.2).sum() <= (unreg > 1.2).sum() + 2, (reg, unreg)
+
+
+# -- 8. the saved state's format ---------------------------------------------------
+
+def test_the_registration_state_saves_under_the_keys_state_files_have_always_used():
+    # why: state files written before the registration state became one dataclass
+    # must load, and files written now must load in older code: same keys, same values
+    from mapping.registration import Registration
+    om = _run(synth.orbit_scans([synth.shape_by_name("bean")], seed=0)[:150])
+    tracks = om.to_dict()["tracks"]
+    assert tracks
+    for td in tracks:
+        assert list(td["reg"]) == ["d", "P", "t", "first", "first_w", "last_w", "sum", "n", "count",
+                                   "Psum", "rejects", "d_sigma", "mc", "m1", "m2"]
+        assert isinstance(td["reg_span"], float)
+        back = Registration.from_dict(json.loads(json.dumps(td["reg"])))
+        assert back.to_dict() == td["reg"]
+        assert back.count > 0 and np.array_equal(back.last, back.d)
