@@ -7,8 +7,8 @@ replies). Port 0 binds an ephemeral port (see :attr:`Endpoint.port`).
 
 Each link has its own parser, its own mission-transfer state and its own
 faults (packet loss and corruption, each direction), so every client is
-served independently. Bytes are only moved here; what they mean is decided in
-autopilot.py.
+served independently. Bytes are only moved here; what they mean is decided by
+autopilot.py and its parts.
 """
 
 from __future__ import annotations
@@ -210,7 +210,7 @@ class Link:
 
     def retry_interval(self) -> float:
         """Wall seconds to wait for an item before requesting it again."""
-        from sitl_stub.autopilot import ITEM_RETRY_MAX_S, ITEM_RETRY_MIN_S
+        from sitl_stub.mission_protocol import ITEM_RETRY_MAX_S, ITEM_RETRY_MIN_S
         if self._turnaround is None:
             return ITEM_RETRY_MAX_S
         return min(ITEM_RETRY_MAX_S, max(ITEM_RETRY_MIN_S, TURNAROUND_FACTOR * self._turnaround))

@@ -291,6 +291,7 @@ class Simulator(EndpointHost):
         gps_dt = per["gps"] * dt
         att_noise = math.radians(self.world.sensors.attitude.noise_deg)
         ap = self.ap
+        tm = ap.telemetry
         k = 0
         wall0 = wall_start = time.monotonic()
         poll_next = 0.0
@@ -315,26 +316,26 @@ class Simulator(EndpointHost):
                 self._faults_tick(t)
                 if self.faults.silent_until is None:
                     out = self._stream
-                    for msg in ap.imu_msgs():
+                    for msg in tm.imu_msgs():
                         out(msg)
                     if k % per["attitude"] == 0:
-                        out(ap.attitude_msg(att_noise))
+                        out(tm.attitude_msg(att_noise))
                     if k % per["gps"] == 0:
-                        out(ap.gps_msg(gps_dt, self.faults.gps_glitch(t), self.faults.gps_outage(t)))
+                        out(tm.gps_msg(gps_dt, self.faults.gps_glitch(t), self.faults.gps_outage(t)))
                     if k % per["laser"] == 0:
-                        out(ap.laser_msg())
+                        out(tm.laser_msg())
                     if k % per["global_position"] == 0:
-                        out(ap.global_position_msg())
+                        out(tm.global_position_msg())
                     if k % per["vfr_hud"] == 0:
-                        out(ap.vfr_hud_msg())
+                        out(tm.vfr_hud_msg())
                     if k % per["heartbeat"] == 0:
-                        out(ap.heartbeat_msg())
-                        out(ap.sys_status_msg(not self.faults.gps_outage(t)))
-                        out(ap.system_time_msg(self._unix0))
-                        out(ap._mission_current_msg())
-                        out(ap.extended_sys_state_msg())
+                        out(tm.heartbeat_msg())
+                        out(tm.sys_status_msg(not self.faults.gps_outage(t)))
+                        out(tm.system_time_msg(self._unix0))
+                        out(tm.mission_current_msg())
+                        out(tm.extended_sys_state_msg())
                     if k % per["home"] == 0:
-                        out(ap.home_msg())
+                        out(tm.home_msg())
                 if k % per["truth"] == 0:
                     self._write_truth()
                 stepped += 1
