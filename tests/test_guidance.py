@@ -417,14 +417,56 @@ def test_an_evasion_that_keeps_the_margin_is_not_evaded_again():
     new one that only just keeps it is replaced as soon as it lands."""
     g = Guidance(CFG, ROUTE)
     fly(g, obs(0.0), g.tick(obs(0.0)))
-    # an obstacle 30 m beside a loiter circle (the predicted track swings out a few m
+    # an obstacle 25 m beside a loiter circle (the predicted track swings out a few m
     # on entering it): inside margin + pad, outside the margin
     lo = Loiter((34.0, 220.0), 34.0, True)          # tangent to the heading at (0, 220), turning right
     g.flown = MissionPlan(points=np.array([[0.0, 220.0]]), loiter=lo, kind="hold", reason="evade")
-    ob = obst(1, circle(34.0 + 34.0 + 30.0 + 30.0, 220.0, 30.0), closed=True, bound=0.0)
+    ob = obst(1, circle(34.0 + 34.0 + 25.0 + 30.0, 220.0, 30.0), closed=True, bound=0.0)
     o = obs(10.0, pose=(0.0, 200.0, math.pi / 2), obstacles=[ob])
     assert "evade" not in kinds(g.tick(o))
     # the same circle flown as a route would be evaded
     g.flown = replace(g.flown, kind="route", reason="start")
     g._last_guard = -math.inf
     assert "evade" in kinds(g.tick(o))
+
+
+@pytest.mark.parametrize("clockwise", [True, False])
+def test_an_end_loiter_is_predicted_on_its_circle_in_its_sense(clockwise):
+    """The autopilot's loiter law, not its drawing tracked as waypoints: the
+    predicted track settles on the circle and goes round it the way it is
+    flown (a clockwise loiter drawn counter-clockwise was a U-turn)."""
+    from service.guidance.track import flown_path
+
+    g = Guidance(CFG, ROUTE)
+    side = 1.0 if clockwise else -1.0
+    lo = Loiter((side * 34.0, 220.0), 34.0, clockwise)   # tangent to the heading at (0, 220)
+    m = MissionPlan(points=np.array([[0.0, 220.0]]), loiter=lo, kind="hold", reason="evade")
+    drawn = lo.polyline()
+    (ax, ay), (bx, by) = drawn[1] - drawn[0], drawn[2] - drawn[1]
+    turn = ax * by - ay * bx
+    assert (turn < 0) == clockwise
+    for row in (0, 1):                 # flying to its start, and on the loiter already
+        p = flown_path((0.0, 200.0, math.pi / 2), 18.0, m, row, g.track_model)
+        r = np.hypot(p[:, 0] - lo.center[0], p[:, 1] - lo.center[1])
+        assert r.max() < 34.0 + 8.0, r.max()
+        settled = r[len(r) // 2:]
+        assert np.all(np.abs(settled - 34.0) < 6.0)
+        a = np.unwrap(np.arctan2(p[:, 1] - lo.center[1], p[:, 0] - lo.center[0]))
+        assert (a[-1] < a[0]) == clockwise
+
+
+def test_on_the_end_loiter_the_guard_follows_the_circle_not_the_last_waypoint():
+    """MISSION_CURRENT on the loiter item (row = the number of waypoints)
+    is the circle from where the vehicle is: the last waypoint, behind it,
+    is not flown again."""
+    g = Guidance(CFG, ROUTE)
+    lo = Loiter((34.0, 220.0), 34.0, True)
+    g.flown = MissionPlan(points=np.array([[0.0, 220.0]]), loiter=lo, kind="hold", reason="evade")
+    # half way round, heading south on the circle's east side
+    o = obs(10.0, pose=(68.0, 220.0, -math.pi / 2))
+    o = replace(o, mission_current=1)
+    assert g._current_row(o) == 1
+    p = g._remaining(o)
+    # round the circle (the start point, across it, was flown to straight)
+    r = np.hypot(p[:, 0] - 34.0, p[:, 1] - 220.0)
+    assert np.all(np.abs(r - 34.0) < 6.0), r

@@ -822,7 +822,7 @@ class Guidance:
         reports, else the one after the nearest leg."""
         n = len(self.flown.points)
         mc = obs.mission_current
-        if mc is not None and 0 <= int(mc) < n:
+        if mc is not None and 0 <= int(mc) < n + (self.flown.loiter is not None):
             return int(mc)
         path = np.asarray(self.flown.points, float)
         if len(path) < 2:

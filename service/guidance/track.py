@@ -18,13 +18,13 @@ ENU metres, radians CCW from east. Pure (numpy and math).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .types import MissionPlan
 
-__all__ = ["TrackModel", "predict", "flown_path"]
+__all__ = ["TrackModel", "predict", "predict_loiter", "flown_path"]
 
 
 @dataclass(frozen=True)
@@ -44,10 +44,6 @@ class TrackModel:
     #: m predicted before the chords take over (at least this many turn radii)
     horizon_radii: float = 8.0
     horizon_min_m: float = 400.0
-
-
-def _targets(mission: MissionPlan, row: int) -> np.ndarray:
-    return mission.flown(max(0, min(int(row), len(mission.points) - 1)))
 
 
 def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[np.ndarray, int]:
@@ -98,10 +94,73 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
     return np.asarray(out, float), j
 
 
+def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float) -> np.ndarray:
+    """The track (K, 2) from ``pose`` (x, y, heading) onto and round
+    ``loiter`` for ``length`` m: ArduPlane's L1 loiter law (AP_L1_Control
+    update_loiter), capture toward the centre until the circle's own
+    demand turns harder, then the circle with a PD on the radial error.
+    Bank-limited at the tighter of the model's turn and the loiter's radius:
+    the service commands loiters the vehicle can fly."""
+    cx, cy = float(loiter.center[0]), float(loiter.center[1])
+    R = float(loiter.radius)
+    ccw = -1.0 if loiter.clockwise else 1.0
+    x, y, psi = float(pose[0]), float(pose[1]), float(pose[2])
+    v = max(float(speed), 8.0)
+    l1 = max(model.damping * model.period * v / math.pi, 1.0)
+    k_gain = 4.0 * model.damping ** 2
+    omega = 2.0 * math.pi / model.period
+    kx, kv = omega * omega, 2.0 * model.damping * omega
+    kmax = 1.0 / max(min(model.turn_radius, R), 1.0)
+    ds = model.step
+    out = [(x, y)]
+    flown = 0.0
+    while flown < length:
+        rx, ry = x - cx, y - cy
+        dist = max(math.hypot(rx, ry), 1e-6)
+        ux, uy = rx / dist, ry / dist
+        vx, vy = v * math.cos(psi), v * math.sin(psi)
+        xtrack_vel = ux * vy - uy * vx              # + moving CCW round the centre
+        ltrack_vel = -(vx * ux + vy * uy)           # + moving toward the centre
+        nu = max(-math.pi / 2, min(math.pi / 2, math.atan2(xtrack_vel, ltrack_vel)))
+        acc_cap = k_gain * v * v / l1 * math.sin(nu)     # + left
+        err = dist - R
+        pd = err * kx + (-ltrack_vel) * kv
+        tangent = xtrack_vel * ccw
+        if ltrack_vel < 0.0 and tangent < 0.0:
+            pd = max(pd, 0.0)
+        acc_circ = ccw * (pd + tangent * tangent / max(0.5 * R, R + err))
+        acc = acc_cap if (err > 0.0 and ccw * acc_cap < ccw * acc_circ) else acc_circ
+        kappa = max(-kmax, min(kmax, acc / (v * v)))
+        psi += kappa * ds
+        x += ds * math.cos(psi)
+        y += ds * math.sin(psi)
+        flown += ds
+        out.append((x, y))
+    return np.asarray(out, float)
+
+
 def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackModel) -> np.ndarray:
     """What the autopilot flies of ``mission`` from ``pose`` with waypoint row
-    ``row`` current (K, 2): the predicted track, then the chords from the
-    first target it has not passed."""
-    tg = _targets(mission, row)
-    head, passed = predict(pose, speed, tg, model)
-    return np.vstack([head, tg[passed:]]) if passed < len(tg) else head
+    ``row`` current (K, 2; ``row`` = the number of waypoints: on the end
+    loiter): the predicted track, then the chords from the first target it
+    has not passed; an end loiter by :func:`predict_loiter` for one lap past
+    the model's horizon (its drawing tracked as waypoints swung the
+    prediction 30 m outside a circle tighter than the L1 distance)."""
+    n = len(mission.points)
+    row = max(0, int(row))
+    if mission.loiter is None or mission.loop_from is not None:
+        tg = mission.flown(min(row, n - 1))
+        head, passed = predict(pose, speed, tg, model)
+        return np.vstack([head, tg[passed:]]) if passed < len(tg) else head
+    wps = np.asarray(mission.points, float)[min(row, n):]
+    head = np.asarray([pose[:2]], float)
+    at = tuple(float(c) for c in pose[:3])
+    if len(wps):
+        head, passed = predict(pose, speed, wps, model)
+        if passed < len(wps):
+            return np.vstack([head, wps[passed:], mission.loiter.polyline()])
+        d = head[-1] - head[-2] if len(head) >= 2 else np.zeros(2)
+        psi = math.atan2(d[1], d[0]) if float(np.hypot(*d)) > 1e-9 else at[2]
+        at = (float(head[-1][0]), float(head[-1][1]), psi)
+    length = max(model.horizon_min_m, model.horizon_radii * model.turn_radius) + 2 * math.pi * mission.loiter.radius
+    return np.vstack([head, predict_loiter(at, speed, mission.loiter, model, length)[1:]])

@@ -123,8 +123,10 @@ class Loiter:
     clockwise: bool
 
     def polyline(self, step: float = 5.0) -> np.ndarray:
+        """The circle (n + 1, 2), closed, in the sense it is flown (points
+        ``step`` m apart at most): the track model follows it in that order."""
         n = max(24, int(math.ceil(2 * math.pi * self.radius / step)))
-        a = np.linspace(0.0, 2 * math.pi, n + 1)
+        a = np.linspace(0.0, -2 * math.pi if self.clockwise else 2 * math.pi, n + 1)
         return np.column_stack([self.center[0] + self.radius * np.cos(a), self.center[1] + self.radius * np.sin(a)])
 
 
