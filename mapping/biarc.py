@@ -83,7 +83,7 @@ def circle_tangents(v: np.ndarray) -> np.ndarray:
     """(N,) tangent angles (rad) of a closed polygon v (N, 2), in its order.
 
     The tangent at v_i is that of the circle through v_{i-1}, v_i, v_{i+1}
-    (DESIGN.md); collinear neighbours give the chord direction. With chords
+    (docs/architecture.md, Paper equations); collinear neighbours give the chord direction. With chords
     a = v_i - v_{i-1}, b = v_{i+1} - v_i and turn delta, the chord a subtends
     half an arc angle alpha1 with tan(alpha1) = |a| sin(delta) / (|b| + |a| cos(delta))
     (sine rule on the inscribed triangle), and the tangent is heading(a) + alpha1.

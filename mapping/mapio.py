@@ -1,4 +1,4 @@
-"""map.json and map.geojson (CONTRACT.md "Map JSON"), and a strict reader.
+"""map.json and map.geojson (docs/architecture.md, "Map JSON"), and a strict reader.
 
 Coordinates in map.json are ENU metres from ``origin``; map.geojson carries the
 same obstacles in WGS84 (lon, lat), converted with pymap3d. Writers go through
@@ -14,12 +14,15 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pymap3d
+
+from mapping.splinegon import Splinegon
 
 __all__ = ["SCHEMA", "POLYLINE_SPACING_M", "map_document", "write_map_json", "write_map_geojson",
            "read_map_json", "validate_map_document", "splinegons_from_document", "atomic_write_text"]
 
 SCHEMA = "splinegon.map/1"
-#: CONTRACT: "polyline is the splinegon densified (spacing at most 1 m)"
+#: the map JSON's rule: "polyline is the splinegon densified (spacing at most 1 m)"
 POLYLINE_SPACING_M = 1.0
 
 
@@ -47,7 +50,7 @@ def _r(x, nd=4):
 
 
 def map_document(obstacles, origin, vehicle: str = "uav1", t: float = 0.0) -> dict:
-    """The CONTRACT map dict for ``obstacles`` (list of :class:`mapping.Obstacle`).
+    """The map JSON dict for ``obstacles`` (list of :class:`mapping.Obstacle`).
 
     ``origin`` (lat deg, lon deg, alt m AMSL); ``t`` s. Obstacles without a
     splinegon yet are left out. Extra keys (``coverage``, ``center``) extend
@@ -85,7 +88,6 @@ def write_map_json(path, doc: dict) -> None:
 def write_map_geojson(path, doc: dict) -> None:
     """Write the map as a GeoJSON FeatureCollection: one Polygon (lon, lat, WGS84)
     per obstacle from its polyline, properties id, closed, bound_m, n_measurements."""
-    import pymap3d
 
     validate_map_document(doc, where=str(path))
     o = doc["origin"]
@@ -211,6 +213,4 @@ def validate_map_document(doc, where: str = "map") -> None:
 
 def splinegons_from_document(doc: dict) -> dict:
     """{id: Splinegon} rebuilt from a map document's vertices and tangents."""
-    from mapping.splinegon import Splinegon
-
     return {ob["id"]: Splinegon.from_vertices(ob["vertices"], ob["tangents"]) for ob in doc["obstacles"]}

@@ -37,7 +37,7 @@ about the centre (true of the convex and mildly concave shapes tested:
 ellipse, superellipse, bean, peanut); a deeply folded boundary would need
 the batch :func:`mapping.fit_splinegon`, which detects folds.
 
-``bound_m`` (CONTRACT: the true boundary within it of the polyline along
+``bound_m`` (docs/architecture.md, Map JSON: the true boundary within it of the polyline along
 99 % of its length) on all but 1 - ``bound_confidence`` of flights. With
 registration the navigation error left is one 2-D translation, the error
 averaged over the span T (variance at most that of the plain mean, sigma^2

@@ -38,6 +38,9 @@ The figures behind the constants and choices here are in bench/RESULTS.md,
 from __future__ import annotations
 
 import numpy as np
+import shapely
+from scipy.spatial import cKDTree
+from shapely.geometry.polygon import orient
 
 from mapping import biarc
 from mapping.biarc import roll as _roll
@@ -138,14 +141,11 @@ def hull_ring(points, nbins: int):
     each return is located along shapely's concave hull of all of them
     (a ring order that survives deep concavities) and binned by that arc
     length. Returns (M, 2) bin means, counter-clockwise."""
-    import shapely
-    from shapely.geometry.polygon import orient
 
     p = np.asarray(points, float)
     hull = shapely.concave_hull(shapely.multipoints(p), ratio=HULL_RATIO)
     if hull.geom_type != "Polygon" or hull.area <= 0:
         return boundary_ring(p, nbins)[0]
-    from scipy.spatial import cKDTree
 
     ext = orient(hull, 1.0).exterior
     # locate each return at its nearest point of the densified hull (a k-d

@@ -26,20 +26,35 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures as cf
 import copy
 import dataclasses
 import json
 import logging
 import math
+import multiprocessing as mp
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from service.conventions import MAV_CMD_NAV_WAYPOINT, NAV_COMMANDS, e7_to_deg
+from mapping import ObstacleMap, atomic_write_text, map_document
+from service import planner_worker, planning
+from service.bringup import BringupError, get_airborne
+from service.bus import Bus, dumps, make_config
+from service.conventions import (MAV_CMD_NAV_WAYPOINT, MAV_SEVERITY_INFO, MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING,
+                                 NAV_COMMANDS, e7_to_deg)
 from service.errors import CliError
 from service.geodesy import enu_to_latlon, latlon_to_enu
+from service.guidance import (CommandAction, EventAction, Guidance, GuidanceConfig, MapObstacle, Observation,
+                              PlanAction, PlanResult, UploadAction)
+from service.link import MavLink, check_url
+from service.missions import MissionClient, from_mavsdk, items_equal, mode_name, route_from_items, to_mavsdk
+from service.pipeline import Pipeline
+from service.planning.mission import do_jump, loiter_unlim
+from service.streams import prepare_telemetry, request_streams
+from service.telemetry import TelemetryDecoder
 
 __all__ = ["main", "extend_parser", "Service", "ServiceConfig", "config_from_args"]
 
@@ -49,7 +64,7 @@ log = logging.getLogger(__name__)
 MAP_INTERVAL_S = 0.1
 #: wall s between two state files when nothing structural changed
 PERSIST_INTERVAL_S = 0.5
-#: sim s between two state publications (CONTRACT: >= 5 Hz)
+#: sim s between two state publications (>= 5 Hz: docs/architecture.md, Zenoh keys)
 STATE_PERIOD_S = 0.1
 #: messages handled per loop turn before zenoh and the planner get their turn
 DRAIN_BATCH = 4000
@@ -69,8 +84,6 @@ FENCE_BUSY_MIN_S = 1.0
 #: every splinegon that changed) and may check the flown path; at 20x the
 #: loop wakes for every few messages, tens of times per sim second
 GUIDE_PERIOD_S = 0.2
-#: the planner worker's nice increment (it yields the CPU to the loop)
-PLANNER_NICE = 10
 #: uploads whose phases the summary lists
 UPLOAD_LOG_MAX = 200
 #: scan ages kept for the timing summary (the newest)
@@ -81,8 +94,6 @@ TRACE_ENV = "SPLINEGON_TRACE"
 RING_SPACING_M = 1.0
 #: DO_JUMP repeats of an orbit's lap (the service re-plans long before)
 ORBIT_REPEATS = 10
-#: STATUSTEXT severities (MAV_SEVERITY)
-SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
 STATE_SCHEMA = "splinegon.state/1"
 
 
@@ -271,9 +282,6 @@ class Service:
 
     def prepare(self) -> None:
         """Check the link URL, the plan, the zenoh config, the state dir; CliError on a bad one."""
-        from service.bus import make_config
-        from service.link import check_url
-
         check_url(self.cfg.mavlink)
         if self.cfg.plan:
             self.route_ll, alt = _read_route_from_plan(self.cfg.plan)
@@ -291,15 +299,10 @@ class Service:
             self._restore()
 
     def _make_estimator(self, origin=None) -> None:
-        from service.pipeline import Pipeline
-        from service.telemetry import TelemetryDecoder
-
         self.est = Pipeline(origin=origin)
         self.decoder = TelemetryDecoder()
 
     def _restore(self) -> None:
-        from mapping import ObstacleMap
-
         try:
             doc = json.loads(self._state_path.read_text())
             if doc.get("schema") != STATE_SCHEMA:
@@ -327,8 +330,6 @@ class Service:
                  len(self.est.map.obstacles), self.next_wp, self._state_path)
 
     def _make_guidance(self) -> None:
-        from service.guidance import Guidance, GuidanceConfig
-
         c = self.cfg
         gcfg = GuidanceConfig(turn_radius=c.turn_radius, margin=c.margin, standoff=c.standoff,
                               laser_range=c.laser_range, reach_radius=c.reach_radius, sagitta=c.sagitta,
@@ -347,9 +348,6 @@ class Service:
 
     async def run(self) -> int:
         """Connect, then loop until stopped (or the route is done with exit_when_done)."""
-        from service.bus import Bus
-        from service.link import MavLink
-
         loop = asyncio.get_running_loop()
         self._transfer = asyncio.Lock()
         self._plans = asyncio.Queue()
@@ -369,12 +367,9 @@ class Service:
         self.bus = Bus(self.cfg.vehicle, self._zenoh_cfg)
         # planning is pure CPU: a worker process gives it the other core instead
         # of a thread fighting the telemetry loop for the GIL
-        import concurrent.futures as cf
-        import multiprocessing as mp
-
         self._pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"),
-                                            initializer=_worker_init, initargs=(os.getpid(),))
-        warm = loop.run_in_executor(self._pool, _warm_up)
+                                            initializer=planner_worker.init, initargs=(os.getpid(),))
+        warm = loop.run_in_executor(self._pool, planner_worker.warm_up)
         self.link = MavLink(self.cfg.mavlink, heartbeat_timeout=self.cfg.link_timeout,
                             queue_size=self.cfg.queue_size, on_event=on_link_event)
         self._tasks: set = set()
@@ -385,21 +380,15 @@ class Service:
                 system = await self.link.autopilot(self.cfg.connect_timeout)
             except TimeoutError as exc:
                 raise CliError(str(exc)) from None
-            from service.missions import MissionClient
-
             self.client = MissionClient(system, info)
             log.info("autopilot family %s, vehicle type %d", info.family, info.vehicle_type)
             if self.restored:
                 self._publish_map(force=True)
             await self._initial_route()
-            from service.streams import prepare_telemetry
-
             self.streams = {}
             self._tasks.add(asyncio.create_task(prepare_telemetry(self.link, info.family, self.decoder,
                                                                   self.streams)))
             if self.cfg.start:
-                from service.bringup import BringupError, get_airborne
-
                 try:
                     await get_airborne(self.link, self.client, self.route_alt, event=self._event,
                                        intake=lambda: self._intake(self.link.drain(DRAIN_BATCH)))
@@ -431,8 +420,6 @@ class Service:
 
     async def _initial_route(self) -> None:
         """The route: the --plan file, the saved state, or the mission on the autopilot."""
-        from service.missions import route_from_items
-
         if self.route_ll is None:
             try:
                 items = await self.client.download()
@@ -515,18 +502,18 @@ class Service:
             self._guide_now = True
         if kind == "obstacle_found":
             self.counts["obstacles_found"] += 1
-            self._event(ev, f"splinegon: obstacle {oid} found", SEV_NOTICE)
+            self._event(ev, f"splinegon: obstacle {oid} found", MAV_SEVERITY_NOTICE)
             self._persist_now = True
         elif kind == "boundary_closed":
             self.counts["boundaries_closed"] += 1
-            self._event(ev, f"splinegon: obstacle {oid} boundary closed", SEV_NOTICE)
+            self._event(ev, f"splinegon: obstacle {oid} boundary closed", MAV_SEVERITY_NOTICE)
             self._persist_now = True
         elif kind == "obstacle_updated":
             pass  # the map publication carries it
         else:
             self._event(ev)
 
-    def _event(self, ev: dict, text: str | None = None, severity: int = SEV_INFO) -> None:
+    def _event(self, ev: dict, text: str | None = None, severity: int = MAV_SEVERITY_INFO) -> None:
         ev = dict(ev)
         ev.setdefault("t", self.t)
         self.events_log.append(ev)
@@ -545,9 +532,6 @@ class Service:
 
     def observation(self):
         """What guidance is told now (service.guidance.Observation)."""
-        from service.guidance import Observation
-        from service.missions import mode_name
-
         pose = self._pose()
         vel = (0.0, 0.0)
         if pose is not None:
@@ -581,8 +565,6 @@ class Service:
             self._execute(g.planned(result, obs), obs)
 
     def _execute(self, actions, obs) -> None:
-        from service.guidance import CommandAction, EventAction, PlanAction, UploadAction
-
         for a in actions:
             if isinstance(a, EventAction):
                 kind = a.event.get("kind")
@@ -621,11 +603,9 @@ class Service:
 
     def _plan(self, request) -> None:
         """Run a planning job in the worker; its result comes back through ``_plans``."""
-        from service.guidance import PlanResult
-
         self._plan_issued_t = self.t
         wall0, sim0 = time.monotonic(), self.t
-        fut = asyncio.get_running_loop().run_in_executor(self._pool, _solve_job, request)
+        fut = asyncio.get_running_loop().run_in_executor(self._pool, planner_worker.solve_job, request)
 
         def done(f):
             if f.cancelled():
@@ -645,9 +625,6 @@ class Service:
         """MISSION_ITEM_INT items for a guidance mission: [home], its waypoints
         (the planned start first), then its loop (DO_JUMP) or its end loiter
         (LOITER_UNLIM)."""
-        from service import planning
-        from service.planning.mission import do_jump, loiter_unlim
-
         origin, alt, home = self.est.origin, self.route_alt, self._home()
         pts = np.asarray(mission.points, float)
         items = planning.mission_items(pts, origin, alt, acceptance_radius=self.cfg.acceptance, home=home)
@@ -672,7 +649,7 @@ class Service:
         if not verdict.ok and not mission.meta.get("best_effort"):
             self.counts["upload_refused"] += 1
             self._event({"kind": "upload_refused", "plan": mission.kind, "reason": "stale", **verdict.as_event()},
-                        "splinegon: unsafe plan refused", SEV_WARNING)
+                        "splinegon: unsafe plan refused", MAV_SEVERITY_WARNING)
             self._execute(self.guidance.uploaded(mission, False, obs0), obs0)
             return
         items = _padded(self._items(mission), self.link.mission_current, len(self.last_items or ()))
@@ -681,7 +658,7 @@ class Service:
         ok = False
         try:
             async with self._transfer:
-                wall_lock, sim_lock = time.monotonic(), self.t
+                sim_lock = self.t
                 await self._settle()
                 wall1, sim1 = time.monotonic(), self.t
                 try:
@@ -726,7 +703,7 @@ class Service:
             text = (f"splinegon: orbit obstacle {targets[0]}" if mission.kind == "orbit" and targets
                     else f"splinegon: {mission.kind} ({mission.reason})")
             self._event({"kind": kind, "plan": mission.kind, "reason": mission.reason, "items": len(items),
-                         "obstacle_id": targets[0] if targets else None, "obstacle_ids": targets}, text, SEV_INFO)
+                         "obstacle_id": targets[0] if targets else None, "obstacle_ids": targets}, text, MAV_SEVERITY_INFO)
             self.bus.publish_mission(self._mission_doc(items, mission))
             if mission.kind == "route":
                 self._fences_wanted.set()
@@ -762,8 +739,6 @@ class Service:
 
     def _map_obstacles(self) -> list:
         """The map as guidance sees it (MapObstacle), rings cached per splinegon."""
-        from service.guidance import MapObstacle
-
         out = []
         cache = {}
         for o in self.est.map.obstacles:
@@ -868,7 +843,7 @@ class Service:
             self._error(f"cannot start the mission: {exc}")
             await asyncio.sleep(0.5)
             return False
-        self._event({"kind": "mission_started"}, "splinegon: mission started", SEV_NOTICE)
+        self._event({"kind": "mission_started"}, "splinegon: mission started", MAV_SEVERITY_NOTICE)
         return True
 
     # -- link loss --------------------------------------------------------------------
@@ -877,9 +852,7 @@ class Service:
         self.counts[kind] = self.counts.get(kind, 0) + 1
         self._event({"kind": kind, **info}, None)
         if kind == "link_back":
-            self.link.statustext("splinegon: link back", SEV_NOTICE)
-            from service.streams import request_streams
-
+            self.link.statustext("splinegon: link back", MAV_SEVERITY_NOTICE)
             # an autopilot that rebooted streams its defaults again
             self.streams.update(await request_streams(self.link, self.client.info.family))
             await self._recheck_mission()
@@ -887,8 +860,6 @@ class Service:
     async def _recheck_mission(self) -> None:
         """After a link loss: the vehicle flew on while we were away, and the
         autopilot's mission may differ from ours: plan anew from where it is."""
-        from service.missions import from_mavsdk, items_equal, to_mavsdk
-
         if not self.last_items or self.guidance is None:
             return
         try:
@@ -905,14 +876,12 @@ class Service:
         ours = from_mavsdk(to_mavsdk(self.last_items))
         if not items_equal(ours, theirs, self.client.info.autopilot):
             self.counts["mission_reuploads"] += 1
-            self._event({"kind": "mission_differs"}, "splinegon: mission differs, re-uploading", SEV_WARNING)
+            self._event({"kind": "mission_differs"}, "splinegon: mission differs, re-uploading", MAV_SEVERITY_WARNING)
         self.guidance.invalidate("link_back")
 
     # -- zenoh and persistence -----------------------------------------------------------
 
     def map_document(self) -> dict:
-        from mapping import map_document
-
         origin = self.est.origin or (0.0, 0.0, 0.0)
         return map_document(self.est.map.obstacles, origin=tuple(origin), vehicle=self.cfg.vehicle, t=self.t)
 
@@ -959,9 +928,6 @@ class Service:
     def _persist(self, force: bool = False) -> None:
         if self._state_path is None:
             return
-        from mapping import atomic_write_text
-        from service.bus import dumps
-
         try:
             atomic_write_text(self._state_path, dumps(self.state_document()).decode())
         except OSError as exc:
@@ -997,50 +963,6 @@ def fence_polygon(ring, margin: float, max_vertices: int = FENCE_MAX_VERTICES) -
     return out
 
 
-def _worker_init(parent_pid: int) -> None:
-    """Planner worker start-up: die with the service, even when it is SIGKILLed
-    (a pool worker otherwise lives on, orphaned, blocked on its queue)."""
-    import signal
-    import threading
-
-    try:
-        # the planner yields the CPU to the service's loop and to anything
-        # else on the machine (a SITL autopilot): a plan that lands a little
-        # later costs less than a mission transfer slowed five times (seen at
-        # 10x on 2 cores: evasion uploads at 0.2 s wall beside a busy planner)
-        os.nice(PLANNER_NICE)
-    except (OSError, AttributeError):
-        pass
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-    def watch():
-        while True:
-            if os.getppid() != parent_pid:
-                os._exit(0)
-            time.sleep(1.0)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def _warm_up() -> bool:
-    """Import guidance and the planner in the worker process before they are needed."""
-    from service.guidance import solve  # noqa: F401
-
-    return True
-
-
-def _solve_job(request):
-    """Worker-process job: one guidance planning request (service.guidance.solve)."""
-    from service.guidance import solve
-
-    return solve(request)
-
-
 def _set_map(est, om) -> None:
     """Put a restored ObstacleMap into the Pipeline."""
     if hasattr(est, "set_map"):
@@ -1057,8 +979,6 @@ def _same_route(a, b, tol_deg: float = 1e-6) -> bool:
 
 def _read_route_from_plan(path: str):
     """The route (lat, lon) and altitude of a QGroundControl .plan; CliError when unusable."""
-    from service import planning
-
     p = Path(path)
     if not p.is_file():
         raise CliError(f"--plan {path}: no such file")

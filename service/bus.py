@@ -1,6 +1,6 @@
 """The service's zenoh side: map, state, mission and events out; the latest map on request.
 
-Keys (CONTRACT.md), ``<v>`` the vehicle name:
+Keys (docs/architecture.md, Zenoh keys), ``<v>`` the vehicle name:
 
 - ``splinegon/<v>/map``      the whole map on every change; a queryable answers ``get``
 - ``splinegon/<v>/state``    the navigation state, >= 5 Hz
@@ -36,7 +36,7 @@ CONNECT_RETRY_MS = (200, 1000)
 
 
 def keys(vehicle: str) -> dict[str, str]:
-    """The CONTRACT key expressions for ``vehicle``."""
+    """The fixed key expressions for ``vehicle``."""
     base = f"splinegon/{vehicle}"
     return {k: f"{base}/{k}" for k in ("map", "state", "mission", "events", "alive")}
 
@@ -190,7 +190,7 @@ class Bus:
             log.debug("zenoh put %s failed: %s", name, exc)
 
     def publish_map(self, doc) -> bytes:
-        """Publish the map document (CONTRACT map JSON) and keep it for ``get``."""
+        """Publish the map document (docs/architecture.md, Map JSON) and keep it for ``get``."""
         payload = doc if isinstance(doc, bytes) else dumps(doc)
         with self._lock:
             self._latest_map = payload

@@ -2,7 +2,7 @@
 
 Each subcommand lives in its own module, imported lazily so that ``--help``
 and ``plot`` stay fast. A module may add flags of its own through an
-``extend_parser(parser)`` function; CONTRACT.md's flags are declared here so
+``extend_parser(parser)`` function; the fixed flags (docs/architecture.md, Command line) are declared here so
 that nobody drops one by accident.
 """
 

@@ -7,7 +7,7 @@ that ``serve`` runs, connected to the stub over loopback TCP like any
 autopilot. The demo is the harness: it may read the world file (the truth)
 to score the result; the service never sees it.
 
-Outputs in ``--out`` (CONTRACT.md): map.json, map.geojson, map.png,
+Outputs in ``--out`` (docs/architecture.md, Command line): map.json, map.geojson, map.png,
 mission.plan, trajectory.csv, truth.csv, summary.json.
 """
 
@@ -370,7 +370,7 @@ def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float 
           waypoints=None) -> dict:
     """Score a map document and the true track against the world's truth.
 
-    ``doc``: CONTRACT map JSON (ENU about its own origin); ``truth_xy`` (M, 2)
+    ``doc``: map JSON (ENU about its own origin); ``truth_xy`` (M, 2)
     the true track, ENU m about the world origin. Returns per-obstacle
     figures (world obstacle index order) and the checks of issue 6.
     ``waypoints``: the service's own account of each waypoint
@@ -450,7 +450,7 @@ def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float 
 
 
 def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> dict:
-    """Write CONTRACT.md's demo outputs in ``out`` and return the summary."""
+    """Write the demo's outputs (docs/architecture.md, Command line) in ``out`` and return the summary."""
     from mapping import write_map_geojson, write_map_json
     from mapping.mapio import atomic_write_text
 

@@ -30,7 +30,9 @@ import threading
 import time
 from typing import Callable
 
-from service.conventions import use_mavlink2
+from service.conventions import (MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_INVALID, MAV_AUTOPILOT_PX4,
+                                 MAV_SEVERITY_INFO, MAV_STATE_ACTIVE, MAV_TYPE_GCS,
+                                 use_mavlink2)
 from service.errors import CliError
 
 __all__ = ["MavLink", "LinkStats", "AutopilotInfo", "open_transport", "check_url",
@@ -38,11 +40,6 @@ __all__ = ["MavLink", "LinkStats", "AutopilotInfo", "open_transport", "check_url
 
 log = logging.getLogger(__name__)
 
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_AUTOPILOT_PX4 = 12
-MAV_TYPE_GCS = 6
-MAV_AUTOPILOT_INVALID = 8
-MAV_COMP_ID_AUTOPILOT1 = 1
 
 #: our identity on the link: a GCS-range system id, the onboard-computer component
 SOURCE_SYSTEM = 245
@@ -373,8 +370,8 @@ class MavLink:
             finally:
                 mav.srcComponent = old
 
-    def statustext(self, text: str, severity: int = 6) -> None:
-        """Send STATUSTEXT (severity MAV_SEVERITY, 6 = INFO) to the ground station."""
+    def statustext(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
+        """Send STATUSTEXT (severity MAV_SEVERITY) to the ground station."""
         if self._conn is None:
             return
         data = text.encode("ascii", "replace")[:50]
@@ -394,7 +391,7 @@ class MavLink:
         with self._write_lock:
             if self._conn is not None:
                 try:
-                    self._conn.mav.heartbeat_send(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 4)
+                    self._conn.mav.heartbeat_send(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
                 except OSError:
                     self.stats.transport_errors += 1
 

@@ -21,7 +21,8 @@ import logging
 import math
 
 from service.conventions import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, NAV_COMMANDS, e7_to_deg
-from service.link import MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4, AutopilotInfo
+from service.conventions import FIXED_WING_TYPES, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4
+from service.link import AutopilotInfo
 from service.planning.mission import MissionItemInt
 
 __all__ = ["MissionClient", "RawItem", "mode_name", "mode_number", "route_from_items",
@@ -61,7 +62,6 @@ PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "
 #: PX4 names of the modes the service asks for, as (main, sub)
 PX4_MODES = {"AUTO": (4, 4), "MISSION": (4, 4), "LOITER": (4, 3), "RTL": (4, 5), "TAKEOFF": (4, 2),
              "MANUAL": (1, 0), "POSCTL": (3, 0), "OFFBOARD": (6, 0)}
-_FIXED_WING_TYPES = {1, 16, 19, 20, 21, 22, 23, 24, 25}  # MAV_TYPE fixed wing and VTOLs
 
 
 #: one MISSION_ITEM_INT as plain values (x, y: 1e7 degrees; z: m): the
@@ -71,7 +71,7 @@ RawItem = MissionItemInt
 
 
 def _ardu_table(info: AutopilotInfo) -> dict:
-    return ARDUPLANE_MODES if info.vehicle_type in _FIXED_WING_TYPES else ARDUCOPTER_MODES
+    return ARDUPLANE_MODES if info.vehicle_type in FIXED_WING_TYPES else ARDUCOPTER_MODES
 
 
 def mode_name(info: AutopilotInfo) -> str:

@@ -36,9 +36,9 @@ from service.navigation.samples import (
 
 __all__ = ["Pipeline", "TRAJECTORY_HEADER", "DEFAULT_RANGE_SIGMA_M"]
 
-#: trajectory.csv header (CONTRACT)
+#: trajectory.csv header (docs/architecture.md, Command line)
 TRAJECTORY_HEADER = ("t", "lat", "lon", "x", "y", "heading", "sigma_x", "sigma_y")
-#: laser range noise when the message does not give one, m (the CONTRACT world default)
+#: laser range noise when the message does not give one, m (the world files' default, docs/architecture.md)
 DEFAULT_RANGE_SIGMA_M = 0.1
 #: OBSTACLE_DISTANCE reports whole centimetres: quantisation sigma, m
 RANGE_QUANT_SIGMA_M = 0.01 / math.sqrt(12.0)
@@ -46,9 +46,8 @@ RANGE_QUANT_SIGMA_M = 0.01 / math.sqrt(12.0)
 ORIGIN_MAX_H_ACC_M = 10.0
 #: returns are not mapped while the position is this uncertain (1-sigma, m)
 MAX_SCAN_POS_SIGMA_M = 20.0
-#: returns less certain than this are not mapped (1-sigma, m). The map's bins
-#: average returns unweighted, so returns taken before the heading was
-#: observable (the yaw offset's prior: ~3.5 m across the ray at 100 m) pulled the
+#: returns less certain than this are not mapped (1-sigma, m). Returns taken
+#: before the heading was observable (the yaw offset's prior: ~3.5 m across the ray at 100 m) pulled the
 #: first obstacle's boundary and bound. Measured (mapping_flight seed 7, ellipse
 #: first, after 20 s of straight flight): no limit: mean error 0.16 m, bound
 #: 4.3 m, found at 41.3 s; 3 m: 0.15 m, 3.5 m, 43.5 s; 2 m: 0.11 m, 2.0 m, 45.9 s.
@@ -248,7 +247,7 @@ class Pipeline:
         return p.x, p.y, p.heading, p.cov
 
     def state(self) -> dict:
-        """The ``splinegon/<v>/state`` payload (CONTRACT keys, plus estimator extras)."""
+        """The ``splinegon/<v>/state`` payload (docs/architecture.md, Zenoh keys, plus estimator extras)."""
         p = self.ekf.pose()
         if p is None or self.origin is None:
             return {"t": None, "lat": None, "lon": None, "x": None, "y": None, "heading": None,

@@ -4,8 +4,8 @@ Reads a recorded MAVLink telemetry log with pymavlink, converts each message
 to a sample (``service.telemetry``), runs the pure estimation and mapping
 ``Pipeline`` over them as fast as the machine allows, and writes in DIR:
 
-- ``map.json``, ``map.geojson``: the obstacle map (CONTRACT schema);
-- ``trajectory.csv``: the estimated trajectory, CONTRACT header;
+- ``map.json``, ``map.geojson``: the obstacle map (docs/architecture.md, Map JSON);
+- ``trajectory.csv``: the estimated trajectory, the header in docs/architecture.md, Command line;
 - ``estimator.json``: the estimator report (PX4 estimator_status-like:
   fused / rejected per sensor, mean NIS, last innovations and test ratios,
   GPS quality flags, biases, events), the telemetry counters (rejected

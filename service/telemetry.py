@@ -46,8 +46,8 @@ from collections import Counter
 
 import numpy as np
 
-from service.conventions import (MAV_FRAME_BODY_FRD, MAV_FRAME_GLOBAL, MAV_FRAME_LOCAL_NED, cdeg_heading_to_enu,
-                                 e7_to_deg, yaw_ned_to_enu)
+from service.conventions import (MAV_AUTOPILOT_INVALID, MAV_FRAME_BODY_FRD, MAV_FRAME_GLOBAL, MAV_FRAME_LOCAL_NED,
+                                 cdeg_heading_to_enu, e7_to_deg, yaw_ned_to_enu)
 from service.navigation.samples import (
     AttitudeSample,
     GlobalPositionSample,
@@ -90,8 +90,6 @@ DEFAULT_H_ACC_M = 5.0
 DEFAULT_VEL_ACC_MS = 0.5
 UINT16_MAX = 65535
 UINT8_MAX = 255
-#: MAV_AUTOPILOT_INVALID: a heartbeat from a GCS/companion, not an autopilot
-MAV_AUTOPILOT_INVALID = 8
 #: MAV_SENSOR_ORIENTATION 0..7: yaw 0, 45, ..., 315 deg (clockwise from forward)
 HORIZONTAL_ORIENTATIONS = 8
 #: stream rates are measured over windows of this much autopilot time (s)

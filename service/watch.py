@@ -17,7 +17,7 @@ from service.errors import CliError
 
 __all__ = ["main", "extend_parser", "summarize", "DEFAULT_CONNECT"]
 
-#: where ``splinegon demo`` listens by default (CONTRACT.md)
+#: where ``splinegon demo`` listens by default (docs/architecture.md, Command line)
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 #: s to keep asking for the latest map at start, and s per attempt
 GET_TIMEOUT_S = 3.0
@@ -37,7 +37,7 @@ def extend_parser(p) -> None:
 
 
 def summarize(doc: dict) -> str:
-    """One line describing a map document (CONTRACT map JSON)."""
+    """One line describing a map document (docs/architecture.md, Map JSON)."""
     obs = doc.get("obstacles") or []
     closed = sum(1 for o in obs if o.get("closed"))
     parts = []

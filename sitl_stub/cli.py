@@ -1,6 +1,6 @@
 """``splinegon sitl``: the SITL stub (or, with ``--attach``, the laser-adding proxy).
 
-CONTRACT.md's flags (--world, --mavlink, --speedup, --truth, --attach) are
+The fixed flags (docs/architecture.md, Command line) (--world, --mavlink, --speedup, --truth, --attach) are
 declared in service/cli.py; the stub's own (duration, signing, faults) are
 added by :func:`extend_parser`. Bad input ends with a one-line error and
 exit status 2 (:class:`StubArgumentError`, which the ``splinegon`` dispatcher

@@ -1,9 +1,9 @@
-"""World files (TOML, CONTRACT.md's schema plus extensions): load and validate.
+"""World files (TOML, the schema in docs/architecture.md, World files, plus extensions): load and validate.
 
 Every error names the field and the problem, e.g.
 ``worlds/x.toml: obstacle[2].radius: must be > 0, got -5.0``.
 
-Extensions to CONTRACT.md's schema (all optional):
+Extensions to that schema (docs/sitl-stub.md) (all optional):
 
 - top level ``seed`` (int): seeds every random draw of the stub (noise, biases).
 - ``[vehicle] roll_rate_deg`` (deg/s, default 60), ``wp_radius`` (m, default 30),
@@ -18,7 +18,7 @@ Extensions to CONTRACT.md's schema (all optional):
 - ``[mission] preload`` (default true): the route is on the autopilot at start.
 - ``[faults]`` (see :class:`Faults`).
 
-All positions ENU metres about ``origin``; ``*_deg`` angles as CONTRACT.md says.
+All positions ENU metres about ``origin``; ``*_deg`` angles as docs/architecture.md says.
 """
 
 from __future__ import annotations
@@ -173,7 +173,7 @@ class World:
     seed: int = 1
     source: str = "<world>"
     #: ``[autopilot] ardupilot_strict``: behave as the measured ArduPlane also where the
-    #: service does not cope yet at the demo's 20x (docs/ardupilot-vs-stub.md)
+    #: service was not measured to cope (docs/ardupilot-vs-stub.md)
     ardupilot_strict: bool = False
 
 

@@ -25,7 +25,7 @@ import pytest
 import synth
 from mapping import ObstacleMap
 
-#: bound_m must cover this fraction of the true boundary's length (CONTRACT)
+#: bound_m must cover this fraction of the true boundary's length (docs/architecture.md, Map JSON)
 BOUND_COVERAGE_MIN = 0.99
 #: mean boundary error once closed (issue 10), m
 MEAN_ERROR_MAX_M = 1.0

@@ -1,7 +1,7 @@
 """Dubins shortest paths must be right on every input, including the edges.
 
 Why: the planner, the avoidance and the mission sampler all stand on
-``shortest_path`` and ``path_lengths`` (CONTRACT). They are checked here
+``shortest_path`` and ``path_lengths`` (docs/internal-api.md, fixed import paths). They are checked here
 against two independent references on >= 10,000 random pose pairs and on
 >= 10,000 pairs of each known edge-case family:
 

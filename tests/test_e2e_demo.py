@@ -1,7 +1,7 @@
 """``splinegon demo`` end to end, checked against the world's truth (issue 6):
 every obstacle closed, 16-20 vertices each, mean boundary error <= 1 m, the
 true track never closer to a true obstacle than the margin, every route
-waypoint reached, all CONTRACT outputs written and mission.plan loading back.
+waypoint reached, all the demo's outputs written and mission.plan loading back.
 
 While the default-world demo runs, ``splinegon watch`` in another process
 receives map updates, and a second one that joins late gets the latest map

@@ -1,4 +1,4 @@
-"""map.json / map.geojson writers and the strict map.json reader (CONTRACT "Map JSON").
+"""map.json / map.geojson writers and the strict map.json reader (docs/architecture.md, "Map JSON").
 
 Why: ground stations, zenoh subscribers and users' scripts read these files;
 they must hold exactly the contract's fields, round-trip the splinegon, put

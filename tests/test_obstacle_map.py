@@ -24,7 +24,7 @@ SHAPES = ["ellipse", "superellipse", "bean", "peanut"]
 #: incremental mean error vs the batch fit of the same returns: ratio and slack (m)
 INCREMENTAL_RATIO_MAX = 1.15
 INCREMENTAL_SLACK_M = 0.02
-#: bound_m must cover this fraction of the true boundary's length (CONTRACT)
+#: bound_m must cover this fraction of the true boundary's length (docs/architecture.md, Map JSON)
 BOUND_COVERAGE_MIN = 0.99
 #: seeds (independent draws of the navigation error) the bound is checked on
 BOUND_SEEDS = range(10)

@@ -3,7 +3,7 @@
 Why: the geometry that turns a laser sector into a map point (heading,
 FRD clockwise sectors, the pose at the scan's own time) and the uncertainty
 handed to the mapper are easy to get subtly wrong, and the live service and
-replay both depend on the state/trajectory outputs having CONTRACT's shape.
+replay both depend on the state/trajectory outputs having the shape docs/architecture.md gives.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""The planning package's public surface: what CONTRACT.md and internal-api.md name exists and is documented.
+"""The planning package's public surface: what docs/internal-api.md names exists and is documented.
 
 Why: other parts (the service, the demo, user scripts) import these names;
 a rename or a missing export breaks them silently until run time. Every
-public function must also say its frame and units (STYLE.md).
+public function must also say its frame and units (docs/architecture.md, Frames, units, time).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import inspect
 
 import service.planning as planning
 
-#: CONTRACT.md and docs/internal-api.md "Planning"
+#: docs/internal-api.md "Planning"
 REQUIRED = ["shortest_path", "path_lengths", "DubinsPath", "plan_route", "plan_safe_path", "NoSafePath",
             "orbit", "sample_route", "SampledMission", "mission_items", "MissionItemInt", "write_plan",
             "read_plan", "Plan", "Route"]

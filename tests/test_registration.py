@@ -27,7 +27,7 @@ from sitl_stub.shapes import make_circle, make_superellipse
 SHAPES = ["ellipse", "superellipse", "bean", "peanut"]
 #: synth's default navigation error, 1-sigma per axis (m)
 POS_SIGMA = 0.5
-#: bound_m must cover this fraction of the true boundary's length (CONTRACT)
+#: bound_m must cover this fraction of the true boundary's length (docs/architecture.md, Map JSON)
 BOUND_COVERAGE_MIN = 0.99
 
 

@@ -17,7 +17,7 @@ ALLOWED = {
     "sitl_stub": ("sitl_stub",),
     "service.navigation": ("service.navigation",),
     "service.planning": ("service.planning", "service.conventions", "service.geodesy"),
-    "service.guidance": ("service.guidance", "service.planning"),
+    "service.guidance": ("service.guidance", "service.planning", "service.conventions"),
     # leaves: the MAVLink conventions, the geodesy
     "service.conventions": ("service.conventions",),
     "service.geodesy": ("service.geodesy",),
@@ -89,3 +89,24 @@ def test_the_walls_are_read_from_real_modules():
             "service.guidance.core"} <= set(mods)
     names = {n for n, _ in _imports("service.guidance.core", mods["service.guidance.core"])}
     assert "service.guidance.gate" in names and "service.planning.avoid" in names
+
+
+PURE_AND_APP = ("service/guidance", "service/planning", "service/navigation", "mapping", "service/app.py",
+                "service/planner_worker.py")
+
+
+def test_imports_sit_at_module_top_in_the_core_and_the_app():
+    """No import inside a function in the pure packages or the app: what a
+    module depends on is read off its top (the shell's lazy imports of heavy
+    optional libraries, e.g. matplotlib for plots, stay where they are)."""
+    root = Path(__file__).resolve().parent.parent
+    found = []
+    for entry in PURE_AND_APP:
+        target = root / entry
+        for p in sorted(target.rglob("*.py") if target.is_dir() else [target]):
+            tree = ast.parse(p.read_text())
+            for fn in ast.walk(tree):
+                if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    found += [f"{p.relative_to(root)}:{n.lineno}: {ast.unparse(n)}" for n in ast.walk(fn)
+                              if isinstance(n, (ast.Import, ast.ImportFrom))]
+    assert not found, found

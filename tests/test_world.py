@@ -1,4 +1,4 @@
-"""World files are the stub's only truth: they must load as CONTRACT.md says and fail loudly otherwise.
+"""World files are the stub's only truth: they must load as docs/architecture.md says and fail loudly otherwise.
 
 A bad file must name the field and the problem in one line and make
 ``splinegon sitl`` exit 2, before anything is written; the bundled worlds

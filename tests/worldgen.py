@@ -1,4 +1,4 @@
-"""Seeded world generator (issue 10): CONTRACT.md world files the project's tests have not been tuned on.
+"""Seeded world generator (issue 10): world files (docs/architecture.md, World files) the project's tests have not been tuned on.
 
 ``generate(seed)`` returns the world as a dict (the TOML document), ``write(seed,
 path)`` writes it. One seed always gives the same world (numpy ``default_rng``).
@@ -8,7 +8,7 @@ What a world holds:
 - 1-5 obstacles, 20-150 m across, drawn from circle, ellipse, superellipse,
   rounded triangle, rounded rectangle, kidney bean, peanut, lobed blob and
   dented blob. The last six are ``polygon`` obstacles (dense rings, ~0.5 m
-  spacing), so the files use nothing beyond CONTRACT.md's schema.
+  spacing), so the files use nothing beyond the fixed schema.
 - gaps between obstacles from 1.5 turn radii upwards; about a third of the
   gaps are tight (1.5-2.5 turn radii), so clusters a lap cannot go round one
   at a time do occur.
@@ -318,7 +318,7 @@ def _route(rng, placed, turn_r, laser, airspeed, wind):
 
 
 def generate(seed: int) -> dict:
-    """The world of ``seed`` as a TOML document (dict), CONTRACT.md's schema only."""
+    """The world of ``seed`` as a TOML document (dict), the fixed schema only."""
     rng = np.random.default_rng([10, int(seed)])
     for _attempt in range(200):
         turn_r = float(rng.uniform(30.0, 59.0))

@@ -27,12 +27,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from shapely.geometry import LinearRing, MultiPoint, Point
+from shapely.ops import unary_union
+
+from service.conventions import MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING
+from service.planning.avoid import NoSafePath
 
 from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
+from .solve import escape_loiters, plan_hold
 from .track import TrackModel, flown_path
 from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
                     RouteMode, UploadAction, replace)
+from .unseen import extrapolated_ring
 
 __all__ = ["Guidance", "AUTO_MODES"]
 
@@ -40,8 +47,6 @@ __all__ = ["Guidance", "AUTO_MODES"]
 HOME_REACHED_RADII = 2.0
 #: autopilot mode names in which the mission is flown (ArduPilot AUTO, PX4 AUTO.MISSION)
 AUTO_MODES = frozenset({"AUTO", "MISSION", "AUTO.MISSION", "AUTO_MISSION"})
-#: STATUSTEXT severities (MAV_SEVERITY) carried with events that a pilot should see
-SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
 #: a waypoint moved by less than this (m) since its last move is not reported again
 MOVE_REPORT_M = 5.0
 #: the vehicle counts as on its flown path within this many turn radii of it
@@ -182,7 +187,6 @@ class Guidance:
         and checks against that, never against a chord across a gap."""
         if obs.pose is None:
             return obs
-        from .unseen import extrapolated_ring
 
         cap = UNSEEN_CAP_FRACTION * self.cfg.laser_range
         out = []
@@ -237,7 +241,7 @@ class Guidance:
                 # the flight is over: home after a reported give-up (it loiters there)
                 self.home_reached = True
                 acts.append(EventAction({"kind": "home_reached", "reason": mode.reason},
-                                        "splinegon: home, route given up", SEV_NOTICE))
+                                        "splinegon: home, route given up", MAV_SEVERITY_NOTICE))
             if self.flown is None or self.flown.kind != "home":
                 acts += self._request(obs, "home", mode.reason)
             elif self._path_check_due(obs) and not self._path_clear(obs):
@@ -256,7 +260,7 @@ class Guidance:
         # RouteMode
         if self.next_wp >= len(self.route):
             self.mode = DoneMode()
-            return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)]
+            return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", MAV_SEVERITY_NOTICE)]
         if self.flown is None or (self._retry_at is not None and obs.t >= self._retry_at):
             self._retry_at = None
             reason = self._invalid_reason or ("start" if self.flown is None else "retry")
@@ -276,7 +280,7 @@ class Guidance:
                 self.uploading = None
                 self.flown = None   # the autopilot may have flown anywhere: plan anew
                 acts.append(EventAction({"kind": "steering_resumed", "autopilot_mode": m},
-                                        "splinegon: steering again", SEV_NOTICE))
+                                        "splinegon: steering again", MAV_SEVERITY_NOTICE))
                 return False
             return True
         if m in AUTO_MODES:
@@ -286,7 +290,7 @@ class Guidance:
             self.mode = PausedMode(autopilot_mode=str(m))
             self.pending = None
             acts.append(EventAction({"kind": "steering_stopped", "autopilot_mode": m},
-                                    f"splinegon: {m}, not steering", SEV_WARNING))
+                                    f"splinegon: {m}, not steering", MAV_SEVERITY_WARNING))
             return True
         return False
 
@@ -331,9 +335,7 @@ class Guidance:
         ahead = first_conflict(remaining, obs.obstacles, need)
         if ahead > horizon:
             return []
-        from service.planning.avoid import NoSafePath
 
-        from .solve import plan_hold
 
         self._seq += 1
         obstacles = [o for o in obs.obstacles if len(o.ring) >= 3]
@@ -366,15 +368,15 @@ class Guidance:
             self._evading = True
             return [ev, EventAction({"kind": "evade_best_effort", "clearance_m": round(score, 1),
                                      "flown_clearance_m": round(now, 1)},
-                                    "splinegon: evading inside the margin", SEV_WARNING), UploadAction(cand)]
+                                    "splinegon: evading inside the margin", MAV_SEVERITY_WARNING), UploadAction(cand)]
         if held is None:
             return [EventAction({"kind": "evade_failed", "conflict_in_m": round(ahead, 1)},
-                                "splinegon: no evasion loiter", SEV_WARNING)]
+                                "splinegon: no evasion loiter", MAV_SEVERITY_WARNING)]
         verdict = self.check(held, obs)
         self.counts["refused"] += 1
         self.last_refusal = (held, obs)
         return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
-                                 **verdict.as_event()}, "splinegon: unsafe plan refused", SEV_WARNING)]
+                                 **verdict.as_event()}, "splinegon: unsafe plan refused", MAV_SEVERITY_WARNING)]
 
     def _evade_horizon(self, obs: Observation) -> float:
         """m ahead within which a conflict is evaded at once: EVADE_HORIZON_S
@@ -402,7 +404,6 @@ class Guidance:
         margin from an obstacle seen a second ago is inside it a second later
         (the unseen side grows as it is seen), and a hold circle two radii
         away may need a U-turn towards the obstacle first."""
-        from .solve import escape_loiters
 
         speed = max(obs.speed, 5.0)
         cands = [] if held is None else [held]
@@ -484,7 +485,7 @@ class Guidance:
             self.mode = RejoinMode(targets=targets, junction=0)
             acts.append(EventAction({"kind": "orbit_abandoned", "obstacle_ids": list(targets),
                                      "laps": self.cfg.max_laps},
-                                    f"splinegon: obstacle {targets[0]} not closed", SEV_WARNING))
+                                    f"splinegon: obstacle {targets[0]} not closed", MAV_SEVERITY_WARNING))
             return acts + self._request(obs, "route", "orbit_abandoned")
         if obs.t - self._last_orbit_check >= self.cfg.orbit_check_period_s:
             self._last_orbit_check = obs.t
@@ -503,7 +504,6 @@ class Guidance:
             return "orbit_missing"
         lap = np.asarray(self.flown.points[self.flown.loop_from - 1:], float) if self.flown.loop_from else \
             np.asarray(self.flown.points, float)
-        from shapely.geometry import LinearRing, MultiPoint
 
         lap_line = LinearRing(lap) if len(lap) >= 3 else None
         lo, _hi = self.cfg.orbit_standoffs()
@@ -532,7 +532,7 @@ class Guidance:
         if self.next_wp >= len(self.route):
             # nothing left to fly to: the hold is where the route ends
             self.mode = DoneMode()
-            return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)]
+            return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", MAV_SEVERITY_NOTICE)]
         if laps >= self.cfg.hold_home_laps:
             want = 3
         if want > mode.level:
@@ -545,13 +545,13 @@ class Guidance:
                 if i < len(self.route):
                     self.wp_state[i] = "dropped"
                     acts.append(EventAction({"kind": "waypoint_skipped", "index": i, "why": "no safe path"},
-                                            f"splinegon: waypoint {i} skipped", SEV_WARNING))
+                                            f"splinegon: waypoint {i} skipped", MAV_SEVERITY_WARNING))
                 acts.append(EventAction({"kind": "hold_escalated", "level": 2, "step": "skip_waypoint"}))
                 self._retry_at = obs.t
             elif want == 3:
                 self.mode = HomeMode(reason="hold")
                 acts.append(EventAction({"kind": "give_up", "step": "return_home"},
-                                        "splinegon: giving up, going home", SEV_WARNING))
+                                        "splinegon: giving up, going home", MAV_SEVERITY_WARNING))
                 return acts + self._request(obs, "home", "give_up")
         if self._path_check_due(obs) and not self._path_clear(obs):
             return acts + self._request(obs, "hold", "map_changed")
@@ -559,7 +559,7 @@ class Guidance:
             self._retry_at = None
             if self.next_wp >= len(self.route):
                 self.mode = DoneMode()
-                return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)]
+                return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", MAV_SEVERITY_NOTICE)]
             acts += self._request(obs, "route", "retry", wide=mode.level >= 1)
         return acts
 
@@ -593,7 +593,7 @@ class Guidance:
                 wps, _idx = self.pending_waypoints()
                 if len(wps) == 0:
                     self.mode = DoneMode()
-                    return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", SEV_NOTICE)]
+                    return acts + [EventAction({"kind": "route_complete"}, "splinegon: route complete", MAV_SEVERITY_NOTICE)]
             else:
                 wps = np.array([self.home], float)
         else:
@@ -632,7 +632,7 @@ class Guidance:
         mission = self._bridged(result.mission, obs)
         if mission.meta.get("unseen") and req.kind == "orbit":
             acts.append(EventAction({"kind": "inlet_unseen", "obstacle_ids": list(req.targets)},
-                                    "splinegon: part of the boundary is beyond the laser", SEV_WARNING))
+                                    "splinegon: part of the boundary is beyond the laser", MAV_SEVERITY_WARNING))
         verdict = self.check(mission, obs)
         if verdict.ok and req.kind in ("route", "orbit") and self._guarded(mission, obs):
             # the guard would evade it the moment it landed (it passes the
@@ -645,7 +645,7 @@ class Guidance:
             self.last_refusal = (mission, obs)
             acts.append(EventAction({"kind": "upload_refused", "plan": req.kind, "reason": req.reason,
                                      **verdict.as_event()},
-                                    "splinegon: unsafe plan refused", SEV_WARNING))
+                                    "splinegon: unsafe plan refused", MAV_SEVERITY_WARNING))
             if self._refusals <= self.cfg.max_refusals:
                 return acts + self._request(obs, req.kind, "refused", targets=req.targets, wide=req.wide)
             self._refusals = 0
@@ -711,7 +711,7 @@ class Guidance:
     def _failed(self, req: PlanRequest, result: PlanResult, obs: Observation) -> list:
         self.counts["no_safe_path"] += 1
         acts = [EventAction({"kind": "no_safe_path", "plan": req.kind, "reason": result.error,
-                             "details": result.details}, "splinegon: no safe path", SEV_WARNING)]
+                             "details": result.details}, "splinegon: no safe path", MAV_SEVERITY_WARNING)]
         if req.kind == "orbit":
             nb = result.details.get("neighbour_id")
             if nb is not None and int(nb) not in req.targets and len(req.targets) < JOINT_MAX:
@@ -729,7 +729,7 @@ class Guidance:
             if not set(req.targets) <= closed:
                 acts.append(EventAction({"kind": "orbit_impossible", "obstacle_ids": list(req.targets),
                                          "reason": result.error},
-                                        "splinegon: cannot circle obstacle", SEV_WARNING))
+                                        "splinegon: cannot circle obstacle", MAV_SEVERITY_WARNING))
             if isinstance(self.mode, OrbitMode):
                 # the lap being flown was checked; leave it for the route
                 self.mode = RejoinMode(targets=tuple(req.targets), junction=0)
@@ -741,7 +741,7 @@ class Guidance:
                 self.mode = HoldMode(since=obs.t, reason=result.error, lap_s=math.inf)
             return acts
         if req.kind == "home":
-            acts.append(EventAction({"kind": "give_up", "step": "rtl"}, "splinegon: RTL", SEV_WARNING))
+            acts.append(EventAction({"kind": "give_up", "step": "rtl"}, "splinegon: RTL", MAV_SEVERITY_WARNING))
             self.mode = PausedMode(autopilot_mode="RTL")
             return acts + [CommandAction("rtl")]
         self._enter_hold(obs, result.error, acts)
@@ -869,7 +869,6 @@ class Guidance:
         obstacle to the nearest point clear of all of them, or drop it."""
         need = self.cfg.margin + self.cfg.tracking_allowance
         polys = [(o, ring_polygon(o.ring).buffer(need + o.bound(), quad_segs=8)) for o in obstacles]
-        from shapely.geometry import Point
 
         for i, s in enumerate(self.wp_state):
             if s != "pending":
@@ -881,7 +880,6 @@ class Guidance:
                     self.targets[i] = self.route[i]
                     self.wp_moved[i] = None
                 continue
-            from shapely.ops import unary_union
 
             blocked = unary_union([g for _o, g in polys])
             edge = blocked.buffer(1.0, quad_segs=8)
@@ -896,7 +894,7 @@ class Guidance:
                 self.wp_state[i] = "dropped"
                 acts.append(EventAction({"kind": "waypoint_dropped", "index": i,
                                          "why": "inside an obstacle, no safe point near"},
-                                        f"splinegon: waypoint {i} dropped", SEV_WARNING))
+                                        f"splinegon: waypoint {i} dropped", MAV_SEVERITY_WARNING))
                 continue
             q = np.array([best[1].x, best[1].y])
             old = self.wp_moved[i]
@@ -905,7 +903,7 @@ class Guidance:
             if old is None or float(np.hypot(*(q - old))) > MOVE_REPORT_M:
                 acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
                                          "by_m": round(float(best[0]), 1)},
-                                        f"splinegon: waypoint {i} moved", SEV_NOTICE))
+                                        f"splinegon: waypoint {i} moved", MAV_SEVERITY_NOTICE))
 
 
 def _nearest_on(path: np.ndarray, p) -> tuple[int, float, float]:

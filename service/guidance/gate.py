@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
+from shapely.geometry import LineString, Point, Polygon
 
 __all__ = ["GateResult", "gate", "clearances", "first_conflict", "signed_clearance", "clearance_polygons",
            "ring_polygon"]
@@ -37,8 +39,6 @@ class GateResult:
 def ring_polygon(ring):
     """The area a ring encloses, valid (a self-crossing ring of an open track
     becomes every polygon it makes; lines it leaves over are dropped)."""
-    import shapely
-    from shapely.geometry import Polygon
 
     poly = Polygon(np.asarray(ring, float))
     if not poly.is_valid:
@@ -51,7 +51,6 @@ def ring_polygon(ring):
 def clearances(path_xy, obstacles) -> list[tuple[int, float]]:
     """(obstacle id, distance m from the polyline ``path_xy`` (M, 2) to the
     obstacle's ring, 0 inside or crossing, less its bound) for each obstacle."""
-    from shapely.geometry import LineString, Point
 
     pts = np.asarray(path_xy, float).reshape(-1, 2)
     geom = LineString(pts) if len(pts) >= 2 else Point(pts[0])
@@ -87,14 +86,12 @@ def gate(path_xy, obstacles, margin: float, tolerance: float = CHORD_TOLERANCE_M
 
 def _legs(pts: np.ndarray):
     """The polyline's legs as an array of two-point LineStrings."""
-    import shapely
 
     return shapely.linestrings(np.stack([pts[:-1], pts[1:]], axis=1))
 
 
 def _leg_distances(pts: np.ndarray, poly) -> np.ndarray:
     """Distance (m) from each leg of the polyline ``pts`` to ``poly``, in one vectorised call."""
-    import shapely
 
     if len(pts) < 2:
         return np.zeros(0)
@@ -105,7 +102,6 @@ def first_conflict(path_xy, obstacles, margin: float, tolerance: float = CHORD_T
     """Distance (m) along the polyline ``path_xy`` to the start of its first leg
     that comes within ``margin - tolerance`` of an obstacle grown by its bound;
     inf when none does."""
-    from shapely.geometry import LineString, Point
 
     pts = np.asarray(path_xy, float).reshape(-1, 2)
     if len(pts) < 2:
@@ -156,7 +152,6 @@ def signed_clearance(path_xy, obstacles, length: float | None = None, step: floa
     obstacle from one that flies through it, so that when nothing keeps the
     margin the least bad path can still be chosen. ``polygons``: the
     obstacles from :func:`clearance_polygons`, when already built."""
-    import shapely
 
     pts = np.asarray(path_xy, float).reshape(-1, 2)
     if len(pts) >= 2:

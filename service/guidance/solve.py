@@ -15,6 +15,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import shapely
+from shapely.geometry import LineString, Point
 
 from service.planning.avoid import PADS, NoSafePath, plan_safe_path
 from service.planning.circumnav import orbit
@@ -79,7 +81,6 @@ def solve(req: PlanRequest) -> PlanResult:
 def _start_margin(start, rings, margin: float, floor: float) -> float:
     """The planning margin usable from ``start``: ``margin``, or what the start
     has less START_SLACK_M when it is closer (never under ``floor``)."""
-    from shapely.geometry import Point
 
     p = Point(start[0], start[1])
     have = min((p.distance(ring_polygon(r)) for r in rings if len(r) >= 3), default=math.inf)
@@ -119,7 +120,6 @@ def _orbit(req: PlanRequest) -> PlanResult:
     the largest standoff in ``req.standoffs`` that keeps the whole boundary in
     laser range; with none, the least, and the boundary beyond the laser's
     reach said so (``meta["unseen"]``)."""
-    import shapely
 
     tset = set(req.targets)
     tr = [np.asarray(r, float) for r, i in zip(req.rings, req.ids) if i in tset]
@@ -186,7 +186,6 @@ def _disc_gaps(centers, radius: float, polys) -> np.ndarray:
     """(K,) the distance (m) from each disc of ``radius`` about ``centers`` (K, 2)
     to the nearest polygon, negative when it reaches in; inf without polygons.
     One vectorised point distance per polygon instead of a circle per call."""
-    import shapely
 
     pts = shapely.points(np.asarray(centers, float).reshape(-1, 2))
     out = np.full(len(pts), math.inf)
@@ -232,7 +231,6 @@ def hold_loiter(start, rings, radius: float, margin: float) -> Loiter | None:
     the margin from what is mapped so far, and the one turning towards a
     neighbour (an orbit's inside) flew seed 5 of the suite into the gap
     between two obstacles as the second one grew."""
-    import shapely
 
     x, y, h = (float(v) for v in start[:3])
     rad = float(radius)
@@ -265,7 +263,6 @@ def best_loiter(start, rings, radius: float) -> Loiter:
     """The circle tangent to the heading at ``start`` (either side, ``radius``
     or a little tighter) that stays farthest from every ring: what to turn
     onto when no loiter keeps the margin, because flying on is worse."""
-    from shapely.geometry import LineString
 
     polys = [ring_polygon(r) for r in rings if len(r) >= 3]
     best = None

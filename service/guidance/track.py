@@ -18,7 +18,7 @@ ENU metres, radians CCW from east. Pure (numpy and math).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 

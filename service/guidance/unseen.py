@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import shapely
+from shapely.geometry import Point, Polygon
 
 __all__ = ["extrapolated_ring"]
 
@@ -54,8 +56,6 @@ def extrapolated_ring(ring, cap: float) -> np.ndarray:
     the chord, if larger) beyond the chord's middle. The result does not
     depend on where the vehicle is, so it only grows as more is seen.
     """
-    import shapely
-    from shapely.geometry import Point, Polygon
 
     pts = np.asarray(ring, float).reshape(-1, 2)
     if len(pts) < 3:

@@ -890,11 +890,11 @@ class GpsEkf:
         return self._dead_reckoning
 
     def state_vector(self) -> np.ndarray:
-        """(10,) the mean [x, y, vx, vy, psi, bgy, bgz, bax, bay, baz] (ENU / body FRD, SI)."""
+        """(NX,) the mean [x, y, vx, vy, psi, bgy, bgz, bax, bay, baz, bpsi] (ENU / body FRD, SI)."""
         return np.array(self._s)
 
     def covariance(self) -> np.ndarray:
-        """(10, 10) covariance at the newest time."""
+        """(NX, NX) covariance at the newest time."""
         self._flush()
         return self.f.P.copy()
 

@@ -37,6 +37,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
+from shapely.geometry import Polygon
 
 from .dubins import check_pose, check_radius
 from .route import Route, parse_waypoints, plan_route
@@ -117,8 +119,6 @@ def _ring_distance(ring: np.ndarray, pts: np.ndarray, chunk: int = 256) -> np.nd
 
 def prepare_obstacles(obstacles) -> list[PreparedObstacle]:
     """Validate and prepare rings: each (N, 2) ENU m, N >= 3, first point not repeated."""
-    import shapely
-    from shapely.geometry import Polygon
 
     out = []
     for k, ring in enumerate(obstacles):
@@ -144,7 +144,6 @@ def route_clearance(route_or_pts, obstacles, step: float = CHECK_STEP) -> float:
 
     ``obstacles``: rings or PreparedObstacle; exact against the full rings.
     """
-    import shapely
 
     prep = obstacles if obstacles and isinstance(obstacles[0], PreparedObstacle) else prepare_obstacles(obstacles)
     pts = route_or_pts.sample(step)[:, :2] if hasattr(route_or_pts, "sample") else np.asarray(route_or_pts)[:, :2]
@@ -159,7 +158,6 @@ def route_clearance(route_or_pts, obstacles, step: float = CHECK_STEP) -> float:
 
 def check_points(pts, prep, need):
     """(ok, worst distance m, obstacle index): every point outside and >= need from every ring."""
-    import shapely
 
     worst, who = math.inf, -1
     for ob in prep:
@@ -331,7 +329,6 @@ def _sample_with_index(route, step):
 
 def _violations(pts, prep, need):
     """(bad mask (K,), smallest distance m, its obstacle): samples inside an obstacle or nearer than need."""
-    import shapely
 
     bad = np.zeros(len(pts), bool)
     worst, who = math.inf, -1

@@ -19,6 +19,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from shapely import LineString, distance, points as spoints
 
 from service.conventions import (MAV_CMD_DO_JUMP, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_TAKEOFF,
                                  MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT,
@@ -204,7 +205,6 @@ def polyline_deviation(route, points, step: float = 0.25) -> float:
 
     Used to check sample_route's bound independently of its arithmetic.
     """
-    from shapely import LineString, distance, points as spoints
 
     path = route.sample(step)[:, :2]
     line = LineString(points)

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +71,6 @@ class Plan:
 
         Items are renumbered from 0 with ``current`` = 1 on the first only.
         """
-        from dataclasses import replace
 
         out = []
         if with_home:
