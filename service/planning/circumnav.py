@@ -21,9 +21,12 @@ ENU metres, radians CCW from east throughout.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import shapely
+from shapely import LinearRing, distance, points as spoints
+from shapely.geometry import Polygon
 
 from .avoid import NoSafePath, check_points, plan_safe_path, prepare_obstacles
 from .dubins import check_pose, check_radius, path_lengths, shortest_path
@@ -80,9 +83,7 @@ class Orbit(Route):
 
 
 def _polygon(ring):
-    import shapely
-    from shapely.geometry import Polygon
-
+    """The shapely Polygon of a ring (N, 2) ENU m; a self-crossing ring is repaired and its largest part kept."""
     poly = Polygon(ring)
     if not poly.is_valid:
         poly = shapely.make_valid(poly)
@@ -92,6 +93,7 @@ def _polygon(ring):
 
 
 def _largest(geom):
+    """The largest Polygon (by area, m^2) of a shapely geometry in ENU m, or None when it has none."""
     if geom.is_empty:
         return None
     if geom.geom_type == "Polygon":
@@ -101,6 +103,8 @@ def _largest(geom):
 
 
 def _resample_closed(pts, spacing):
+    """(points (n, 2), length m) of the closed curve pts (K, 2) ENU m resampled at equal arc length,
+    no more than ``spacing`` m apart (at least 12 points), from pts[0]."""
     closed = np.vstack([pts, pts[:1]])
     seg = np.hypot(*np.diff(closed, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
@@ -151,10 +155,255 @@ def orbit_curve(obstacle_ring, radius, standoff, margin=None, spacing=None):
 
 
 def _curve_poses(pts):
+    """(K, 3) the closed curve's vertices (K, 2) ENU m with an estimated tangent (rad CCW from east) each:
+    the direction of the chord from the previous vertex to the next."""
     nxt = np.roll(pts, -1, axis=0)
     prv = np.roll(pts, 1, axis=0)
     d = nxt - prv
     return np.column_stack([pts, np.arctan2(d[:, 1], d[:, 0])])
+
+
+def _check_arguments(pose, obstacle_ring, radius, standoff, laser_range, margin):
+    """orbit's arguments checked: (start pose (x, y, theta) ENU m / rad, radius m, ring (N, 2) ENU m,
+    laser range m, margin m). Raises ValueError naming the first bad one."""
+    s = check_pose(pose, "pose")
+    r = check_radius(radius)
+    ring = np.asarray(obstacle_ring, float)
+    if ring.ndim != 2 or ring.shape[1] != 2 or len(ring) < 3 or not np.all(np.isfinite(ring)):
+        raise ValueError("obstacle_ring must be a finite (N, 2) array with N >= 3")
+    lr = float(laser_range)
+    m = float(standoff if margin is None else margin)
+    if not (lr > 0 and math.isfinite(lr)):
+        raise ValueError(f"laser_range must be > 0 m, got {laser_range!r}")
+    if not (m >= 0 and float(standoff) >= m and math.isfinite(float(standoff))):
+        raise ValueError(f"standoff must be >= margin >= 0 (m), got standoff={standoff!r}, margin={margin!r}")
+    return s, r, ring, lr, m
+
+
+def _standoff_and_coverage(ring, curve, laser_range, standoff):
+    """((min, max) distance m from the curve's vertices to the ring, largest distance m from any ring
+    point to the curve), both ENU m. Raises NoSafePath when that largest distance is beyond
+    ``laser_range`` m: part of the boundary would never be seen from the curve shaped at ``standoff`` m."""
+    d_curve = distance(LinearRing(ring), spoints(curve))
+    cover = float(np.max(distance(LinearRing(curve), spoints(ring))))
+    if cover > laser_range:
+        raise NoSafePath("orbit cannot keep the whole boundary within laser range",
+                         coverage_m=cover, laser_range_m=laser_range, standoff_m=standoff)
+    return (float(d_curve.min()), float(d_curve.max())), cover
+
+
+def _overlap_legs(chords, overlap):
+    """How many legs past the lap's start cover ``overlap`` m (default: 10 % of the lap, at least two
+    chords), counting the curve's chords (K,) m from vertex 0, round again as often as needed."""
+    lap_est = float(chords.sum())
+    want = max(2 * lap_est / len(chords), 0.1 * lap_est) if overlap is None else float(overlap)
+    return int(np.searchsorted(np.cumsum(np.tile(chords, 10)), want - 1e-9)) + 1 if want > 0 else 0
+
+
+@dataclass
+class _LapChain:
+    """The chain of Dubins legs that flies the orbit curve one way round (ENU m, rad CCW from east).
+
+    ``direction``: +1 counter-clockwise, -1 clockwise; ``route``: one open chain from vertex 0 over
+    three laps plus the overlap, one leg per chord; ``k``: vertices on the curve; ``n_over``: legs
+    flown past the lap's start; ``stretch``: (3k + n_over,) each leg's length over its chord's.
+    A lap entered at vertex j is the chain's legs k + j .. 2k + j (then the overlap).
+    """
+
+    direction: int
+    route: Route
+    k: int
+    n_over: int
+    stretch: np.ndarray
+
+    def vertices(self) -> np.ndarray:
+        """(k, 3) the curve's vertices with their second-lap tangents (ENU m, rad): the entry poses."""
+        return self.route.poses[self.k:2 * self.k]
+
+    def entry_pose(self, j) -> np.ndarray:
+        """(3,) vertex j with its second-lap tangent, ENU m / rad."""
+        return self.route.poses[self.k + j]
+
+    def full_lap(self) -> list:
+        """The legs of one lap from vertex 0 back to it, without the overlap (lengths m)."""
+        return list(self.route.paths[self.k:2 * self.k])
+
+    def lap(self, j) -> list:
+        """The legs of the lap entered at vertex j, the overlap included (lengths m)."""
+        return list(self.route.paths[self.k + j:2 * self.k + j + self.n_over])
+
+    def too_stretched(self, j):
+        """((x, y) ENU m, stretch) of the most stretched leg of the lap entered at vertex j when one
+        is more than LEG_STRETCH times its chord (the curve turns tighter there than radius r), else None."""
+        sel = slice(self.k + j, 2 * self.k + j + self.n_over)
+        if not np.any(self.stretch[sel] > LEG_STRETCH):
+            return None
+        bad = self.k + j + int(np.argmax(self.stretch[sel]))
+        return self.route.poses[bad, :2].tolist(), float(self.stretch[bad])
+
+
+def _lap_chain(curve, direction, radius, overlap) -> _LapChain:
+    """The Dubins chain round ``curve`` (K, 2) CCW ENU m, flown counter-clockwise (``direction`` 1)
+    or clockwise, at turning ``radius`` m, with ``overlap`` m past the lap's start (None: default)."""
+    est = _curve_poses(curve if direction == 1 else curve[::-1])
+    k = len(est)
+    chords = np.hypot(*(np.roll(est[:, :2], -1, axis=0) - est[:, :2]).T)
+    n_over = _overlap_legs(chords, overlap)
+    # one open chain over three laps (plus the overlap) from vertex 0, its
+    # tangents near the estimated ones chosen jointly (route.py): tangents
+    # estimated from the vertices alone can disagree with the chords enough
+    # to force a loop at radius r, and so would a coarse grid. From the
+    # second lap on the tangents no longer depend on the first (estimated)
+    # one, and a lap entered at vertex j is the chain's legs k + j .. 2k + j,
+    # so no tangent has to close on itself.
+    n_legs = 3 * k + n_over
+    idx = (1 + np.arange(n_legs)) % k
+    route = plan_route(tuple(est[0]), est[idx, :2], radius, candidates=LAP_CANDIDATES,
+                       guess=est[idx, 2], spread=LAP_SPREAD, sweeps=LAP_SWEEPS)
+    legs = np.array([p.length for p in route.paths])
+    return _LapChain(direction, route, k, n_over, legs / chords[np.arange(n_legs) % k])
+
+
+def _entry_candidates(start, chains, radius) -> list:
+    """(length m, direction, vertex j) of the direct Dubins entries from ``start`` (x, y, theta) ENU
+    m / rad onto each chain's vertices: the ENTRY_CANDIDATES shortest per direction, all of them
+    sorted shortest first (equal lengths in direction order)."""
+    tried = []
+    for dr, chain in chains.items():
+        lens = path_lengths(np.tile(np.array(start), (chain.k, 1)), chain.vertices(), radius)
+        for jj in np.argsort(lens)[:ENTRY_CANDIDATES]:
+            tried.append((float(lens[jj]), dr, int(jj)))
+    tried.sort(key=lambda t: t[0])
+    return tried
+
+
+def _legs_clear(legs, prep, need):
+    """(ok, worst distance m, obstacle index) of the legs (Dubins paths, ENU m) sampled every
+    VERIFY_STEP m: ok when every sample is outside and at least ``need`` m from every obstacle."""
+    probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
+    return check_points(probe.sample(VERIFY_STEP)[:, :2], prep, need)
+
+
+@dataclass
+class _EntrySearch:
+    """The search for an entry and a lap that keep the margin, and what it has ruled out (ENU m).
+
+    ``start``: the vehicle's pose (x, y, theta) ENU m / rad; ``radius``, ``margin``: m; ``prep``: the
+    prepared obstacles (index 0 the target); ``chains``: direction -> _LapChain; ``failed``: the
+    directions whose lap passes within the margin whatever the entry; ``lap_fail``: (clearance m,
+    obstacle index) of the last such lap; ``too_tight``: ((x, y) ENU m, stretch) of the last lap
+    whose leg was too long for its chord.
+    """
+
+    start: tuple
+    radius: float
+    margin: float
+    prep: list
+    chains: dict
+    failed: set = field(default_factory=set)
+    lap_fail: tuple | None = None
+    too_tight: tuple | None = None
+
+    @property
+    def need(self) -> float:
+        """Clearance (m) every verified sample must keep: the margin, plus VERIFY_STEP / 2 because the
+        path between two samples may come that much closer, plus VERIFY_CUSHION."""
+        return self.margin + 0.5 * VERIFY_STEP + VERIFY_CUSHION
+
+    def _lap_clear(self, chain, legs) -> bool:
+        """Whether the lap's legs keep ``need``; if not, the chain's direction is ruled out and why is kept."""
+        ok, clr, who = _legs_clear(legs, self.prep, self.need)
+        if not ok:
+            self.lap_fail = (clr, who)
+            self.failed.add(chain.direction)
+        return ok
+
+    def rule_out_laps(self):
+        """Checks each direction's full lap once: its geometry is the same whichever vertex it is
+        entered at, so a lap that no entry can save says so, and names the obstacle (NoSafePath)."""
+        for chain in self.chains.values():
+            self._lap_clear(chain, chain.full_lap())
+        if self.failed == set(self.chains):
+            raise NoSafePath("the lap passes within the margin of an obstacle", clearance_m=self.lap_fail[0],
+                             obstacle=self.lap_fail[1], margin_m=self.margin)
+        self.lap_fail = None
+
+    def direct(self, tried):
+        """(chain, j, DubinsPath entry, lap legs) of the first of ``tried`` (from _entry_candidates)
+        whose direct Dubins entry and lap with its overlap keep ``need`` m, or None."""
+        for _, dr, j in tried:
+            if dr in self.failed:
+                continue
+            chain = self.chains[dr]
+            tight = chain.too_stretched(j)
+            if tight is not None:
+                self.too_tight = tight
+                continue
+            entry = shortest_path(self.start, chain.entry_pose(j), self.radius)
+            if not _legs_clear([entry], self.prep, self.need)[0]:
+                continue
+            legs = chain.lap(j)
+            if self._lap_clear(chain, legs):
+                return chain, j, entry, legs
+        return None
+
+    def bypass(self, tried, ring, obstacles):
+        """(chain, j, Route entry, lap legs) as ``direct``, the entry planned by plan_safe_path round
+        ``ring`` and ``obstacles`` (ENU m) to the vertex; or None. For when no direct Dubins entry
+        keeps the margin: a start close to the obstacle, turning the wrong way."""
+        for _, dr, j in tried:
+            if dr in self.failed:
+                continue
+            chain = self.chains[dr]
+            if chain.too_stretched(j) is not None:
+                continue
+            try:
+                way = plan_safe_path(self.start, np.array([chain.entry_pose(j)]),
+                                     [ring] + [np.asarray(o, float) for o in obstacles], self.radius, self.margin)
+            except NoSafePath:
+                continue
+            legs = chain.lap(j)
+            if self._lap_clear(chain, legs):
+                return chain, j, way, legs
+        return None
+
+    def fail(self, standoff):
+        """Raises the NoSafePath that says why no entry was found, the likeliest cause first: a curve
+        too tight for the radius, a lap within the margin, else no safe entry (``standoff`` m)."""
+        if self.too_tight is not None:
+            raise NoSafePath("orbit curve too tight for the turning radius here", at=self.too_tight[0],
+                             stretch=self.too_tight[1])
+        if self.lap_fail is not None:
+            raise NoSafePath("the lap passes within the margin of an obstacle", clearance_m=self.lap_fail[0],
+                             obstacle=self.lap_fail[1], margin_m=self.margin)
+        raise NoSafePath("no safe entry into the orbit", standoff_m=standoff, margin_m=self.margin)
+
+
+def _rejoin(end, rejoin, ring, obstacles, radius, margin):
+    """(paths, length m, verdict) of the way from the lap's ``end`` pose (ENU m / rad) back onto the
+    ``rejoin`` waypoints (ENU m) by plan_safe_path; verdict None without waypoints, else "ok" or
+    "failed: <reason>" (then no paths: the orbit is still flown)."""
+    if rejoin is None:
+        return [], 0.0, None
+    try:
+        back = plan_safe_path(end, rejoin, [ring] + list(obstacles), radius, margin)
+    except NoSafePath as e:
+        return [], 0.0, f"failed: {e.reason}"
+    return list(back.paths), back.length, "ok"
+
+
+def _assemble(start, chain, j, entry, legs, back, back_length, meta, standoff_range, cover) -> Orbit:
+    """The Orbit flown from ``start``: the entry (one Dubins path or a bypass Route), the lap's legs
+    and overlap, the ``back`` paths; its curve begins at the entry vertex j. Lengths m, ENU m / rad."""
+    entry_paths = list(entry.paths) if isinstance(entry, Route) else [entry]
+    paths = entry_paths + legs + back
+    meta["entry_paths"] = len(entry_paths)
+    return Orbit(paths=paths, poses=np.array([start] + [p.goal for p in paths]), meta=meta,
+                 curve=np.roll(chain.vertices()[:, :2], -j, axis=0), direction=chain.direction,
+                 entry_length=float(sum(p.length for p in entry_paths)),
+                 lap_length=float(sum(p.length for p in legs[:chain.k])),
+                 overlap_length=float(sum(p.length for p in legs[chain.k:])), rejoin_length=back_length,
+                 standoff_range=standoff_range, coverage_range=cover)
 
 
 def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direction=None,
@@ -193,155 +442,22 @@ def orbit(pose, obstacle_ring, radius, standoff, laser_range, margin=None, direc
         No safe entry, a lap that would pass within the margin of another
         obstacle, or a boundary that cannot be kept within laser range.
     """
-    s = check_pose(pose, "pose")
-    r = check_radius(radius)
-    ring = np.asarray(obstacle_ring, float)
-    if ring.ndim != 2 or ring.shape[1] != 2 or len(ring) < 3 or not np.all(np.isfinite(ring)):
-        raise ValueError("obstacle_ring must be a finite (N, 2) array with N >= 3")
-    lr = float(laser_range)
-    m = float(standoff if margin is None else margin)
-    if not (lr > 0 and math.isfinite(lr)):
-        raise ValueError(f"laser_range must be > 0 m, got {laser_range!r}")
-    if not (m >= 0 and float(standoff) >= m and math.isfinite(float(standoff))):
-        raise ValueError(f"standoff must be >= margin >= 0 (m), got standoff={standoff!r}, margin={margin!r}")
+    s, r, ring, lr, m = _check_arguments(pose, obstacle_ring, radius, standoff, laser_range, margin)
     # the legs between curve points cut inside the curve by centimetres:
     # keep the curve a little further out than the margin demands
     curve, used = orbit_curve(ring, r, max(float(standoff), m + ORBIT_PAD), m, spacing)
-    from shapely import LinearRing, distance, points as spoints
-
-    ring_line = LinearRing(ring)
-    d_curve = distance(ring_line, spoints(curve))
-    cover = float(np.max(distance(LinearRing(curve), spoints(ring))))
-    if cover > lr:
-        raise NoSafePath("orbit cannot keep the whole boundary within laser range",
-                         coverage_m=cover, laser_range_m=lr, standoff_m=used)
+    standoff_range, cover = _standoff_and_coverage(ring, curve, lr, used)
     prep = prepare_obstacles([ring] + [np.asarray(o, float) for o in obstacles])
-    tried = []
-    chains = {}
-    dirs = (1, -1) if direction is None else (int(direction),)
-    for dr in dirs:
-        c = curve if dr == 1 else curve[::-1]
-        est = _curve_poses(c)
-        k = len(est)
-        chords = np.hypot(*(np.roll(est[:, :2], -1, axis=0) - est[:, :2]).T)
-        lap_est = float(chords.sum())
-        want = max(2 * lap_est / k, 0.1 * lap_est) if overlap is None else float(overlap)
-        n_over = int(np.searchsorted(np.cumsum(np.tile(chords, 10)), want - 1e-9)) + 1 if want > 0 else 0
-        # one open chain over three laps (plus the overlap) from point 0, its
-        # headings near the curve's tangents chosen jointly (route.py): the
-        # tangents estimated from the points alone can disagree with the
-        # chords enough to force a loop at radius r, and so would a coarse
-        # grid. From the second lap on, its headings no longer depend on the
-        # first (estimated) one; a lap entered at point j is the chain's legs
-        # k + j .. 2k + j, so no heading has to close on itself.
-        n_legs = 3 * k + n_over
-        idx = (1 + np.arange(n_legs)) % k
-        chain = plan_route(tuple(est[0]), est[idx, :2], r, candidates=LAP_CANDIDATES,
-                           guess=est[idx, 2], spread=LAP_SPREAD, sweeps=LAP_SWEEPS)
-        lens_legs = np.array([p.length for p in chain.paths])
-        stretch = lens_legs / chords[np.arange(n_legs) % k]
-        chains[dr] = (chain, k, n_over, stretch)
-        entries = chain.poses[k:2 * k]  # point j (j = 0..k-1) with its second-lap heading
-        lens = path_lengths(np.tile(np.array(s), (k, 1)), entries, r)
-        for jj in np.argsort(lens)[:ENTRY_CANDIDATES]:
-            tried.append((float(lens[jj]), dr, int(jj)))
-    tried.sort(key=lambda t: t[0])
-    result = None
-    too_tight = lap_fail = None
-    # every sample of entry and lap must keep margin + VERIFY_STEP / 2 + VERIFY_CUSHION
-    need = m + 0.5 * VERIFY_STEP + VERIFY_CUSHION
-    failed_dirs = set()
-    # the lap first (its geometry is the same whichever point it is entered
-    # at): a lap that no entry can save says so, and names the obstacle
-    for dr, (chain, k, n_over, _stretch) in chains.items():
-        legs = list(chain.paths[k:2 * k])
-        lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
-        ok_lap, clr, who = check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
-        if not ok_lap:
-            lap_fail = (clr, who)
-            failed_dirs.add(dr)
-    if failed_dirs == set(chains):
-        raise NoSafePath("the lap passes within the margin of an obstacle", clearance_m=lap_fail[0],
-                         obstacle=lap_fail[1], margin_m=m)
-    lap_fail = None
-    for _, dr, jj in tried:
-        if dr in failed_dirs:
-            continue
-        chain, k, n_over, stretch = chains[dr]
-        sel = slice(k + jj, 2 * k + jj + n_over)
-        if np.any(stretch[sel] > LEG_STRETCH):
-            bad = k + jj + int(np.argmax(stretch[sel]))
-            too_tight = (chain.poses[bad, :2].tolist(), float(stretch[bad]))
-            continue
-        pose_j = chain.poses[k + jj]
-        entry = shortest_path(s, pose_j, r)
-        probe = Route(paths=[entry], poses=np.array([s, pose_j]))
-        ok, _, _ = check_points(probe.sample(VERIFY_STEP)[:, :2], prep, need)
-        if ok:
-            legs = list(chain.paths[sel])
-            lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
-            ok_lap, clr, who = check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
-            if not ok_lap:
-                lap_fail = (clr, who)
-                failed_dirs.add(dr)  # the same lap whatever the entry
-                continue
-            poses = chain.poses[k:2 * k]
-            result = (dr, jj, entry, legs, poses)
-            break
-    if result is None and lap_fail is None:
-        # no direct Dubins entry keeps the margin (a start close to the
-        # obstacle, turning the wrong way): route round whatever is in the way
-        # to the few shortest entries, with the avoidance planner
-        for _, dr, jj in tried[:BYPASS_ENTRIES]:
-            if dr in failed_dirs:
-                continue
-            chain, k, n_over, stretch = chains[dr]
-            sel = slice(k + jj, 2 * k + jj + n_over)
-            if np.any(stretch[sel] > LEG_STRETCH):
-                continue
-            pose_j = chain.poses[k + jj]
-            try:
-                way = plan_safe_path(s, np.array([pose_j]), [ring] + [np.asarray(o, float) for o in obstacles],
-                                     r, m)
-            except NoSafePath:
-                continue
-            legs = list(chain.paths[sel])
-            lap_probe = Route(paths=legs, poses=np.array([legs[0].start, legs[-1].goal]))
-            ok_lap, clr, who = check_points(lap_probe.sample(VERIFY_STEP)[:, :2], prep, need)
-            if not ok_lap:
-                lap_fail = (clr, who)
-                failed_dirs.add(dr)
-                continue
-            result = (dr, jj, way, legs, chain.poses[k:2 * k])
-            break
-    if result is None and too_tight is not None:
-        raise NoSafePath("orbit curve too tight for the turning radius here", at=too_tight[0],
-                         stretch=too_tight[1])
-    if result is None and lap_fail is not None:
-        raise NoSafePath("the lap passes within the margin of an obstacle", clearance_m=lap_fail[0],
-                         obstacle=lap_fail[1], margin_m=m)
-    if result is None:
-        raise NoSafePath("no safe entry into the orbit", standoff_m=used, margin_m=m)
-    dr, j, entry, legs, poses = result
-    k = len(poses)
-    lap = float(sum(p.length for p in legs[:k]))
-    extra = float(sum(p.length for p in legs[k:]))
-    # the entry: one Dubins path, or a bypass route of several
-    entry_paths = list(entry.paths) if isinstance(entry, Route) else [entry]
-    paths = entry_paths + legs
-    meta = {"standoff_m": used, "margin_m": m, "radius": r, "rejoin": None}
-    rejoin_len = 0.0
-    if rejoin is not None:
-        end = tuple(legs[-1].goal)
-        try:
-            back = plan_safe_path(end, rejoin, [ring] + list(obstacles), r, m)
-            paths.extend(back.paths)
-            rejoin_len = back.length
-            meta["rejoin"] = "ok"
-        except NoSafePath as e:
-            meta["rejoin"] = f"failed: {e.reason}"
-    poses_out = np.array([s] + [p.goal for p in paths])
-    meta["entry_paths"] = len(entry_paths)
-    return Orbit(paths=paths, poses=poses_out, meta=meta, curve=np.roll(poses[:, :2], -j, axis=0), direction=dr,
-                 entry_length=float(sum(p.length for p in entry_paths)), lap_length=lap, overlap_length=extra, rejoin_length=rejoin_len,
-                 standoff_range=(float(d_curve.min()), float(d_curve.max())), coverage_range=cover)
+    chains = {dr: _lap_chain(curve, dr, r, overlap) for dr in ((1, -1) if direction is None else (int(direction),))}
+    tried = _entry_candidates(s, chains, r)
+    search = _EntrySearch(s, r, m, prep, chains)
+    search.rule_out_laps()
+    found = search.direct(tried)
+    if found is None and search.lap_fail is None:
+        found = search.bypass(tried[:BYPASS_ENTRIES], ring, obstacles)
+    if found is None:
+        search.fail(used)
+    chain, j, entry, legs = found
+    back, back_length, verdict = _rejoin(tuple(legs[-1].goal), rejoin, ring, obstacles, r, m)
+    meta = {"standoff_m": used, "margin_m": m, "radius": r, "rejoin": verdict}
+    return _assemble(s, chain, j, entry, legs, back, back_length, meta, standoff_range, cover)
