@@ -53,7 +53,7 @@ from service.link import MavLink, check_url
 from service.missions import MissionClient, from_mavsdk, items_equal, mode_name, route_from_items, to_mavsdk
 from service.pipeline import Pipeline
 from service.planning.mission import do_jump, loiter_unlim
-from service.streams import prepare_telemetry, request_streams
+from service.streams import MAV_RESULT_ACCEPTED, prepare_telemetry, request_streams, set_current_item
 from service.telemetry import TelemetryDecoder
 
 __all__ = ["main", "extend_parser", "Service", "ServiceConfig", "config_from_args"]
@@ -84,6 +84,8 @@ FENCE_BUSY_MIN_S = 1.0
 #: every splinegon that changed) and may check the flown path; at 20x the
 #: loop wakes for every few messages, tens of times per sim second
 GUIDE_PERIOD_S = 0.2
+#: wall s after a MISSION_SET_CURRENT sent unconfirmed before it is checked
+SET_CURRENT_CHECK_S = 1.5
 #: uploads whose phases the summary lists
 UPLOAD_LOG_MAX = 200
 #: scan ages kept for the timing summary (the newest)
@@ -203,7 +205,7 @@ class Service:
         self.counts = {"obstacles_found": 0, "boundaries_closed": 0, "replans": 0, "uploads": 0,
                        "upload_errors": 0, "no_safe_path": 0, "link_lost": 0, "link_back": 0,
                        "mission_reuploads": 0, "telemetry_errors": 0, "maps_published": 0,
-                       "fence_uploads": 0, "fence_errors": 0, "upload_refused": 0}
+                       "fence_uploads": 0, "fence_errors": 0, "upload_refused": 0, "set_current_resent": 0}
         self.latencies: list[float] = []
         self.errors: list[str] = []
         self.events_log: list[dict] = []
@@ -216,6 +218,8 @@ class Service:
         self.last_fences: list = []
         self.last_fence_key = None
         self.mission_first = 0
+        #: whether the autopilot takes MAV_CMD_DO_SET_MISSION_CURRENT (None: not tried)
+        self._set_current_cmd: bool | None = None
         self.bus = None
         self.link = None
         self.client = None
@@ -669,7 +673,7 @@ class Service:
                 self.timings["transfer"].append((wall2 - wall1, sim2 - sim1))
                 # to the first waypoint still ahead (the upload took wall time)
                 row = self.guidance.entry_row(mission, self.observation().pose)
-                await self.client.set_current(first + row)
+                await self._set_current(first + row)
             ok = True
         except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors; the old mission stays
             self.counts["upload_errors"] += 1
@@ -677,13 +681,13 @@ class Service:
         obs = self.observation()
         if ok:
             self.timings["upload"].append((time.monotonic() - wall0, obs.t - obs0.t))
+            # where an upload's sim seconds went: the lock, the settle, the
+            # transfer, the set-current command
+            phases = {"lock_s": round(sim_lock - obs0.t, 2), "settle_s": round(sim1 - sim_lock, 2),
+                      "transfer_s": round(sim2 - sim1, 2), "current_s": round(obs.t - sim2, 2)}
             if len(self.upload_log) < UPLOAD_LOG_MAX:
-                # where an upload's sim seconds went: the lock, the settle, the
-                # transfer, the set-current command
                 self.upload_log.append({"t": round(obs0.t, 2), "kind": mission.kind, "reason": mission.reason,
-                                        "items": len(items), "lock_s": round(sim_lock - obs0.t, 2),
-                                        "settle_s": round(sim1 - sim_lock, 2), "transfer_s": round(sim2 - sim1, 2),
-                                        "current_s": round(obs.t - sim2, 2)})
+                                        "items": len(items), **phases})
             # sim s from the plan's issue to the upload landing: the next plan
             # starts that far ahead of the vehicle (an evasion is no plan: timed
             # from the last plan's issue it read as tens of seconds, and the
@@ -703,11 +707,54 @@ class Service:
             text = (f"splinegon: orbit obstacle {targets[0]}" if mission.kind == "orbit" and targets
                     else f"splinegon: {mission.kind} ({mission.reason})")
             self._event({"kind": kind, "plan": mission.kind, "reason": mission.reason, "items": len(items),
-                         "obstacle_id": targets[0] if targets else None, "obstacle_ids": targets}, text, MAV_SEVERITY_INFO)
+                         "obstacle_id": targets[0] if targets else None, "obstacle_ids": targets,
+                         "sent_t": round(obs0.t, 2), **phases}, text, MAV_SEVERITY_INFO)
             self.bus.publish_mission(self._mission_doc(items, mission))
             if mission.kind == "route":
                 self._fences_wanted.set()
         self._execute(self.guidance.uploaded(mission, ok, obs), obs)
+
+    async def _set_current(self, seq: int) -> None:
+        """Item ``seq`` current: by MAV_CMD_DO_SET_MISSION_CURRENT while the
+        autopilot accepts it (ArduPilot; its ACK comes at once), else (from its
+        first refusal on: PX4 answers UNSUPPORTED) by MISSION_SET_CURRENT sent
+        without waiting for the confirming MISSION_CURRENT, which PX4 sends at
+        1 Hz: MAVSDK's wait for it held 0.4-4 sim s of every upload at factor 5,
+        while the vehicle already flew the new item. A check a little later
+        sends it again if the item did not change."""
+        if self._set_current_cmd is not False:
+            res = await set_current_item(self.link, seq)
+            if res == MAV_RESULT_ACCEPTED:
+                self._set_current_cmd = True
+                return
+            if self._set_current_cmd is None:
+                log.info("MAV_CMD_DO_SET_MISSION_CURRENT not accepted (result %s): MISSION_SET_CURRENT from now on",
+                         res)
+                self._set_current_cmd = False
+            else:
+                await self.client.set_current(seq)
+                return
+        sysid, compid = self.link.target()
+        self.link.send("mission_set_current", sysid, compid, int(seq))
+        task = asyncio.create_task(self._confirm_current(seq, self.counts["uploads"]))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _confirm_current(self, seq: int, upload: int) -> None:
+        """MISSION_SET_CURRENT ``seq`` once more (by MAVSDK, which waits for the
+        confirmation) if MISSION_CURRENT has not reached it after
+        SET_CURRENT_CHECK_S wall and no other mission was uploaded since."""
+        await asyncio.sleep(SET_CURRENT_CHECK_S)
+        cur = self.link.mission_current
+        if self.counts["uploads"] != upload + 1 or (cur is not None and int(cur) >= seq):
+            return
+        self.counts["set_current_resent"] += 1
+        try:
+            async with self._transfer:
+                if self.counts["uploads"] == upload + 1:
+                    await self.client.set_current(seq)
+        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors
+            self._error(f"set current item {seq} failed: {exc}")
 
     def _trace(self, mission, obs0, obs) -> None:
         """One JSON line per uploaded mission (ENU m: the pose when it was sent

@@ -27,9 +27,9 @@ import logging
 import math
 import struct
 
-from service.conventions import MAV_CMD_SET_MESSAGE_INTERVAL
+from service.conventions import MAV_CMD_DO_SET_MISSION_CURRENT, MAV_CMD_SET_MESSAGE_INTERVAL
 
-__all__ = ["request_streams", "keep_streams", "prepare_telemetry", "wanted_streams", "get_param",
+__all__ = ["set_current_item", "request_streams", "keep_streams", "prepare_telemetry", "wanted_streams", "get_param",
            "get_params", "set_param", "gps_latency",
            "RATE_LADDER_HZ"]
 
@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 0, 2, 3, 4
 #: MAVLink message ids of what is asked for
 MSG_IDS = {"HEARTBEAT": 0, "SYSTEM_TIME": 2, "GPS_RAW_INT": 24, "RAW_IMU": 27, "ATTITUDE": 30,
-           "GLOBAL_POSITION_INT": 33, "HIGHRES_IMU": 105, "SCALED_IMU2": 116}
+           "GLOBAL_POSITION_INT": 33, "MISSION_CURRENT": 42, "HIGHRES_IMU": 105, "SCALED_IMU2": 116}
 #: a denied rate is asked again at the next lower of these (Hz)
 RATE_LADDER_HZ = (50.0, 40.0, 25.0, 20.0, 10.0, 5.0, 2.0, 1.0)
 #: wall s to wait for one COMMAND_ACK / PARAM_VALUE
@@ -48,7 +48,7 @@ ACK_TIMEOUT_S = 1.0
 REQUEST_COMPONENT = 193
 #: ArduPilot stream groups (MAV_DATA_STREAM) for REQUEST_DATA_STREAM: the
 #: fallback when SET_MESSAGE_INTERVAL gets no answer
-STREAM_OF = {"RAW_IMU": 1, "SCALED_IMU2": 1, "GPS_RAW_INT": 2, "SYSTEM_TIME": 2,
+STREAM_OF = {"RAW_IMU": 1, "SCALED_IMU2": 1, "GPS_RAW_INT": 2, "SYSTEM_TIME": 2, "MISSION_CURRENT": 2,
              "GLOBAL_POSITION_INT": 6, "ATTITUDE": 10}
 #: GPS position latency behind GPS_RAW_INT.time_usec when the autopilot does not
 #: say (s): ArduPilot's u-blox driver default
@@ -61,7 +61,10 @@ def wanted_streams(family: str) -> dict[str, float]:
     The IMU and ATTITUDE drive the EKF's prediction (one ATTITUDE levels each
     IMU sample); GLOBAL_POSITION_INT at the same rate gives a laser proxy its
     pose; GPS_RAW_INT at twice the usual 5 Hz receiver rate so that a fix is
-    never sent more than half a fix late (duplicates are dropped).
+    never sent more than half a fix late (duplicates are dropped);
+    MISSION_CURRENT at 10 Hz on ArduPilot (1 Hz by default), because guidance
+    predicts the track from the item being flown (PX4 refuses an interval
+    for it).
     """
     if family == "px4":
         # PX4 SIH at 5x real time granted 50 Hz but sent 15-17 Hz, in bursts
@@ -70,7 +73,7 @@ def wanted_streams(family: str) -> dict[str, float]:
         return {"HIGHRES_IMU": 25.0, "ATTITUDE": 25.0, "GLOBAL_POSITION_INT": 25.0, "GPS_RAW_INT": 10.0,
                 "SYSTEM_TIME": 1.0}
     return {"RAW_IMU": 50.0, "ATTITUDE": 50.0, "GLOBAL_POSITION_INT": 50.0, "GPS_RAW_INT": 10.0,
-            "SYSTEM_TIME": 1.0}
+            "MISSION_CURRENT": 10.0, "SYSTEM_TIME": 1.0}
 
 
 async def _ack(q: asyncio.Queue, command: int, timeout: float):
@@ -88,6 +91,23 @@ async def _ack(q: asyncio.Queue, command: int, timeout: float):
             return None
         if int(m.command) == command and int(getattr(m, "target_component", 0)) == REQUEST_COMPONENT:
             return int(m.result)
+
+
+async def set_current_item(link, seq: int, timeout: float = ACK_TIMEOUT_S) -> int | None:
+    """MAV_CMD_DO_SET_MISSION_CURRENT for item ``seq``: the COMMAND_ACK's
+    result (MAV_RESULT; 0 accepted), None when the autopilot stays silent.
+
+    The command, not MISSION_SET_CURRENT: its ACK comes at once, where the
+    confirmation MAVSDK waits for is the next MISSION_CURRENT (PX4 sends it at
+    1 Hz: 0.4-4 sim s of every evasion went on that wait at factor 5)."""
+    sysid, compid = link.target()
+    q = link.watch("COMMAND_ACK")
+    try:
+        link.send("command_long", sysid, compid, MAV_CMD_DO_SET_MISSION_CURRENT, 0,
+                  float(seq), 0, 0, 0, 0, 0, 0, src_component=REQUEST_COMPONENT)
+        return await _ack(q, MAV_CMD_DO_SET_MISSION_CURRENT, timeout)
+    finally:
+        link.unwatch(q)
 
 
 async def request_streams(link, family: str, wanted: dict[str, float] | None = None,
