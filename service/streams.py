@@ -123,6 +123,7 @@ async def request_streams(link, family: str, wanted: dict[str, float] | None = N
     q = link.watch("COMMAND_ACK")
     granted: dict[str, float] = {}
     refused: list[str] = []
+    unanswered: list[tuple[str, float]] = []
     silent = 0
     try:
         for name, hz in wanted.items():
@@ -136,11 +137,22 @@ async def request_streams(link, family: str, wanted: dict[str, float] | None = N
                     break
                 if res is None or res == MAV_RESULT_UNSUPPORTED:
                     silent += 1
+                    if res is None:
+                        unanswered.append((name, rate))
                     break
             else:
                 refused.append(name)
             if silent >= 2 and not granted:
                 break  # no SET_MESSAGE_INTERVAL here: do not wait on every stream
+        # a request lost at start-up (PX4 left HIGHRES_IMU unanswered once in
+        # five runs, and the EKF ran on its default rate) is asked once more
+        # where the autopilot answered others
+        for name, rate in unanswered if granted else []:
+            link.send("command_long", sysid, compid, MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                      float(MSG_IDS[name]), 1e6 / rate, 0, 0, 0, 0, 0, src_component=REQUEST_COMPONENT)
+            res = await _ack(q, MAV_CMD_SET_MESSAGE_INTERVAL, timeout)
+            if res == MAV_RESULT_ACCEPTED:
+                granted[name] = rate
     finally:
         link.unwatch(q)
     method = "SET_MESSAGE_INTERVAL"

@@ -234,8 +234,10 @@ class CommandAutopilot:
     answers parameter reads and writes, PX4-style (integers bytewise) when
     ``autopilot`` is 12."""
 
-    def __init__(self, port, autopilot=3, max_hz=40.0, answer=True):
+    def __init__(self, port, autopilot=3, max_hz=40.0, answer=True, drop_once=()):
         self.port, self.autopilot, self.max_hz, self.answer = port, autopilot, max_hz, answer
+        #: message ids whose first SET_MESSAGE_INTERVAL goes unanswered (lost)
+        self.drop_once = set(drop_once)
         self.params = {"MIS_TKO_LAND_REQ": (2, 6), "EKF2_GPS_DELAY": (110.0, 9), "SIM_GPS1_LAG_MS": (100, 4),
                        "SCHED_LOOP_RATE": (50, 4)}
         self.intervals = {}
@@ -302,7 +304,9 @@ class CommandAutopilot:
                     if not self.answer:
                         continue
                     src = (m.get_srcSystem(), m.get_srcComponent())
-                    if t == "COMMAND_LONG" and m.command == 511:
+                    if t == "COMMAND_LONG" and m.command == 511 and int(m.param1) in self.drop_once:
+                        self.drop_once.discard(int(m.param1))
+                    elif t == "COMMAND_LONG" and m.command == 511:
                         hz = 1e6 / m.param2
                         send(enc.command_ack_encode(511, 0, 0, 0, src[0], 191))   # someone else's
                         ok = hz <= self.max_hz + 1e-6
@@ -361,6 +365,25 @@ def test_streams_asked_down_the_ladder_and_acks_told_apart():
             assert rep["granted"]["RAW_IMU"] == 40.0 and rep["granted"]["ATTITUDE"] == 40.0
             assert rep["granted"]["GPS_RAW_INT"] == 10.0 and not rep["refused"]
             assert peer.intervals[MSG_IDS["RAW_IMU"]] == 40.0
+        finally:
+            await link.close()
+            peer.close()
+
+    asyncio.run(main())
+
+
+def test_a_stream_request_lost_once_is_asked_again():
+    """PX4 once left the first request (HIGHRES_IMU) unanswered at start-up:
+    it is asked once more when the autopilot answered the others."""
+    from service.streams import MSG_IDS, request_streams
+
+    async def main():
+        peer = CommandAutopilot(free_port(), autopilot=12, max_hz=40.0, drop_once={MSG_IDS["HIGHRES_IMU"]})
+        link = await _linked(peer)
+        try:
+            rep = await request_streams(link, "px4", timeout=0.3)
+            assert rep["granted"]["HIGHRES_IMU"] == 25.0 and not rep["refused"]
+            assert peer.intervals[MSG_IDS["HIGHRES_IMU"]] == 25.0
         finally:
             await link.close()
             peer.close()
