@@ -53,7 +53,7 @@ from service.link import MavLink, check_url
 from service.missions import MissionClient, from_mavsdk, items_equal, mode_name, route_from_items, to_mavsdk
 from service.pipeline import Pipeline
 from service.planning.mission import do_jump, loiter_unlim
-from service.streams import MAV_RESULT_ACCEPTED, prepare_telemetry, request_streams, set_current_item
+from service.streams import prepare_telemetry, request_streams
 from service.telemetry import TelemetryDecoder
 
 __all__ = ["main", "extend_parser", "Service", "ServiceConfig", "config_from_args"]
@@ -86,6 +86,8 @@ FENCE_BUSY_MIN_S = 1.0
 GUIDE_PERIOD_S = 0.2
 #: wall s after a MISSION_SET_CURRENT sent unconfirmed before it is checked
 SET_CURRENT_CHECK_S = 1.5
+#: wall s between two looks at MISSION_CURRENT while it is checked
+SET_CURRENT_POLL_S = 0.05
 #: uploads whose phases the summary lists
 UPLOAD_LOG_MAX = 200
 #: scan ages kept for the timing summary (the newest)
@@ -218,8 +220,6 @@ class Service:
         self.last_fences: list = []
         self.last_fence_key = None
         self.mission_first = 0
-        #: whether the autopilot takes MAV_CMD_DO_SET_MISSION_CURRENT (None: not tried)
-        self._set_current_cmd: bool | None = None
         self.bus = None
         self.link = None
         self.client = None
@@ -715,25 +715,13 @@ class Service:
         self._execute(self.guidance.uploaded(mission, ok, obs), obs)
 
     async def _set_current(self, seq: int) -> None:
-        """Item ``seq`` current: by MAV_CMD_DO_SET_MISSION_CURRENT while the
-        autopilot accepts it (ArduPilot; its ACK comes at once), else (from its
-        first refusal on: PX4 answers UNSUPPORTED) by MISSION_SET_CURRENT sent
-        without waiting for the confirming MISSION_CURRENT, which PX4 sends at
-        1 Hz: MAVSDK's wait for it held 0.4-4 sim s of every upload at factor 5,
-        while the vehicle already flew the new item. A check a little later
-        sends it again if the item did not change."""
-        if self._set_current_cmd is not False:
-            res = await set_current_item(self.link, seq)
-            if res == MAV_RESULT_ACCEPTED:
-                self._set_current_cmd = True
-                return
-            if self._set_current_cmd is None:
-                log.info("MAV_CMD_DO_SET_MISSION_CURRENT not accepted (result %s): MISSION_SET_CURRENT from now on",
-                         res)
-                self._set_current_cmd = False
-            else:
-                await self.client.set_current(seq)
-                return
+        """Item ``seq`` current: MISSION_SET_CURRENT sent without waiting for
+        the MISSION_CURRENT that confirms it (the vehicle turns to the item
+        when the message arrives; PX4 confirms at 1 Hz, and MAVSDK's wait held
+        0.4-4 sim s of every upload at factor 5; waiting for the COMMAND_ACK
+        of MAV_CMD_DO_SET_MISSION_CURRENT instead cost the stub up to 4.5 sim
+        s at 10x behind a busy loop, and PX4 refuses that command). A check a
+        little later sends it again if the item did not change."""
         sysid, compid = self.link.target()
         self.link.send("mission_set_current", sysid, compid, int(seq))
         task = asyncio.create_task(self._confirm_current(seq, self.counts["uploads"]))
@@ -742,11 +730,17 @@ class Service:
 
     async def _confirm_current(self, seq: int, upload: int) -> None:
         """MISSION_SET_CURRENT ``seq`` once more (by MAVSDK, which waits for the
-        confirmation) if MISSION_CURRENT has not reached it after
-        SET_CURRENT_CHECK_S wall and no other mission was uploaded since."""
-        await asyncio.sleep(SET_CURRENT_CHECK_S)
-        cur = self.link.mission_current
-        if self.counts["uploads"] != upload + 1 or (cur is not None and int(cur) >= seq):
+        confirmation) if no MISSION_CURRENT at or past it came within
+        SET_CURRENT_CHECK_S wall and no other mission was uploaded since.
+        The first confirmation ends the watch: a lap's DO_JUMP takes the item
+        back below ``seq`` later, and that is no reason to send it again."""
+        end = time.monotonic() + SET_CURRENT_CHECK_S
+        while time.monotonic() < end:
+            await asyncio.sleep(SET_CURRENT_POLL_S)
+            cur = self.link.mission_current
+            if self.counts["uploads"] > upload + 1 or (cur is not None and int(cur) >= seq):
+                return
+        if self.counts["uploads"] != upload + 1:
             return
         self.counts["set_current_resent"] += 1
         try:

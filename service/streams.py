@@ -27,9 +27,9 @@ import logging
 import math
 import struct
 
-from service.conventions import MAV_CMD_DO_SET_MISSION_CURRENT, MAV_CMD_SET_MESSAGE_INTERVAL
+from service.conventions import MAV_CMD_SET_MESSAGE_INTERVAL
 
-__all__ = ["set_current_item", "request_streams", "keep_streams", "prepare_telemetry", "wanted_streams", "get_param",
+__all__ = ["request_streams", "keep_streams", "prepare_telemetry", "wanted_streams", "get_param",
            "get_params", "set_param", "gps_latency",
            "RATE_LADDER_HZ"]
 
@@ -91,23 +91,6 @@ async def _ack(q: asyncio.Queue, command: int, timeout: float):
             return None
         if int(m.command) == command and int(getattr(m, "target_component", 0)) == REQUEST_COMPONENT:
             return int(m.result)
-
-
-async def set_current_item(link, seq: int, timeout: float = ACK_TIMEOUT_S) -> int | None:
-    """MAV_CMD_DO_SET_MISSION_CURRENT for item ``seq``: the COMMAND_ACK's
-    result (MAV_RESULT; 0 accepted), None when the autopilot stays silent.
-
-    The command, not MISSION_SET_CURRENT: its ACK comes at once, where the
-    confirmation MAVSDK waits for is the next MISSION_CURRENT (PX4 sends it at
-    1 Hz: 0.4-4 sim s of every evasion went on that wait at factor 5)."""
-    sysid, compid = link.target()
-    q = link.watch("COMMAND_ACK")
-    try:
-        link.send("command_long", sysid, compid, MAV_CMD_DO_SET_MISSION_CURRENT, 0,
-                  float(seq), 0, 0, 0, 0, 0, 0, src_component=REQUEST_COMPONENT)
-        return await _ack(q, MAV_CMD_DO_SET_MISSION_CURRENT, timeout)
-    finally:
-        link.unwatch(q)
 
 
 async def request_streams(link, family: str, wanted: dict[str, float] | None = None,

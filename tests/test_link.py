@@ -242,9 +242,6 @@ class CommandAutopilot:
                        "SCHED_LOOP_RATE": (50, 4)}
         self.intervals = {}
         self.streams = {}
-        #: MAV_CMD_DO_SET_MISSION_CURRENT: ArduPilot accepts it, PX4 answers UNSUPPORTED
-        self.set_current_result = 0 if autopilot == 3 else 3
-        self.set_current = []           # (how, seq) asked, in order
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self.run, daemon=True)
         self.thread.start()
@@ -299,8 +296,6 @@ class CommandAutopilot:
                     t = m.get_type()
                     if t == "REQUEST_DATA_STREAM":
                         self.streams[m.req_stream_id] = m.req_message_rate
-                    if t == "MISSION_SET_CURRENT":
-                        self.set_current.append(("message", int(m.seq)))
                     if not self.answer:
                         continue
                     src = (m.get_srcSystem(), m.get_srcComponent())
@@ -313,9 +308,6 @@ class CommandAutopilot:
                         if ok:
                             self.intervals[int(m.param1)] = hz
                         send(enc.command_ack_encode(511, 0 if ok else 2, 0, 0, src[0], src[1]))
-                    elif t == "COMMAND_LONG" and m.command == 224:       # DO_SET_MISSION_CURRENT
-                        self.set_current.append(("command", int(m.param1)))
-                        send(enc.command_ack_encode(224, self.set_current_result, 0, 0, src[0], src[1]))
                     elif t == "REQUEST_DATA_STREAM":
                         self.streams[m.req_stream_id] = m.req_message_rate
                     elif t == "PARAM_REQUEST_READ" and m.param_id in self.params:
@@ -406,29 +398,6 @@ def test_streams_fall_back_to_request_data_stream():
                 await asyncio.sleep(0.05)
             # RAW_SENSORS (RAW_IMU), EXTENDED_STATUS (GPS), POSITION, EXTRA1 (ATTITUDE)
             assert peer.streams == {1: 50, 2: 10, 6: 50, 10: 50}
-        finally:
-            await link.close()
-            peer.close()
-
-    asyncio.run(main())
-
-
-@pytest.mark.parametrize("autopilot, answer, result", [(3, True, 0), (12, True, 3), (3, False, None)])
-def test_set_current_by_command_tells_accepted_unsupported_and_silent(autopilot, answer, result):
-    """MAV_CMD_DO_SET_MISSION_CURRENT's ACK (ArduPilot accepts it at once, PX4
-    answers UNSUPPORTED, the app then sends MISSION_SET_CURRENT instead), or
-    None from a silent autopilot."""
-    from service.streams import set_current_item
-
-    async def main():
-        peer = CommandAutopilot(free_port(), autopilot=autopilot, answer=answer)
-        link = await _linked(peer)
-        try:
-            assert await set_current_item(link, 4, timeout=0.5) == result
-            end = time.monotonic() + WAIT_S
-            while not peer.set_current and answer and time.monotonic() < end:
-                await asyncio.sleep(0.02)
-            assert peer.set_current[:1] == ([("command", 4)] if answer else [])
         finally:
             await link.close()
             peer.close()
