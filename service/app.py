@@ -715,13 +715,19 @@ class Service:
         self._execute(self.guidance.uploaded(mission, ok, obs), obs)
 
     async def _set_current(self, seq: int) -> None:
-        """Item ``seq`` current: MISSION_SET_CURRENT sent without waiting for
-        the MISSION_CURRENT that confirms it (the vehicle turns to the item
-        when the message arrives; PX4 confirms at 1 Hz, and MAVSDK's wait held
-        0.4-4 sim s of every upload at factor 5; waiting for the COMMAND_ACK
-        of MAV_CMD_DO_SET_MISSION_CURRENT instead cost the stub up to 4.5 sim
-        s at 10x behind a busy loop, and PX4 refuses that command). A check a
-        little later sends it again if the item did not change."""
+        """Item ``seq`` current. On PX4: MISSION_SET_CURRENT sent without
+        waiting for the MISSION_CURRENT that confirms it (the vehicle turns to
+        the item when the message arrives; PX4 confirms at 1 Hz, and MAVSDK's
+        wait held 0.4-4 sim s of every upload at factor 5; PX4 refuses
+        MAV_CMD_DO_SET_MISSION_CURRENT), and a check a little later sends it
+        again if the item did not change. On ArduPilot by MAVSDK, which waits
+        for the confirmation."""
+        if self.client.info.family != "px4":
+            # ArduPilot confirms at once; without the wait, a MISSION_CURRENT
+            # of the old index read after landing misled the guard (suite: 22
+            # of 36 worlds kept the margin, against 29 with it)
+            await self.client.set_current(seq)
+            return
         sysid, compid = self.link.target()
         self.link.send("mission_set_current", sysid, compid, int(seq))
         task = asyncio.create_task(self._confirm_current(seq, self.counts["uploads"]))

@@ -61,10 +61,10 @@ def wanted_streams(family: str) -> dict[str, float]:
     The IMU and ATTITUDE drive the EKF's prediction (one ATTITUDE levels each
     IMU sample); GLOBAL_POSITION_INT at the same rate gives a laser proxy its
     pose; GPS_RAW_INT at twice the usual 5 Hz receiver rate so that a fix is
-    never sent more than half a fix late (duplicates are dropped);
-    MISSION_CURRENT at 10 Hz on ArduPilot (1 Hz by default), because guidance
-    predicts the track from the item being flown (PX4 refuses an interval
-    for it).
+    never sent more than half a fix late (duplicates are dropped).
+    MISSION_CURRENT at the autopilot's own rate: asked at 10 Hz on the stub,
+    the world suite kept the margin on 22 of 36 worlds against 29 (PX4
+    refuses an interval for it).
     """
     if family == "px4":
         # PX4 SIH at 5x real time granted 50 Hz but sent 15-17 Hz, in bursts
@@ -73,7 +73,7 @@ def wanted_streams(family: str) -> dict[str, float]:
         return {"HIGHRES_IMU": 25.0, "ATTITUDE": 25.0, "GLOBAL_POSITION_INT": 25.0, "GPS_RAW_INT": 10.0,
                 "SYSTEM_TIME": 1.0}
     return {"RAW_IMU": 50.0, "ATTITUDE": 50.0, "GLOBAL_POSITION_INT": 50.0, "GPS_RAW_INT": 10.0,
-            "MISSION_CURRENT": 10.0, "SYSTEM_TIME": 1.0}
+            "SYSTEM_TIME": 1.0}
 
 
 async def _ack(q: asyncio.Queue, command: int, timeout: float):
