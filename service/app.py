@@ -78,6 +78,10 @@ FENCE_MAX_VERTICES = 8
 #: the first repeat is enough: the stub drops the second once the next
 #: MISSION_COUNT arrives (0.15 s cost an evasion 1.5 sim s at 10x)
 ACK_SETTLE_S = 0.08
+#: the same before a geofence transfer, which is never urgent: past the stub's
+#: last repeat (0.12 s) with room for a busy loop (geofence uploads answered
+#: ERROR in 2 of about 60 suite worlds with the 0.08 s settle)
+FENCE_SETTLE_S = 0.3
 #: sim s a geofence transfer is assumed to hold the link before one is timed
 FENCE_BUSY_MIN_S = 1.0
 #: sim s between two guidance ticks: each one snapshots the map (refitting
@@ -826,10 +830,10 @@ class Service:
         """Exclusion polygons: each closed obstacle's splinegon inflated by the margin, ENU m."""
         return [fence_polygon(o.ring, self.cfg.margin) for o in self._map_obstacles() if o.closed]
 
-    async def _settle(self) -> None:
+    async def _settle(self, settle_s: float = ACK_SETTLE_S) -> None:
         """Inside the transfer lock: let the previous transfer's repeated final
         MISSION_ACKs pass before a new transfer starts (see ACK_SETTLE_S)."""
-        wait = self._last_transfer_end + ACK_SETTLE_S - time.monotonic()
+        wait = self._last_transfer_end + settle_s - time.monotonic()
         if wait > 0:
             await asyncio.sleep(wait)
 
@@ -858,7 +862,7 @@ class Service:
         polys = [enu_to_latlon(r, self.est.origin).tolist() for r in rings]
         try:
             async with self._transfer:
-                await self._settle()
+                await self._settle(FENCE_SETTLE_S)
                 if not self.guidance.quiet(self.observation(), self._fence_busy_s):
                     self._fences_wanted.set()     # something came up while waiting: later
                     return
