@@ -368,3 +368,49 @@ def test_a_10hz_imu_in_a_changing_turn_keeps_its_heading():
     assert ekf.pose().heading == pytest.approx(0.5, abs=2e-3)
     # what a sample-and-hold may miss is in the covariance
     assert ekf.covariance()[4, 4] > p0 + 20 * (0.025 * 0.1) ** 2 / 2.0 * 0.9
+
+
+def test_a_silent_imu_in_a_roll_in_widens_and_the_next_fixes_pass():
+    """ArduPlane at 5x went silent for 0.62 s while it received a mission, on a
+    roll-in that turned the vehicle 0.57 rad meanwhile. Coasting straight with
+    the covariance of the last sample, the EKF failed GPS position, velocity
+    and yaw at once and ran 13.5 m off. Over such a silence the covariance
+    must widen: the fixes after it pass their gates and the truth stays
+    inside the claimed region."""
+    g, v = 9.80665, 20.0
+    ekf = GpsEkf()
+    dt, gap = 0.02, (10.0, 10.62)
+    x = y = 0.0
+    psi = 0.0
+    t = 0.0
+    ekf.gps(0.0, (0.0, 0.0), (v, 0.0), 0.3, 0.1)
+    inside = []
+
+    def rate(tt):   # NED yaw rate: a gentle right turn, then a roll-in to 0.8 rad/s in the silence
+        return 0.15 if tt < gap[0] else min(0.8, 0.15 + 1.5 * (tt - gap[0]))
+
+    n = 0
+    while t < 14.0:
+        t = round(t + dt, 6)
+        r = rate(t)
+        psi -= r * dt
+        x += v * math.cos(psi) * dt
+        y += v * math.sin(psi) * dt
+        n += 1
+        silent = gap[0] < t < gap[1]
+        if n % 10 == 0 and not silent:
+            # GPS at 5 Hz; the first after the silence comes before the IMU (as ArduPlane sends it)
+            ekf.gps(t, (x, y), (v * math.cos(psi), v * math.sin(psi)), 0.3, 0.1)
+        if silent:
+            continue
+        bank = math.atan(v * r / g)
+        ekf.attitude(AttitudeSample(t, bank, 0.0, psi))
+        ekf.imu(ImuSample(t, np.array([0.0, 0.0, -g / math.cos(bank)]),
+                          np.array([0.0, r * math.sin(bank), r * math.cos(bank)])))
+        if n % 10 == 0 and t > gap[0]:
+            p = ekf.pose()
+            inside.append(math.hypot(p.x - x, p.y - y) <= p.bound_m)
+    kinds = [e["kind"] for e in ekf.events if e["t"] > gap[0]]
+    assert not {"gps_glitch", "gps_reset", "gps_velocity_reset"} & set(kinds), kinds
+    assert all(inside), [i for i, ok in enumerate(inside) if not ok]
+    assert ekf.counters["imu:widened"] >= 1

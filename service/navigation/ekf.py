@@ -92,12 +92,22 @@ IMU_OUTAGE_S = 1.0
 OUTAGE_INTERVALS = 5.0
 #: smoothing of the IMU interval behind OUTAGE_INTERVALS (per sample)
 IMU_INTERVAL_ALPHA = 0.05
-#: the fastest heading change a fixed wing makes during an outage, rad/s (the
-#: bank limit's g tan(35 deg) / 14 m/s); it sets how far the outage's covariance
-#: grows. Measured before: a 10 s cut in the e2e world integrated one gyro
-#: sample over 10 s, the EKF claimed 9 m while 100 m off, rejected the GPS
-#: as a glitch for 5 s and the scans of those 5 s made a phantom obstacle
-OUTAGE_TURN_RATE = 0.5
+#: the fastest heading change a fixed wing makes while the IMU is silent,
+#: rad/s; it sets how far the covariance grows over the silence. Measured
+#: before: a 10 s cut in the e2e world integrated one gyro sample over 10 s,
+#: the EKF claimed 9 m while 100 m off, rejected the GPS as a glitch for 5 s
+#: and the scans of those 5 s made a phantom obstacle. Measured against
+#: ArduPlane at 5x (2026-12-17): ArduPlane slows its streams while it receives
+#: a mission and once went silent for 0.62 s on a roll-in to 56 deg of bank,
+#: turning 0.57 rad meanwhile (0.92 rad/s); the state coasted straight with an
+#: unwidened covariance, GPS position, velocity and yaw all failed their gates
+#: and the position ran 13.5 m off (EKF within its bound 95 % of that flight)
+OUTAGE_TURN_RATE = 1.0
+#: an IMU silence longer than this, or this many of the IMU's own intervals,
+#: widens the covariance by what a turn may have done over it (s): the
+#: 0.1 s steps of a stream slowed to 10 Hz are integrated as they are
+GAP_WIDEN_S = 0.15
+GAP_WIDEN_INTERVALS = 2.5
 #: no IMU sample this long before a GPS fix: the state coasts to it at constant velocity, s
 IMU_STALE_S = 0.25
 #: ATTITUDE older than this is not used to level the IMU, s
@@ -346,11 +356,19 @@ class GpsEkf:
         dt = t - self._t
         if dt <= 0.0:
             return
+        widen = 0.0
         if dt > IMU_GAP_S:
             self.counters["imu:gap"] += 1
             if dt > self._outage_s():
                 self._outage(t)
                 return
+            if dt > self._gap_widen_s():
+                widen = dt
+        if widen:
+            # one sample stands for the whole silence: what a turn did
+            # meanwhile is unknown
+            self._flush()
+            self._widen(widen)
         st = self._s
         psi = st[4]
         att = self._att
@@ -448,23 +466,20 @@ class GpsEkf:
     def _gps_lost_s(self) -> float:
         return max(GPS_LOST_S, GPS_LOST_INTERVALS * self._gps_dt)
 
-    def _outage_s(self) -> float:
-        """The IMU gap (s) beyond which the motion over it counts as unknown."""
-        return max(IMU_OUTAGE_S, OUTAGE_INTERVALS * self._imu_dt)
+    def _gap_widen_s(self) -> float:
+        """The IMU silence (s) beyond which the covariance is widened for it."""
+        return max(GAP_WIDEN_S, GAP_WIDEN_INTERVALS * self._imu_dt)
 
-    def _outage(self, t: float) -> None:
-        """No IMU from the state time to ``t``: coast there at constant velocity and
-        widen the covariance by what the vehicle may have done meanwhile.
+    def _widen(self, dt: float) -> None:
+        """Grow the covariance by what the vehicle may have done in ``dt`` s
+        unobserved by the IMU.
 
         A turn at up to OUTAGE_TURN_RATE for dt moves the vehicle up to
         d = v dt min(1, w dt / 2) off the straight line and turns its velocity
         and heading by up to min(1, w dt) and w dt. Each is added as the
         variance of a uniform spread (x^2 / 3), so the next GPS fix passes its
-        gate and re-anchors the state, and no scan is mapped until it has.
+        gate and re-anchors the state.
         """
-        dt = t - self._t
-        self._coast_to(t)
-        self._prev_imu = None
         st = self._s
         v = math.hypot(st[2], st[3])
         wdt = OUTAGE_TURN_RATE * dt
@@ -476,6 +491,20 @@ class GpsEkf:
         P[IVX, IVX] += dv * dv / 3.0
         P[IVY, IVY] += dv * dv / 3.0
         P[IPSI, IPSI] = min(P[IPSI, IPSI] + wdt * wdt / 3.0, math.pi ** 2 / 3.0)
+        self.counters["imu:widened"] += 1
+
+    def _outage_s(self) -> float:
+        """The IMU gap (s) beyond which the motion over it counts as unknown."""
+        return max(IMU_OUTAGE_S, OUTAGE_INTERVALS * self._imu_dt)
+
+    def _outage(self, t: float) -> None:
+        """No IMU from the state time to ``t``: coast there at constant velocity and
+        widen the covariance by what the vehicle may have done meanwhile
+        (:meth:`_widen`); no scan is mapped until a GPS fix has re-anchored it."""
+        dt = t - self._t
+        self._coast_to(t)
+        self._prev_imu = None
+        self._widen(dt)
         self._reject_since = None
         self.counters["imu:outage"] += 1
         self.events.append({"t": t, "kind": "imu_outage", "gap_s": dt})
@@ -675,10 +704,13 @@ class GpsEkf:
         self._last_gps_t = t
         if t > self._t and self._imu_t < t - IMU_STALE_S:
             # an IMU that stopped (not a GPS-only log) and stayed away: an outage
-            if math.isfinite(self._imu_t) and t - self._t > self._outage_s():
+            gap = t - self._t
+            if math.isfinite(self._imu_t) and gap > self._outage_s():
                 self._outage(t)
             else:
                 self._coast_to(t)
+                if math.isfinite(self._imu_t) and t - self._imu_t > self._gap_widen_s():
+                    self._widen(gap)
         self._flush()
         lag = self._t - t          # the fix is this much older than the state
         st = self._s
