@@ -34,6 +34,11 @@ TCP_SNDBUF = 64 * 1024
 #: (bytes), as ArduPilot skips a stream message when its port has no tx space; replies and
 #: events are always queued, so they reach the peer after at most this much telemetry.
 TX_SPACE = 16 * 1024
+#: while a link is receiving a mission (or fence, rally) its streams are sent at
+#: most this often (sim s), as ArduPlane does: measured against ArduPlane SITL
+#: 4.7 at 5x (2026-12-17), ATTITUDE, RAW_IMU and GLOBAL_POSITION_INT fell from
+#: 50 Hz to 10 Hz on the uploading port during every upload
+RECEIVING_STREAM_INTERVAL_S = 0.1
 #: datagrams carry whole frames, at most this many bytes
 UDP_MTU = 1400
 #: mean MAVLink frame length (bytes); turns a per-message corruption rate into a per-byte one
@@ -121,13 +126,16 @@ class Link:
         self.out.append(buf)
         self._out_bytes += len(buf)
 
-    def wants(self, msg_id: int, t: float) -> bool:
-        """Whether a broadcast message ``msg_id`` at sim time ``t`` (s) passes this link's interval."""
+    def wants(self, msg_id: int, t: float, stream: bool = True) -> bool:
+        """Whether a broadcast message ``msg_id`` at sim time ``t`` (s) passes this link's
+        interval; ``stream``: periodic telemetry, slowed while the link receives a mission."""
         iv = self.intervals.get(msg_id)
+        if iv is not None and iv < 0:
+            return False
+        if stream and self.uploads:
+            iv = max(iv or 0.0, RECEIVING_STREAM_INTERVAL_S)
         if iv is None:
             return True
-        if iv < 0:
-            return False
         last = self._last_sent.get(msg_id)
         # half a step of slack so that an interval equal to the world's period keeps every message
         if last is not None and t - last < iv - 1e-4:

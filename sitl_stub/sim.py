@@ -248,7 +248,7 @@ class Simulator(EndpointHost):
         buf = self.pack(msg)
         mid = msg.get_msgId()
         for lk in links:
-            if lk.intervals and not lk.wants(mid, self.t):
+            if (lk.intervals or (stream and lk.uploads)) and not lk.wants(mid, self.t, stream):
                 continue
             lk.queue(buf, stream)
 

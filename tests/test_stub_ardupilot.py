@@ -170,3 +170,25 @@ def test_strict_streams_imu_gps_lag_arming_delay_and_rtl_at_the_end():
             assert [s for s, _ in sim.call(lambda ap: list(ap.reached_log))][-2:] == [1, 2]
         finally:
             m.close()
+
+
+def test_a_link_receiving_a_mission_gets_its_streams_at_10_hz_as_arduplane_sends_them():
+    # measured against ArduPlane 4.7 at 5x: 50 Hz ATTITUDE fell to 10 Hz on the uploading
+    # port for the whole transfer. The stub's other link keeps its rate.
+    with running(world("calm"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"],
+                 ardupilot_strict=False) as sim:
+        a, b = _link(sim, 0), _link(sim, 1)
+        try:
+            before = _rates(a, 3.0)
+            # a transfer left open (MISSION_COUNT, then no item) for a few sim seconds
+            a.mav.mission_count_send(1, 1, 3, 0)
+            during_a, during_b = _rates(a, 3.0, settle=0.5), _rates(b, 3.0, settle=0.5)
+            _upload(a, _items(sim))      # MISSION_COUNT again: the same transfer, now served
+            after = _rates(a, 3.0)
+        finally:
+            a.close()
+            b.close()
+    assert before["ATTITUDE"] >= 20.0, before
+    assert 8.0 <= during_a["ATTITUDE"] <= 11.0, during_a
+    assert during_b["ATTITUDE"] >= 20.0, during_b
+    assert after["ATTITUDE"] >= 20.0, after
