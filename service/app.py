@@ -235,6 +235,7 @@ class Service:
         self._saved: dict = {}
         self._state_path: Path | None = None
         self._plan_time = 0.0        # sim s, plan issued -> upload landed (EMA)
+        self._evade_upload_time = None  # sim s, an evasion's upload sent -> landed (EMA)
         self._plans: asyncio.Queue | None = None
         self._plan_issued_t = 0.0
         self._guide_t = -math.inf    # sim s of the last guidance tick
@@ -553,7 +554,8 @@ class Service:
             autopilot_mode=mode_name(hb) if hb is not None else None,
             armed=bool(hb.armed) if hb is not None else False,
             mission_current=None if cur is None else int(cur) - self.mission_first,
-            latency_s=self._plan_time, link_ok=bool(self.link is not None and self.link.connected))
+            latency_s=self._plan_time, link_ok=bool(self.link is not None and self.link.connected),
+            upload_latency_s=self._evade_upload_time)
 
     def _guide(self) -> None:
         """One guidance step (at most every GUIDE_PERIOD_S sim s, at once when
@@ -698,6 +700,12 @@ class Service:
             # guard then evaded conflicts 800 m ahead)
             if mission.reason != "evade":
                 self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, obs.t - self._plan_issued_t)
+            else:
+                # an evasion starts this far ahead of the vehicle: its own
+                # upload's time, which PX4 makes 2-4 sim s at 5x
+                up = max(0.0, obs.t - obs0.t)
+                old = self._evade_upload_time
+                self._evade_upload_time = up if old is None else 0.5 * old + 0.5 * up
             self.counts["uploads"] += 1
             self.counts["replans"] += 1
             self._trace(mission, obs0, obs)

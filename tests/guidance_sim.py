@@ -191,7 +191,7 @@ def run(world, plan_latency_s=4.0, upload_latency_s=1.0, dt=0.2, margin=20.0, st
 
     def observe():
         return Observation(t=t, pose=(ap.x, ap.y, ap.h), velocity=vel, obstacles=tuple(mapper.obstacles()),
-                           autopilot_mode="AUTO", latency_s=latency,
+                           autopilot_mode="AUTO", latency_s=latency, upload_latency_s=upload_latency_s,
                            # the row it flies to, as MISSION_CURRENT tells the service
                            mission_current=ap.cur if ap.wps else None)
 

@@ -470,3 +470,17 @@ def test_on_the_end_loiter_the_guard_follows_the_circle_not_the_last_waypoint():
     # round the circle (the start point, across it, was flown to straight)
     r = np.hypot(p[:, 0] - 34.0, p[:, 1] - 220.0)
     assert np.all(np.abs(r - 34.0) < 6.0), r
+
+
+@pytest.mark.parametrize("upload_s, lead_s", [(None, 1.5), (0.5, 1.5), (2.5, 3.0), (9.0, 4.0)])
+def test_an_evasion_starts_where_the_vehicle_will_be_when_its_upload_lands(upload_s, lead_s):
+    # PX4 at 5x took 2.1-3.7 sim s to take an evasion drawn 1.5 s ahead, and the
+    # vehicle flew through a circle: the lead is 1.2x the evasions' own upload
+    # time, within 1.5-4 s
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    ob = obst(1, circle(0.0, 400.0, 60.0), closed=False)
+    o = replace(obs(10.0, pose=(0.0, 250.0, math.pi / 2), obstacles=[ob]), upload_latency_s=upload_s)
+    (m,) = uploads(g.tick(o))
+    ahead = float(np.hypot(*(np.asarray(m.points[0]) - (0.0, 250.0))))
+    assert ahead == pytest.approx(18.0 * lead_s, abs=3.0)

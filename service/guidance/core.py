@@ -72,6 +72,8 @@ GUARD_PAD_M = 7.5
 #: the evasion loiter starts this far ahead of the vehicle (sim s): a 2-item upload
 EVADE_LEAD_S = 1.5
 EVADE_LEAD_MAX_S = 4.0
+#: ... at this many of the evasions' own recent upload times
+EVADE_UPLOAD_FACTOR = 1.2
 #: the evasion loiter turns tighter than planned paths: the planning radius
 #: carries a wind allowance over the vehicle's minimum (about 1.3x) that the
 #: autopilot's own loiter controller does not need
@@ -339,7 +341,7 @@ class Guidance:
 
         self._seq += 1
         obstacles = [o for o in obs.obstacles if len(o.ring) >= 3]
-        lead = min(EVADE_LEAD_MAX_S, max(EVADE_LEAD_S, 0.5 * obs.latency_s))
+        lead = self._evade_lead(obs)
         start = self._projected_start(obs, lead=lead, remaining=remaining)
         req = PlanRequest(id=self._seq, kind="hold", start=start, waypoints=np.zeros((0, 2)),
                           rings=tuple(o.ring for o in obstacles), ids=tuple(o.id for o in obstacles),
@@ -377,6 +379,17 @@ class Guidance:
         self.last_refusal = (held, obs)
         return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
                                  **verdict.as_event()}, "splinegon: unsafe plan refused", MAV_SEVERITY_WARNING)]
+
+    def _evade_lead(self, obs: Observation) -> float:
+        """sim s ahead of the vehicle an evasion loiter starts: where it will be
+        when the upload lands. EVADE_UPLOAD_FACTOR of the evasions' own
+        recent upload time (no plan precedes one), or half the plan-and-upload
+        latency before one has been timed, within EVADE_LEAD_S..EVADE_LEAD_MAX_S.
+        Measured before: PX4 at 5x took 2.1-3.7 sim s to take an evasion while
+        the loiter was drawn 1.5 s ahead, and the vehicle flew through a circle."""
+        up = obs.upload_latency_s
+        lat = EVADE_UPLOAD_FACTOR * up if up is not None else 0.5 * obs.latency_s
+        return min(EVADE_LEAD_MAX_S, max(EVADE_LEAD_S, lat))
 
     def _evade_horizon(self, obs: Observation) -> float:
         """m ahead within which a conflict is evaded at once: EVADE_HORIZON_S

@@ -47,7 +47,9 @@ class Observation:
     m/s; ``autopilot_mode`` a mode name ("AUTO", "RTL", "MANUAL", ...) or None
     when unknown; ``armed``; ``mission_current`` the autopilot's current item
     (our numbering: 0 is the first uploaded waypoint) or None; ``latency_s``
-    the sim seconds a plan plus its upload has recently taken.
+    the sim seconds a plan plus its upload has recently taken;
+    ``upload_latency_s`` the sim seconds an evasion's upload alone has
+    recently taken (sent to landed), or None before one has been timed.
     """
 
     t: float
@@ -59,6 +61,7 @@ class Observation:
     mission_current: int | None = None
     latency_s: float = 0.0
     link_ok: bool = True
+    upload_latency_s: float | None = None
 
     @property
     def speed(self) -> float:
