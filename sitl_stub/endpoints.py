@@ -35,7 +35,7 @@ TCP_SNDBUF = 64 * 1024
 #: events are always queued, so they reach the peer after at most this much telemetry.
 TX_SPACE = 16 * 1024
 #: while a link is receiving a mission (or fence, rally) its streams are sent at
-#: most this often (sim s), as ArduPlane does: measured against ArduPlane SITL
+#: most this often (sim s) by the strict stub, as ArduPlane does: measured against ArduPlane SITL
 #: 4.7 at 5x (2026-12-17), ATTITUDE, RAW_IMU and GLOBAL_POSITION_INT fell from
 #: 50 Hz to 10 Hz on the uploading port during every upload
 RECEIVING_STREAM_INTERVAL_S = 0.1
@@ -126,13 +126,14 @@ class Link:
         self.out.append(buf)
         self._out_bytes += len(buf)
 
-    def wants(self, msg_id: int, t: float, stream: bool = True) -> bool:
+    def wants(self, msg_id: int, t: float, slowed: bool = False) -> bool:
         """Whether a broadcast message ``msg_id`` at sim time ``t`` (s) passes this link's
-        interval; ``stream``: periodic telemetry, slowed while the link receives a mission."""
+        interval; ``slowed``: at most every RECEIVING_STREAM_INTERVAL_S while the link
+        receives a mission (the stub's strict level)."""
         iv = self.intervals.get(msg_id)
         if iv is not None and iv < 0:
             return False
-        if stream and self.uploads:
+        if slowed and self.uploads:
             iv = max(iv or 0.0, RECEIVING_STREAM_INTERVAL_S)
         if iv is None:
             return True

@@ -172,13 +172,16 @@ def test_strict_streams_imu_gps_lag_arming_delay_and_rtl_at_the_end():
             m.close()
 
 
-def test_a_link_receiving_a_mission_gets_its_streams_at_10_hz_as_arduplane_sends_them():
+def test_strict_a_link_receiving_a_mission_gets_its_streams_at_10_hz_as_arduplane_sends_them():
     # measured against ArduPlane 4.7 at 5x: 50 Hz ATTITUDE fell to 10 Hz on the uploading
     # port for the whole transfer. The stub's other link keeps its rate.
     with running(world("calm"), speedup=5, endpoints=["tcpin:127.0.0.1:0", "tcpin:127.0.0.1:0"],
-                 ardupilot_strict=False) as sim:
+                 ardupilot_strict=True) as sim:
         a, b = _link(sim, 0), _link(sim, 1)
         try:
+            for lk in (a, b):   # strict streams at 1 Hz until asked
+                lk.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                         M.MAVLINK_MSG_ID_ATTITUDE, 40000, 0, 0, 0, 0, 0)
             before = _rates(a, 3.0)
             # a transfer left open (MISSION_COUNT, then no item) for a few sim seconds
             a.mav.mission_count_send(1, 1, 3, 0)

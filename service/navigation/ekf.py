@@ -315,6 +315,8 @@ class GpsEkf:
         self._dead_reckoning = False
         self._gps_quality = {"fix_ok": False, "h_acc_ok": False, "sats_ok": False}
         self._last_h_acc = math.nan
+        #: a silence widened the heading: the next ATTITUDE's yaw is fused at once
+        self._yaw_due = False
 
     # ------------------------------------------------------------------
     # prediction
@@ -328,10 +330,13 @@ class GpsEkf:
         self._att = s
         yaw_sigma = self.cfg.yaw_sigma
         # with GPS, the yaw rides along in the GPS fix's update (one filterpy call);
-        # dead reckoning, it is fused on its own
-        if (self._dead_reckoning and self.initialized and yaw_sigma is not None
-                and s.t - self._last_yaw_fused_t >= YAW_FUSE_INTERVAL_S
-                and abs(s.t - self._t) <= GPS_MAX_AGE_S):
+        # dead reckoning, it is fused on its own; after a widened silence at
+        # once (the heading's widened spread would otherwise drop every return
+        # beyond a few tens of metres until the next GPS fix carries the yaw)
+        if (self.initialized and yaw_sigma is not None and abs(s.t - self._t) <= GPS_MAX_AGE_S
+                and (self._yaw_due or (self._dead_reckoning
+                                       and s.t - self._last_yaw_fused_t >= YAW_FUSE_INTERVAL_S))):
+            self._yaw_due = False
             self._fuse_yaw(s.t, s.yaw, yaw_sigma)
 
     def imu(self, s: ImuSample) -> None:
@@ -492,6 +497,7 @@ class GpsEkf:
         P[IVY, IVY] += dv * dv / 3.0
         P[IPSI, IPSI] = min(P[IPSI, IPSI] + wdt * wdt / 3.0, math.pi ** 2 / 3.0)
         self.counters["imu:widened"] += 1
+        self._yaw_due = True
 
     def _outage_s(self) -> float:
         """The IMU gap (s) beyond which the motion over it counts as unknown."""
