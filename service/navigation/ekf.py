@@ -108,6 +108,14 @@ OUTAGE_TURN_RATE = 1.0
 #: 0.1 s steps of a stream slowed to 10 Hz are integrated as they are
 GAP_WIDEN_S = 0.15
 GAP_WIDEN_INTERVALS = 2.5
+#: over a silence shorter than an outage the last rates stand (integrated, or
+#: coasted with the turn under way counted as unknown); what is unknown is how
+#: the turn rate changed meanwhile: up to this, rad/s^2 (ArduPlane's roll-in
+#: above: 0.12 to about 0.9 rad/s in 0.6 s, 1.3 rad/s^2). Spread as the whole
+#: w dt, the stub's own 0.1-0.3 s gaps at 10x (57 in one flight) each widened
+#: the heading to 0.1 rad and cost the long-range returns that followed: three
+#: world-suite worlds fell inside the margin
+TURN_RATE_CHANGE = 3.0
 #: no IMU sample this long before a GPS fix: the state coasts to it at constant velocity, s
 IMU_STALE_S = 0.25
 #: ATTITUDE older than this is not used to level the IMU, s
@@ -373,7 +381,7 @@ class GpsEkf:
             # one sample stands for the whole silence: what a turn did
             # meanwhile is unknown
             self._flush()
-            self._widen(widen)
+            self._widen(widen, self._silence_turn(widen, coasted=False))
         st = self._s
         psi = st[4]
         att = self._att
@@ -475,29 +483,37 @@ class GpsEkf:
         """The IMU silence (s) beyond which the covariance is widened for it."""
         return max(GAP_WIDEN_S, GAP_WIDEN_INTERVALS * self._imu_dt)
 
-    def _widen(self, dt: float) -> None:
+    def _widen(self, dt: float, turn: float) -> None:
         """Grow the covariance by what the vehicle may have done in ``dt`` s
-        unobserved by the IMU.
+        unobserved by the IMU, its heading turned by up to ``turn`` rad from
+        what the state assumed.
 
-        A turn at up to OUTAGE_TURN_RATE for dt moves the vehicle up to
-        d = v dt min(1, w dt / 2) off the straight line and turns its velocity
-        and heading by up to min(1, w dt) and w dt. Each is added as the
-        variance of a uniform spread (x^2 / 3), so the next GPS fix passes its
-        gate and re-anchors the state.
+        That turn moves the vehicle up to d = v dt min(1, turn / 2) off the
+        assumed track and turns its velocity by up to v min(1, turn). Each is
+        added as the variance of a uniform spread (x^2 / 3), so the next GPS
+        fix passes its gate and re-anchors the state.
         """
         st = self._s
         v = math.hypot(st[2], st[3])
-        wdt = OUTAGE_TURN_RATE * dt
-        d = v * dt * min(1.0, 0.5 * wdt)
-        dv = v * min(1.0, wdt)
+        d = v * dt * min(1.0, 0.5 * turn)
+        dv = v * min(1.0, turn)
         P = self.f.P
         P[IX, IX] += d * d / 3.0
         P[IY, IY] += d * d / 3.0
         P[IVX, IVX] += dv * dv / 3.0
         P[IVY, IVY] += dv * dv / 3.0
-        P[IPSI, IPSI] = min(P[IPSI, IPSI] + wdt * wdt / 3.0, math.pi ** 2 / 3.0)
+        P[IPSI, IPSI] = min(P[IPSI, IPSI] + turn * turn / 3.0, math.pi ** 2 / 3.0)
         self.counters["imu:widened"] += 1
         self._yaw_due = True
+
+    def _silence_turn(self, dt: float, coasted: bool) -> float:
+        """rad the heading may have turned over an IMU silence of ``dt`` s beyond
+        what the state assumed: the turn rate may change by up to
+        TURN_RATE_CHANGE rad/s^2 meanwhile, and a coast at constant velocity
+        (``coasted``) also misses the turn that was under way."""
+        change = 0.5 * TURN_RATE_CHANGE * dt * dt
+        known = abs(self._rate) * dt if coasted else 0.0
+        return min(OUTAGE_TURN_RATE * dt, known + change)
 
     def _outage_s(self) -> float:
         """The IMU gap (s) beyond which the motion over it counts as unknown."""
@@ -510,7 +526,7 @@ class GpsEkf:
         dt = t - self._t
         self._coast_to(t)
         self._prev_imu = None
-        self._widen(dt)
+        self._widen(dt, OUTAGE_TURN_RATE * dt)
         self._reject_since = None
         self.counters["imu:outage"] += 1
         self.events.append({"t": t, "kind": "imu_outage", "gap_s": dt})
@@ -716,7 +732,7 @@ class GpsEkf:
             else:
                 self._coast_to(t)
                 if math.isfinite(self._imu_t) and t - self._imu_t > self._gap_widen_s():
-                    self._widen(gap)
+                    self._widen(gap, self._silence_turn(gap, coasted=True))
         self._flush()
         lag = self._t - t          # the fix is this much older than the state
         st = self._s
