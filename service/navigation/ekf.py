@@ -369,19 +369,16 @@ class GpsEkf:
         dt = t - self._t
         if dt <= 0.0:
             return
-        widen = 0.0
         if dt > IMU_GAP_S:
             self.counters["imu:gap"] += 1
             if dt > self._outage_s():
                 self._outage(t)
                 return
             if dt > self._gap_widen_s():
-                widen = dt
-        if widen:
-            # one sample stands for the whole silence: what a turn did
-            # meanwhile is unknown
-            self._flush()
-            self._widen(widen, self._silence_turn(widen, coasted=False))
+                # this sample's rates stand for the whole silence: how the
+                # turn rate changed meanwhile is unknown
+                self._flush()
+                self._widen(dt, self._silence_turn(dt, coasted=False))
         st = self._s
         psi = st[4]
         att = self._att
