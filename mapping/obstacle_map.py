@@ -80,6 +80,7 @@ import numpy as np
 
 from mapping.biarc import roll as _roll
 from mapping.splinegon import Splinegon
+from mapping.glimpses import Glimpses
 from mapping.registration import (HOLD_OUT, MAX_BIN_SIGMA_RATIO, MIN_SIGMA2, REFILL, Registration,
                                   bin_normals, placement_variance)
 from mapping.vertices import DETAIL_FRACTION, fit_ring
@@ -114,6 +115,8 @@ REBIN_SPLIT = 8
 OVERLAP_FRACTION = 0.2
 #: second-layer bins with this many returns count in bound_m
 LAYER2_MIN_RETURNS = 3
+#: a glimpse unseen for this many scans is forgotten (1 s at 10 Hz)
+GLIMPSE_FORGET_SCANS = 10
 #: ... but not along a chord to a neighbour longer than this multiple of the
 #: ring's median half-spacing
 REBIN_MAX_STRETCH = 4.0
@@ -148,6 +151,10 @@ class MapConfig:
     cluster_gap_per_m: float = 0.15   # ... plus this much per metre of range (5 deg rays at grazing incidence)
     min_new_points: int = 3           # smallest cluster that starts an obstacle
     confirm_scans: int = 3            # scans that must see a new obstacle before it is reported
+    # a smaller cluster this far from every track is a glimpse (mapping.glimpses),
+    # kept for guidance, not mapped, once seen in glimpse_confirm_scans scans
+    glimpse_isolation_m: float = 60.0
+    glimpse_confirm_scans: int = 3
     forget_scans: int = 100           # an unconfirmed one not seen for this many scans is dropped
     min_fit_bins: int = 8             # bins needed before a splinegon is fitted
     refit_every: int = 10             # scans with new data between refits
@@ -743,6 +750,9 @@ class ObstacleMap:
         #: returns kept out of the map because their scan contradicted it (registration)
         self.rejected_returns = 0
         self._cache: tuple[int, list[Obstacle]] | None = None
+        cfg = self.config
+        self._glimpses = Glimpses(cfg.assoc_gate_m, cfg.glimpse_isolation_m, cfg.glimpse_confirm_scans,
+                                  GLIMPSE_FORGET_SCANS)
 
     # -- input -------------------------------------------------------------
     def add_scan(self, t: float, sensor_xy, points, sigma) -> list[MapEvent]:
@@ -771,6 +781,7 @@ class ObstacleMap:
                 hits = self._associate(cp, cs)
                 if not hits:
                     if len(cp) < cfg.min_new_points:
+                        self._glimpses.add(self.n_scans, cp, self._extents())
                         continue
                     tr = _Track(self._next_id, _behind(cp, _unit(cp - s).sum(axis=0)), cfg.n_bins)
                     self._next_id += 1
@@ -805,12 +816,25 @@ class ObstacleMap:
                  and self.n_scans - tr.last_seen > cfg.forget_scans]
         for tid in stale:
             del self._tracks[tid]
+        if len(self._glimpses):
+            # held until the map reports what they were
+            self._glimpses.prune(self.n_scans, self._extents(confirmed=True))
         for tr in self._tracks.values():
             if tr.id not in touched and tr.dirty:
                 tr.scans_since_fit += 1
         if touched:
             self.version += 1
         return events
+
+    def _extents(self, confirmed: bool = False) -> list[np.ndarray]:
+        return [tr.extent()[0] for tid, tr in self._tracks.items() if not confirmed or self._confirmed(tid)]
+
+    @property
+    def glimpses(self) -> list[np.ndarray]:
+        """Returns (K, 2) ENU m of each glimpse: a ray or two on something far
+        from every track, seen in ``glimpse_confirm_scans`` scans, not mapped
+        (mapping.glimpses). Not saved by :meth:`to_dict`: they last seconds."""
+        return self._glimpses.confirmed()
 
     def _confirmed(self, tid: int) -> bool:
         return self._tracks[tid].n_seen >= self.config.confirm_scans

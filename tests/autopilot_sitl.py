@@ -574,20 +574,21 @@ def exceptions_in(logs: dict) -> list[str]:
 
 
 #: the EKF agrees with the autopilot's own position within its 99 % bound this
-#: often at least (the issue's goal is 0.97; measured 0.969-1.0 over the
-#: session's ArduPlane and PX4 runs, the misses in straight level flight where
-#: ArduPlane's GLOBAL_POSITION_INT and its GPS disagree by 0.3-0.5 m)
-EKF_WITHIN_FLOOR = 0.95
+#: often at least: the issue's goal (measured 0.992-1.0 over ArduPlane's and
+#: PX4's flights since the EKF widens over IMU silences)
+EKF_WITHIN_FLOOR = 0.97
 
 
-def assert_service_figures(flight, figs: dict, margin: float, mean_error_goal: float) -> None:
+def assert_service_figures(flight, figs: dict, margin: float, mean_error_goal: float,
+                           clearance: bool = False) -> None:
     """What the service itself must show against a real autopilot: it ran and
     raised nothing, what it closed is mapped to the error goal with nothing
     spurious, the autopilot holds the mission it uploaded last, and its EKF
     agrees with the autopilot's own position. A closed obstacle is held to the
     mean-error goal or, where the goal is missed, to its own bound. Guidance's figures (the route
     completed, every obstacle closed, the autopilot's track against the
-    margin) are printed: issue 10 has not made them hold on every run."""
+    margin) are printed; with ``clearance`` the track's clearance from every
+    true obstacle is asserted against the margin too."""
     assert flight.state is not None, flight.logs.get("serve.err", "")[-3000:]
     assert not figs["exceptions"], figs["exceptions"]
     for ob in figs["obstacles"]:
@@ -601,6 +602,8 @@ def assert_service_figures(flight, figs: dict, margin: float, mean_error_goal: f
     assert not figs["extra_mapped_ids"], figs
     assert figs["mission_held"]["matches"], figs["mission_held"]
     assert figs["ekf"]["within"] >= EKF_WITHIN_FLOOR, figs["ekf"]
+    if clearance:
+        assert min(figs["clearance_m"]) >= margin, figs["clearance_m"]
     print(f"\nguidance: route complete {figs['route_complete']}, closed "
           f"{sum(bool(o['closed']) for o in figs['obstacles'])}/{len(figs['obstacles'])}, clearance of the "
           f"autopilot's own track {figs['clearance_m']} m (margin {margin} m)")

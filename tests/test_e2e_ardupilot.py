@@ -96,7 +96,7 @@ def test_serve_against_arduplane(world_name, tmp_path):
         (work / "figures.json").write_text(json.dumps(figs, indent=1, default=float))
         print(f"\n{world_name} (flight {attempt}): " + json.dumps(figs, default=float))
         try:
-            assert_service_figures(flight, figs, MARGIN, MEAN_ERROR_GOAL_M)
+            assert_service_figures(flight, figs, MARGIN, MEAN_ERROR_GOAL_M, clearance=True)
             return
         except AssertionError as exc:
             if attempt == RETRIES:

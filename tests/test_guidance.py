@@ -90,6 +90,23 @@ def test_an_obstacle_found_across_the_path_is_evaded_at_once():
     assert req.kind == "orbit"
 
 
+def test_a_glimpse_on_the_path_far_ahead_is_evaded_and_not_orbited():
+    # one ray on a narrow end 110 m ahead (mapping.glimpses): nothing to go
+    # round yet, but what lies behind it must be kept clear of
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    tip = MapObstacle(id=-1, ring=np.array([[0.0, 360.0]]), closed=False, bound_m=math.inf)
+    o = obs(10.0, pose=(0.0, 250.0, math.pi / 2), obstacles=[tip])
+    (seen,) = g.view(o).obstacles
+    assert len(seen.ring) > 3 and seen.ring[:, 1].max() >= 360.0 + 0.5 * CFG.laser_range
+    acts = g.tick(o)
+    assert "evade" in kinds(acts) and plans(acts) == []
+    (m,) = uploads(acts)
+    assert gate(m.flown(), [seen], CFG.margin).ok
+    fly(g, o, acts)
+    assert all(r.kind != "orbit" for r in plans(g.tick(obs(10.5, pose=(0.0, 255.0, math.pi / 2), obstacles=[tip]))))
+
+
 def test_found_obstacle_is_orbited_along_its_contour_then_rejoined():
     g = Guidance(CFG, ROUTE)
     fly(g, obs(0.0), g.tick(obs(0.0)))

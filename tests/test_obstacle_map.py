@@ -268,6 +268,31 @@ def test_several_obstacles_in_one_scene_come_out_separate():
     assert len({ob.id for ob in obs}) == 3
 
 
+def test_a_ray_on_a_narrow_end_far_from_every_track_is_a_glimpse_until_the_map_has_it():
+    # a peanut's tip head-on at 118 m is one 5 deg ray wide for seconds
+    cfg = MapConfig()
+    om = ObstacleMap()
+    for i in range(cfg.glimpse_confirm_scans):
+        assert om.glimpses == []
+        assert om.add_scan(0.1 * i, (2.0 * i, 0.0), [[118.0, 0.3]], 0.5) == []
+    (g,) = om.glimpses
+    assert np.allclose(g, [[118.0, 0.3]]) and om.obstacles == [] and om.version == 0   # not in the map
+    # seen whole, the map has it and the glimpse is gone
+    pts = np.array([[118.0 + 0.2 * y * y, y] for y in np.linspace(-4.0, 4.0, 5)])
+    for i in range(cfg.confirm_scans):
+        om.add_scan(1.0 + 0.1 * i, (60.0 + 2.0 * i, 0.0), pts, 0.5)
+    assert len(om.obstacles) == 1 and om.glimpses == []
+    # a ray beside a track (its leading edge at grazing incidence) is no glimpse
+    for i in range(2 * cfg.glimpse_confirm_scans):
+        om.add_scan(2.0 + 0.1 * i, (70.0, 0.0), [[125.0, 30.0]], 0.5)
+    assert om.glimpses == [] and len(om.obstacles) == 1
+    # one not seen again is forgotten
+    om.add_scan(3.0, (0.0, 0.0), [[-118.0, 0.0]], 0.5)
+    for i in range(20):
+        om.add_scan(3.1 + 0.1 * i, (0.0, 0.0), np.zeros((0, 2)), 0.5)
+    assert len(om._glimpses) == 0
+
+
 def test_two_pieces_of_one_obstacle_merge_when_they_grow_together():
     circle = make_circle((0, 0), 50.0)
     om = ObstacleMap()

@@ -39,7 +39,7 @@ from .track import TrackModel, flown_path
 from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
                     RouteMode, UploadAction, replace)
-from .unseen import extrapolated_ring
+from .unseen import extrapolated_ring, glimpsed_ring
 
 __all__ = ["Guidance", "AUTO_MODES"]
 
@@ -137,6 +137,7 @@ class Guidance:
         #: (mission, observation) of the last refused plan, for reports
         self.last_refusal = None
         self._unseen: dict = {}
+        self._glimpses: set = set()    # ids seen by one or two rays only (view())
         self.t = 0.0
 
     # -- reading the route ---------------------------------------------------------
@@ -193,9 +194,16 @@ class Guidance:
         cap = UNSEEN_CAP_FRACTION * self.cfg.laser_range
         out = []
         cache = {}
+        self._glimpses = glimpses = set()
         for o in obs.obstacles:
-            if o.closed or len(o.ring) < 3:
+            if o.closed or len(o.ring) == 0:
                 out.append(o)
+                continue
+            if len(o.ring) < 3:
+                # a glimpse (one or two rays on a narrow end): where it lies
+                # beyond them is told only by where the vehicle looks from
+                out.append(replace(o, ring=glimpsed_ring(o.ring, obs.pose[:2], cap)))
+                glimpses.add(o.id)
                 continue
             key = (o.id, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1))
             ring = self._unseen.get(key)
@@ -468,8 +476,8 @@ class Guidance:
     def _orbit_candidate(self, obs: Observation):
         best = None
         for o in obs.obstacles:
-            if o.closed or o.id in self.orbit_done or len(o.ring) < 3:
-                continue
+            if o.closed or o.id in self.orbit_done or o.id in self._glimpses or len(o.ring) < 3:
+                continue      # a glimpse is evaded, not yet orbited: nothing to go round
             d = float(np.min(np.hypot(o.ring[:, 0] - obs.pose[0], o.ring[:, 1] - obs.pose[1])))
             if best is None or d < best[0]:
                 best = (d, o)

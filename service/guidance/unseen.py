@@ -15,7 +15,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Point, Polygon
 
-__all__ = ["extrapolated_ring"]
+__all__ = ["extrapolated_ring", "glimpsed_ring"]
 
 #: trust a circle fitted to the seen arc (it underestimates long shapes seen
 #: end-on: an 80 x 40 m ellipse's tip fits a 25 m circle)
@@ -82,4 +82,21 @@ def extrapolated_ring(ring, cap: float) -> np.ndarray:
     if not seen.is_valid:
         seen = shapely.make_valid(seen)
     hull = shapely.unary_union([seen.buffer(0), disc]).convex_hull
+    return np.asarray(hull.exterior.coords)[:-1]
+
+
+def glimpsed_ring(points, sensor_xy, cap: float) -> np.ndarray:
+    """(K, 2) ring enclosing ``points`` (one or two returns of an open track,
+    ENU m, too few for a seen side) and a disc of ``cap`` m beyond them, away
+    from ``sensor_xy`` (the vehicle, ENU m): what lies behind a narrow end
+    seen head-on. It follows the vehicle's line of sight, which changes little
+    over the second or two before more of the boundary is seen."""
+    pts = np.asarray(points, float).reshape(-1, 2)
+    mid = pts.mean(axis=0)
+    away = mid - np.asarray(sensor_xy, float)[:2]
+    n = float(np.hypot(*away))
+    u = away / n if n > 1e-6 else np.array([1.0, 0.0])
+    r_cap = max(float(cap), 1.0)
+    disc = Point(*(mid + u * BEYOND * r_cap)).buffer(r_cap, quad_segs=DISC_POINTS // 4)
+    hull = shapely.unary_union([disc, *(Point(*p) for p in pts)]).convex_hull
     return np.asarray(hull.exterior.coords)[:-1]
