@@ -205,10 +205,13 @@ class Guidance:
                 out.append(replace(o, ring=glimpsed_ring(o.ring, obs.pose[:2], cap)))
                 glimpses.add(o.id)
                 continue
-            key = (o.id, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1))
+            # the gap is the longest edge of what was seen, not of the fitted
+            # splinegon (densified at 0.5 m, it bridges the gap with a curve)
+            seen = o.seen if o.seen is not None and len(o.seen) >= 3 else o.ring
+            key = (o.id, len(o.ring), len(seen), round(float(seen[0, 0]), 1), round(float(seen[-1, 1]), 1))
             ring = self._unseen.get(key)
             if ring is None:
-                ring = extrapolated_ring(o.ring, cap)
+                ring = extrapolated_ring(seen, cap, also=o.ring if seen is not o.ring else None)
             cache[key] = ring
             out.append(replace(o, ring=ring))
         self._unseen = cache

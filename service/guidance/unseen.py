@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 import shapely
-from shapely.geometry import Point, Polygon
+from shapely.geometry import MultiPoint, Point
 
 __all__ = ["extrapolated_ring", "glimpsed_ring"]
 
@@ -44,25 +44,29 @@ def _fit_circle(pts: np.ndarray):
     return np.array([cx, cy]), float(math.sqrt(r2))
 
 
-def extrapolated_ring(ring, cap: float) -> np.ndarray:
+def extrapolated_ring(ring, cap: float, also=None) -> np.ndarray:
     """(K, 2) ring enclosing ``ring`` (the seen part of an open boundary, ENU
-    m, in boundary order) and where its unseen side may lie; ``cap`` m the
-    radius assumed for an unseen side whose shape the seen part does not tell.
+    m, in order counter-clockwise about the obstacle's centre, as the map
+    gives its bin means), ``also`` (another (N, 2) ring, e.g. the map's fitted
+    splinegon) and where the unseen side may lie; ``cap`` m the radius assumed
+    for an unseen side whose shape the seen part does not tell.
 
-    The unseen side lies beyond the ring's longest edge (the chord the map
-    draws across the gap), on the side away from the seen area. A seen arc
-    that bends round its own circle (fitted, centre on the seen side) gives
+    The unseen side lies beyond the ring's longest edge (the gap), on the
+    side where the bins go on round the centre: the right of that edge in
+    the ring's order, whether the seen part spans less than half the way
+    round (the centre lies beyond the gap) or more (the centre lies before
+    it). A convex seen arc that bends round its own circle (fitted) gives
     that circle, grown for corners; anything else a disc of ``cap`` (or half
-    the chord, if larger) beyond the chord's middle. The result does not
-    depend on where the vehicle is, so it only grows as more is seen.
+    the gap, if larger) beyond the gap's middle. A hollow seen from its
+    mouth bends the other way: its disc goes behind it, not towards the
+    vehicle (ordering by the sign of the area, as before, put it there).
+    The result does not depend on where the vehicle is, so it only grows as
+    more is seen.
     """
 
     pts = np.asarray(ring, float).reshape(-1, 2)
     if len(pts) < 3:
         return pts
-    x, y = pts[:, 0], pts[:, 1]
-    if float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) < 0:
-        pts = pts[::-1]          # counter-clockwise: the seen area on the left of each edge
     nxt = np.roll(pts, -1, axis=0)
     edges = np.hypot(*(nxt - pts).T)
     k = int(np.argmax(edges))
@@ -70,18 +74,20 @@ def extrapolated_ring(ring, cap: float) -> np.ndarray:
     chord = float(edges[k])
     mid = 0.5 * (a + b)
     u = (b - a) / max(chord, 1e-9)
-    left = np.array([-u[1], u[0]])   # towards the seen area
+    back = np.array([u[1], -u[0]])   # right of the gap: the unseen side
     fit = _fit_circle(pts)
     r_cap = max(float(cap), 0.5 * chord)
-    if USE_FIT and fit is not None and fit[1] <= r_cap and float((fit[0] - mid) @ left) > -0.25 * fit[1]:
+    convex = float(np.mean((pts - mid) @ back)) < 0.0     # the seen arc bulges away from the unseen side
+    if (USE_FIT and convex and fit is not None and fit[1] <= r_cap
+            and float((fit[0] - mid) @ back) < 0.25 * fit[1]):
         disc = Point(*fit[0]).buffer(min(r_cap, CORNER_GROWTH * fit[1]), quad_segs=DISC_POINTS // 4)
     else:
-        # beyond the chord, away from the seen area, overlapping it a little
-        disc = Point(*(mid - left * BEYOND * r_cap)).buffer(r_cap, quad_segs=DISC_POINTS // 4)
-    seen = Polygon(pts)
-    if not seen.is_valid:
-        seen = shapely.make_valid(seen)
-    hull = shapely.unary_union([seen.buffer(0), disc]).convex_hull
+        # beyond the gap, overlapping the seen part a little
+        disc = Point(*(mid + back * BEYOND * r_cap)).buffer(r_cap, quad_segs=DISC_POINTS // 4)
+    parts = [disc, MultiPoint(pts)]
+    if also is not None and len(also) >= 3:
+        parts.append(MultiPoint(np.asarray(also, float).reshape(-1, 2)))
+    hull = shapely.unary_union(parts).convex_hull
     return np.asarray(hull.exterior.coords)[:-1]
 
 

@@ -1,0 +1,68 @@
+"""What guidance assumes an open boundary hides (service/guidance/unseen.py):
+behind the seen part, away from the vehicle, whichever way the seen part bends."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from shapely.geometry import Point, Polygon
+
+from service.guidance import Guidance, GuidanceConfig, MapObstacle, Observation
+from service.guidance.unseen import extrapolated_ring
+
+CAP = 60.0
+
+
+def ccw_about(pts, centre=(0.0, 0.0)):
+    """``pts`` in order counter-clockwise about ``centre``, as the map gives its bin means."""
+    pts = np.asarray(pts, float)
+    a = np.arctan2(pts[:, 1] - centre[1], pts[:, 0] - centre[0])
+    return pts[np.argsort(a)]
+
+
+def test_a_convex_face_seen_from_the_east_hides_its_far_side_to_the_west():
+    y = np.linspace(-30.0, 30.0, 13)
+    face = ccw_about(np.column_stack([40.0 - 0.02 * y * y, y]))
+    region = Polygon(extrapolated_ring(face, CAP))
+    assert region.bounds[2] <= 40.0 + 1e-6              # nothing towards the vehicle at x = 150
+    assert region.contains(Point(-40.0, 0.0))
+
+
+def test_a_hollow_seen_from_its_mouth_hides_what_lies_behind_it_not_the_vehicle():
+    # a kidney's hollow faces the vehicle at (150, 0): the seen face bends away
+    # from it. Ordered by the sign of its area, the disc went to the vehicle's
+    # side (x up to 166 m, round the vehicle) and nothing covered the back
+    y = np.linspace(-30.0, 30.0, 13)
+    hollow = ccw_about(np.column_stack([40.0 + 0.02 * y * y, y]))
+    region = Polygon(extrapolated_ring(hollow, CAP))
+    assert not region.contains(Point(150.0, 0.0))
+    assert region.bounds[2] <= 58.0 + 0.2 * CAP + 1e-6   # the disc overlaps the seen part a little only
+    assert region.contains(Point(-40.0, 0.0))
+
+
+def test_most_of_a_circle_seen_gives_that_circle_grown_for_corners():
+    a = np.linspace(-2.4, 2.4, 30)
+    arc = np.column_stack([50.0 * np.cos(a), 50.0 * np.sin(a)])
+    region = Polygon(extrapolated_ring(arc, CAP))
+    assert region.contains(Point(-49.0, 0.0))                     # the unseen west side
+    assert region.bounds[0] >= -CAP - 1e-6                        # not a cap disc beyond it
+
+
+def test_guidance_reads_the_gap_from_what_was_seen_not_from_the_fitted_ring():
+    # the map's splinegon of an open track bridges the gap with a curve
+    # densified at 0.5 m: no edge of it is the gap. The bin means are.
+    cfg = GuidanceConfig(turn_radius=40.0, margin=20.0, standoff=50.0, laser_range=2 * CAP)
+    g = Guidance(cfg, np.array([[0.0, 800.0]]))
+    y = np.linspace(-30.0, 30.0, 13)
+    seen = ccw_about(np.column_stack([40.0 - 0.02 * y * y, y]))
+    t = np.linspace(0.0, 2 * math.pi, 600, endpoint=False)
+    fitted = np.column_stack([22.0 + 18.0 * np.cos(t), 30.0 * np.sin(t)])   # a guess at the far side
+    ob = MapObstacle(id=1, ring=fitted, closed=False, bound_m=30.0, coverage=0.2, seen=seen)
+    o = Observation(t=0.0, pose=(150.0, 0.0, math.pi), velocity=(-18.0, 0.0), obstacles=(ob,),
+                    autopilot_mode="AUTO")
+    (viewed,) = g.view(o).obstacles
+    region = Polygon(viewed.ring)
+    assert region.contains(Point(-40.0, 0.0))                      # behind the face
+    assert region.contains(Polygon(fitted).buffer(-0.1))           # and the map's own guess
+    assert not region.contains(Point(100.0, 0.0))
