@@ -49,20 +49,18 @@ def test_most_of_a_circle_seen_gives_that_circle_grown_for_corners():
     assert region.bounds[0] >= -CAP - 1e-6                        # not a cap disc beyond it
 
 
-def test_guidance_reads_the_gap_from_what_was_seen_not_from_the_fitted_ring():
+def test_a_fitted_open_ring_is_grown_round_its_own_circle_not_beside_some_edge():
     # the map's splinegon of an open track bridges the gap with a curve
-    # densified at 0.5 m: no edge of it is the gap. The bin means are.
+    # densified at 0.5 m: no edge of it is the gap
     cfg = GuidanceConfig(turn_radius=40.0, margin=20.0, standoff=50.0, laser_range=2 * CAP)
     g = Guidance(cfg, np.array([[0.0, 800.0]]))
-    y = np.linspace(-30.0, 30.0, 13)
-    seen = ccw_about(np.column_stack([40.0 - 0.02 * y * y, y]))
-    t = np.linspace(0.0, 2 * math.pi, 600, endpoint=False)
-    fitted = np.column_stack([22.0 + 18.0 * np.cos(t), 30.0 * np.sin(t)])   # a guess at the far side
-    ob = MapObstacle(id=1, ring=fitted, closed=False, bound_m=30.0, coverage=0.2, seen=seen)
-    o = Observation(t=0.0, pose=(150.0, 0.0, math.pi), velocity=(-18.0, 0.0), obstacles=(ob,),
-                    autopilot_mode="AUTO")
-    (viewed,) = g.view(o).obstacles
-    region = Polygon(viewed.ring)
-    assert region.contains(Point(-40.0, 0.0))                      # behind the face
-    assert region.contains(Polygon(fitted).buffer(-0.1))           # and the map's own guess
-    assert not region.contains(Point(100.0, 0.0))
+    t = np.linspace(0.0, 2 * math.pi, 900, endpoint=False)
+    for r, grown in ((20.0, 1.3 * 20.0), (70.0, 70.0)):
+        ring = np.column_stack([r * np.cos(t), r * np.sin(t)])
+        ob = MapObstacle(id=1, ring=ring, closed=False, bound_m=r, coverage=0.5, fitted=True)
+        o = Observation(t=0.0, pose=(300.0, 0.0, math.pi), velocity=(-18.0, 0.0), obstacles=(ob,),
+                        autopilot_mode="AUTO")
+        (viewed,) = g.view(o).obstacles
+        region = Polygon(viewed.ring)
+        assert region.contains(Point(0.0, 0.0).buffer(grown - 0.5))
+        assert Point(0.0, 0.0).buffer(grown + 0.5).contains(region)

@@ -39,7 +39,7 @@ from .track import TrackModel, flown_path
 from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
                     RouteMode, UploadAction, replace)
-from .unseen import extrapolated_ring, glimpsed_ring
+from .unseen import extrapolated_ring, glimpsed_ring, grown_fitted_ring
 
 __all__ = ["Guidance", "AUTO_MODES"]
 
@@ -205,13 +205,12 @@ class Guidance:
                 out.append(replace(o, ring=glimpsed_ring(o.ring, obs.pose[:2], cap)))
                 glimpses.add(o.id)
                 continue
-            # the gap is the longest edge of what was seen, not of the fitted
-            # splinegon (densified at 0.5 m, it bridges the gap with a curve)
-            seen = o.seen if o.seen is not None and len(o.seen) >= 3 else o.ring
-            key = (o.id, len(o.ring), len(seen), round(float(seen[0, 0]), 1), round(float(seen[-1, 1]), 1))
+            key = (o.id, o.fitted, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1))
             ring = self._unseen.get(key)
             if ring is None:
-                ring = extrapolated_ring(seen, cap, also=o.ring if seen is not o.ring else None)
+                # a fitted splinegon bridges the gap with a curve densified at
+                # 0.5 m: no edge of it is the gap to draw a disc beyond
+                ring = grown_fitted_ring(o.ring, cap) if o.fitted else extrapolated_ring(o.ring, cap)
             cache[key] = ring
             out.append(replace(o, ring=ring))
         self._unseen = cache

@@ -23,17 +23,18 @@ __all__ = [
 @dataclass(frozen=True, eq=False)
 class MapObstacle:
     """One mapped obstacle as guidance sees it: ``ring`` (N, 2) ENU m, closed ring
-    (first point not repeated); ``bound_m`` the map's honest bound (m). For an
-    open one, ``seen`` (M, 2) ENU m: what the laser touched (the map's bin
-    means), in order counter-clockwise about the obstacle's centre, the gap
-    across its unseen side the longest edge; None: ``ring`` is that."""
+    (first point not repeated); ``bound_m`` the map's honest bound (m). An open
+    one's ``ring`` is, with ``fitted``, the map's splinegon (its own guess
+    across the unseen side, densified); without, what the laser touched (the
+    map's bin means) in order counter-clockwise about the obstacle's centre,
+    the gap across the unseen side its longest edge."""
 
     id: int
     ring: np.ndarray
     closed: bool
     bound_m: float
     coverage: float = 0.0
-    seen: np.ndarray | None = None
+    fitted: bool = False
 
     def bound(self) -> float:
         """Clearance (m) the bound adds: a closed boundary's bound; an open one's

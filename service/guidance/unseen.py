@@ -15,7 +15,7 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPoint, Point
 
-__all__ = ["extrapolated_ring", "glimpsed_ring"]
+__all__ = ["extrapolated_ring", "glimpsed_ring", "grown_fitted_ring"]
 
 #: trust a circle fitted to the seen arc (it underestimates long shapes seen
 #: end-on: an 80 x 40 m ellipse's tip fits a 25 m circle)
@@ -44,12 +44,11 @@ def _fit_circle(pts: np.ndarray):
     return np.array([cx, cy]), float(math.sqrt(r2))
 
 
-def extrapolated_ring(ring, cap: float, also=None) -> np.ndarray:
+def extrapolated_ring(ring, cap: float) -> np.ndarray:
     """(K, 2) ring enclosing ``ring`` (the seen part of an open boundary, ENU
     m, in order counter-clockwise about the obstacle's centre, as the map
-    gives its bin means), ``also`` (another (N, 2) ring, e.g. the map's fitted
-    splinegon) and where the unseen side may lie; ``cap`` m the radius assumed
-    for an unseen side whose shape the seen part does not tell.
+    gives its bin means) and where the unseen side may lie; ``cap`` m the
+    radius assumed for an unseen side whose shape the seen part does not tell.
 
     The unseen side lies beyond the ring's longest edge (the gap), on the
     side where the bins go on round the centre: the right of that edge in
@@ -84,10 +83,26 @@ def extrapolated_ring(ring, cap: float, also=None) -> np.ndarray:
     else:
         # beyond the gap, overlapping the seen part a little
         disc = Point(*(mid + back * BEYOND * r_cap)).buffer(r_cap, quad_segs=DISC_POINTS // 4)
-    parts = [disc, MultiPoint(pts)]
-    if also is not None and len(also) >= 3:
-        parts.append(MultiPoint(np.asarray(also, float).reshape(-1, 2)))
-    hull = shapely.unary_union(parts).convex_hull
+    hull = shapely.unary_union([disc, MultiPoint(pts)]).convex_hull
+    return np.asarray(hull.exterior.coords)[:-1]
+
+
+def grown_fitted_ring(ring, cap: float) -> np.ndarray:
+    """(K, 2) ring enclosing ``ring`` (the map's splinegon of an open
+    boundary, ENU m: its own guess across the unseen side) and the circle
+    fitted to it, grown by CORNER_GROWTH for corners not yet seen to a radius
+    of at most ``cap`` m (never below the fit's own). Its densified curve has
+    no edge that is the gap: a disc beyond its "longest edge" stood beside
+    any 0.5 m stretch of it, anywhere round it."""
+    pts = np.asarray(ring, float).reshape(-1, 2)
+    if len(pts) < 3:
+        return pts
+    fit = _fit_circle(pts)
+    if fit is None:
+        return pts
+    r = max(fit[1], min(float(cap), CORNER_GROWTH * fit[1]))
+    disc = Point(*fit[0]).buffer(r, quad_segs=DISC_POINTS // 4)
+    hull = shapely.unary_union([disc, MultiPoint(pts)]).convex_hull
     return np.asarray(hull.exterior.coords)[:-1]
 
 
