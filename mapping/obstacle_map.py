@@ -180,13 +180,16 @@ class MapConfig:
         if self.method not in ("curvature", "paper"):
             raise ValueError(f"MapConfig.method must be 'curvature' or 'paper', got {self.method!r}")
         for k in ("assoc_gate_m", "cluster_gap_m", "laser_sigma_m", "cluster_gap_per_m", "rebin_shift",
-                  "refit_coverage_step", "layer_gate_m"):
+                  "refit_coverage_step", "layer_gate_m", "glimpse_isolation_m"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"MapConfig.{k} must be a finite number >= 0, got {v!r}")
         if not (isinstance(self.pos_corr_time_s, (int, float)) and np.isfinite(self.pos_corr_time_s)
                 and self.pos_corr_time_s > 0):
             raise ValueError(f"MapConfig.pos_corr_time_s must be a finite number > 0, got {self.pos_corr_time_s!r}")
+        if int(self.glimpse_confirm_scans) != self.glimpse_confirm_scans or self.glimpse_confirm_scans < 1:
+            raise ValueError(f"MapConfig.glimpse_confirm_scans must be an integer >= 1, "
+                             f"got {self.glimpse_confirm_scans!r}")
         if not 0 < self.bound_confidence < 1:
             raise ValueError(f"MapConfig.bound_confidence must be in (0, 1), got {self.bound_confidence!r}")
         if not 0 < self.closed_coverage <= 1:

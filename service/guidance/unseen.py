@@ -83,8 +83,7 @@ def extrapolated_ring(ring, cap: float) -> np.ndarray:
     else:
         # beyond the gap, overlapping the seen part a little
         disc = Point(*(mid + back * BEYOND * r_cap)).buffer(r_cap, quad_segs=DISC_POINTS // 4)
-    hull = shapely.unary_union([disc, MultiPoint(pts)]).convex_hull
-    return np.asarray(hull.exterior.coords)[:-1]
+    return _hull_ring(disc, pts)
 
 
 def grown_fitted_ring(ring, cap: float) -> np.ndarray:
@@ -101,9 +100,7 @@ def grown_fitted_ring(ring, cap: float) -> np.ndarray:
     if fit is None:
         return pts
     r = max(fit[1], min(float(cap), CORNER_GROWTH * fit[1]))
-    disc = Point(*fit[0]).buffer(r, quad_segs=DISC_POINTS // 4)
-    hull = shapely.unary_union([disc, MultiPoint(pts)]).convex_hull
-    return np.asarray(hull.exterior.coords)[:-1]
+    return _hull_ring(Point(*fit[0]).buffer(r, quad_segs=DISC_POINTS // 4), pts)
 
 
 def glimpsed_ring(points, sensor_xy, cap: float) -> np.ndarray:
@@ -118,6 +115,10 @@ def glimpsed_ring(points, sensor_xy, cap: float) -> np.ndarray:
     n = float(np.hypot(*away))
     u = away / n if n > 1e-6 else np.array([1.0, 0.0])
     r_cap = max(float(cap), 1.0)
-    disc = Point(*(mid + u * BEYOND * r_cap)).buffer(r_cap, quad_segs=DISC_POINTS // 4)
-    hull = shapely.unary_union([disc, *(Point(*p) for p in pts)]).convex_hull
+    return _hull_ring(Point(*(mid + u * BEYOND * r_cap)).buffer(r_cap, quad_segs=DISC_POINTS // 4), pts)
+
+
+def _hull_ring(disc, pts: np.ndarray) -> np.ndarray:
+    """(K, 2) ring of the convex hull of ``disc`` (a shapely polygon) and ``pts`` (N, 2)."""
+    hull = shapely.unary_union([disc, MultiPoint(pts)]).convex_hull
     return np.asarray(hull.exterior.coords)[:-1]
