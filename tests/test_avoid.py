@@ -172,6 +172,38 @@ def test_waypoint_inside_an_obstacle():
     assert true_clearance(route, [sh]) >= MARGIN + CHECK_STEP / 2
 
 
+def test_a_leg_between_two_points_hard_by_one_obstacle_goes_round_it():
+    # start and waypoint both just outside the margin, on opposite sides:
+    # both lie inside the obstacle's padded K-gon, which must not make the
+    # planner wave the straight line through the obstacle (it did)
+    sh = make_circle((0.0, 0.0), 50.0)
+    rings = [resample(sh.boundary)]
+    start = (-(50.0 + MARGIN + 2.0), 0.0, math.pi / 2)
+    wps = np.array([[50.0 + MARGIN + 2.0, 0.0]])
+    route = plan_safe_path(start, wps, rings, RADIUS, MARGIN)
+    assert true_clearance(route, [sh]) >= MARGIN + CHECK_STEP / 2
+    assert_flyable(route)
+
+
+def test_a_waypoint_hard_by_an_obstacle_is_passed_along_its_tangent():
+    # the waypoint a moved one would be: 1 m outside the margin, on the far
+    # side of the obstacle, with the next waypoint back past the start. A
+    # free heading there turns back across the obstacle on every pad; the
+    # planner passes it along the obstacle's tangent instead, without loops
+    sh = make_circle((0.0, 0.0), 50.0)
+    rings = [resample(sh.boundary)]
+    d = 50.0 + MARGIN + 1.0
+    start = (-d - 20.0, -60.0, -math.pi / 4)
+    wps = np.array([[d * math.cos(math.pi / 4), d * math.sin(math.pi / 4)], [-250.0, 300.0]])
+    route = plan_safe_path(start, wps, rings, RADIUS, MARGIN)
+    assert true_clearance(route, [sh]) >= MARGIN + CHECK_STEP / 2
+    assert_flyable(route)
+    assert any(np.hypot(*(pose[:2] - wps[0])) < 1e-9 for pose in route.poses)
+    for k, p in enumerate(route.paths):
+        chord = math.dist(route.poses[k][:2], route.poses[k + 1][:2])
+        assert p.length - chord <= math.pi * RADIUS, f"leg {k} loops"
+
+
 def test_bad_arguments_are_value_errors():
     with pytest.raises(ValueError, match="margin"):
         plan_safe_path((0, 0, 0), [[0.0, 100.0]], [], RADIUS, -1.0)

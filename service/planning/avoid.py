@@ -62,6 +62,8 @@ PADS = (0.15, 0.4, 0.8, 1.5)
 AVOID_SWEEPS = 1
 #: candidate routes verified at most (each leg's pad grows where it failed)
 MAX_ATTEMPTS = 8
+#: via points left out at most by _unlooped
+MAX_UNLOOP = 4
 #: spacing (m) of the probe along the straight legs before the direct route
 LEG_PROBE_STEP = 2.0
 #: samples this far (m) beyond the margin of an obstacle's bounding box are
@@ -219,9 +221,17 @@ def _kgon(support: np.ndarray, offset: float):
 
 
 class _Graph:
-    """Lazy visibility graph over convex polygons given by half-planes."""
+    """Lazy visibility graph over convex polygons given by half-planes.
 
-    def __init__(self, polys):
+    ``zones``: per polygon, the obstacle's own margin zone (a shapely
+    geometry, made on first use by calling it with the index), against which
+    a leg from or to a point inside that polygon is tested instead: such a
+    leg must leave its K-gon, but not by crossing the obstacle.
+    """
+
+    def __init__(self, polys, zones=None):
+        self.zones = zones
+        self._zone = {}
         self.U = np.stack([p[0] for p in polys]) if polys else np.zeros((0, POLYGON_SIDES, 2))  # (P, K, 2)
         self.H = np.stack([p[1] for p in polys]) if polys else np.zeros((0, POLYGON_SIDES))
         nodes, owner = [], []
@@ -258,8 +268,17 @@ class _Graph:
         hi = np.minimum(leave, 1.0)
         hit = (hi - lo > 1e-9) & ~parallel_out
         for j in ignore:
-            hit[:, j] = False
+            hit[:, j] = self._crosses_zone(j, p, qs) if self.zones is not None else False
         return hit.any(axis=1)
+
+    def _crosses_zone(self, j, p, qs):
+        """(M,) segment p -> qs[m] enters obstacle j's margin zone."""
+        if j not in self._zone:
+            z = self.zones(j)
+            shapely.prepare(z)
+            self._zone[j] = z
+        segs = shapely.linestrings(np.stack([np.broadcast_to(p, qs.shape), qs], axis=1))
+        return shapely.intersects(self._zone[j], segs)
 
     def containing(self, p):
         return [int(j) for j in np.flatnonzero(self.inside(p[None])[0])]
@@ -432,13 +451,109 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
     supports = [_support(ob.ring) for ob in prep]
     graphs = {}
 
+    def zone(j):
+        # the margin less what the samples may lack, so a leg that the
+        # verification would pass is never refused here
+        return prep[j].polygon.buffer(max(0.0, m - check_step), quad_segs=8)
+
     def graph(level):
         if level not in graphs:
             offset = m + pads[level] * r
             graphs[level] = _Graph([(u, h, _kgon(h0, offset + NODE_EPS)[2])
-                                    for h0 in supports for (u, h, _) in [_kgon(h0, offset)]])
+                                    for h0 in supports for (u, h, _) in [_kgon(h0, offset)]], zones=zone)
         return graphs[level]
 
+    try:
+        return _verified(s, wp, prep, r, m, need, graph, pads, check_step, dropped)
+    except NoSafePath as first:
+        # a waypoint hard by an obstacle (one moved out of it) is flown along
+        # the obstacle's tangent there, towards the next waypoint, or else
+        # the other way: a free heading there turns back across the obstacle
+        for flip in (False, True):
+            tangent = _tangent_rows(wp, start_xy, prep, r, m, need, flip)
+            if tangent is None:
+                break
+            try:
+                return _verified(s, tangent[0], prep, r, m, need, graph, pads, check_step, dropped, via=tangent[1])
+            except NoSafePath:
+                continue
+        raise first
+
+
+def _tangent_rows(wp, start_xy, prep, r, m, need, flip):
+    """(waypoints (N', 3), which of them are only via points): each waypoint
+    nearer than ``m + r`` to an obstacle replaced by a point ``r`` before it
+    on the obstacle's tangent, itself (heading along the tangent) and a
+    point ``r`` after it; None when no waypoint is that near. ``flip``: the
+    other way along every tangent."""
+    rows, via, tight = [], [], False
+    for i, w in enumerate(wp):
+        p = w[:2]
+        best = None
+        for ob in prep:
+            d = float(ob.distance(p[None], exact=True)[0])
+            if d < m + r and (best is None or d < best[0]):
+                best = (d, ob)
+        if best is None:
+            rows.append(list(w))
+            via.append(False)
+            continue
+        ring = shapely.LinearRing(best[1].ring)
+        q = np.asarray(ring.interpolate(ring.project(shapely.Point(*p))).coords[0])
+        n = p - q
+        n = n / max(float(np.hypot(*n)), 1e-9)
+        t = np.array([-n[1], n[0]])
+        toward = (wp[i + 1, :2] - p) if i + 1 < len(wp) else (p - (wp[i - 1, :2] if i else start_xy))
+        if (float(t @ toward) < 0) != flip:
+            t = -t
+        tight = True
+        for k, point in ((-1, p - r * t), (0, p), (1, p + r * t)):
+            if k == 0:
+                rows.append([p[0], p[1], math.atan2(t[1], t[0])])
+                via.append(False)
+            elif check_points(point[None], prep, need)[0]:
+                rows.append([point[0], point[1], np.nan])
+                via.append(True)
+    return (np.array(rows, float), via) if tight else None
+
+
+def _unlooped(s, rows, free, route, clr, prep, r, need, check_step):
+    """(route, clearance m) with via points left out, one at a time, where a
+    leg beside them loops (is longer than its chord by more than pi r) and
+    the route without them is shorter and still verifies. Bypass points a
+    turn radius apart, or one just before a waypoint's fixed heading, make
+    the Dubins chain fly a full circle between them."""
+    rows = [list(x) for x in rows]
+    free = list(free)
+    for _ in range(MAX_UNLOOP):
+        poses = route.poses
+        loopy = [k for k, p in enumerate(route.paths)
+                 if p.length - math.dist(poses[k][:2], poses[k + 1][:2]) > math.pi * r]
+        cands = sorted({j for k in loopy for j in (k - 1, k) if 0 <= j < len(rows) and free[j]})
+        better = None
+        for j in cands:
+            trial = rows[:j] + rows[j + 1:]
+            alt = plan_route(s, np.array(trial, float), r, sweeps=AVOID_SWEEPS)
+            if alt.length >= route.length - 1e-6 or (better and alt.length >= better[1].length):
+                continue
+            pts, _ = _sample_with_index(alt, check_step)
+            bad, c, _who = _violations(pts, prep, need)
+            if not bad.any():
+                better = (j, alt, c)
+        if better is None:
+            break
+        j, route, clr = better
+        del rows[j], free[j]
+    return route, clr
+
+
+def _verified(s, wp, prep, r, m, need, graph, pads, check_step, dropped, via=None) -> Route:
+    """The first candidate route through ``wp`` (N, 3) that verifies, the
+    pad growing on each leg where it failed, with its loops taken out
+    (_unlooped); NoSafePath when none does. ``via``: which rows of ``wp``
+    are only via points (may be left out)."""
+    via = [False] * len(wp) if via is None else list(via)
+    start_xy = np.array(s[:2])
     ends = [start_xy] + [w[:2] for w in wp]
     n = len(wp)
     # per leg: -1 flies it directly, k >= 0 bypasses with pads[k]. A leg
@@ -466,16 +581,18 @@ def plan_safe_path(pose, waypoints, obstacles, radius, margin, check_step: float
     while attempts < MAX_ATTEMPTS:
         if any(x is None for x in mids):
             break
-        rows, leg_of_path = [], []
+        rows, leg_of_path, free = [], [], []
         for i, (w, mid) in enumerate(zip(wp, mids)):
             rows.extend([[p[0], p[1], np.nan] for p in mid])
             rows.append(list(w))
             leg_of_path.extend([i] * (len(mid) + 1))
+            free.extend([True] * len(mid) + [via[i]])
         route = plan_route(s, np.array(rows, float), r, sweeps=AVOID_SWEEPS)
         attempts += 1
         pts, idx = _sample_with_index(route, check_step)
         bad, clr, who = _violations(pts, prep, need)
         if not bad.any():
+            route, clr = _unlooped(s, rows, free, route, clr, prep, r, need, check_step)
             route.meta.update(clearance_m=clr, bypass_points=int(sum(len(x) for x in mids)),
                               pad_m=max((pads[k] * r for k in level if k >= 0), default=0.0),
                               attempts=attempts, dropped=dropped, pads_m=[pads[k] * r if k >= 0 else 0.0
