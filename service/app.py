@@ -50,7 +50,7 @@ from service.geodesy import enu_to_latlon, latlon_to_enu
 from service.guidance import (CommandAction, EventAction, Guidance, GuidanceConfig, MapObstacle, Observation,
                               PlanAction, PlanResult, UploadAction)
 from service.link import MavLink, check_url
-from service.missions import MissionClient, from_mavsdk, items_equal, mode_name, route_from_items, to_mavsdk
+from service.missions import AUTOPILOT_ERRORS, MissionClient, from_mavsdk, items_equal, mode_name, route_from_items, to_mavsdk
 from service.pipeline import Pipeline
 from service.planning.mission import do_jump, loiter_unlim
 from service.streams import prepare_telemetry, request_streams
@@ -432,7 +432,7 @@ class Service:
         if self.route_ll is None:
             try:
                 items = await self.client.download()
-            except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors
+            except AUTOPILOT_ERRORS as exc:
                 raise CliError(f"cannot download the mission from {self.cfg.mavlink}: {exc}") from None
             route = route_from_items(items, self.client.info.autopilot)
             if not route:
@@ -681,7 +681,7 @@ class Service:
                 row = self.guidance.entry_row(mission, self.observation().pose)
                 await self._set_current(first + row)
             ok = True
-        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors; the old mission stays
+        except AUTOPILOT_ERRORS as exc:  # the old mission stays
             self.counts["upload_errors"] += 1
             self._error(f"mission upload failed: {exc}")
         obs = self.observation()
@@ -765,7 +765,7 @@ class Service:
             async with self._transfer:
                 if self.counts["uploads"] == upload + 1:
                     await self.client.set_current(seq)
-        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors
+        except AUTOPILOT_ERRORS as exc:
             self._error(f"set current item {seq} failed: {exc}")
 
     def _trace(self, mission, obs0, obs) -> None:
@@ -793,7 +793,7 @@ class Service:
         try:
             if name == "rtl":
                 await self.client.action.return_to_launch()
-        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors
+        except AUTOPILOT_ERRORS as exc:
             self._error(f"command {name} failed: {exc}")
 
     def _map_obstacles(self) -> list:
@@ -884,7 +884,7 @@ class Service:
                 finally:
                     self._transfer_done()
                     self._fence_busy_s = max(FENCE_BUSY_MIN_S, self.t - t0)
-        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors; the old fence stays
+        except AUTOPILOT_ERRORS as exc:  # the old fence stays
             self.counts["fence_errors"] += 1
             self._error(f"geofence upload failed: {exc}")
             return
@@ -902,7 +902,7 @@ class Service:
             await self.client.start_mission()
             if self.last_items:
                 await self.client.set_current(self.mission_first)
-        except Exception as exc:  # noqa: BLE001 - MAVSDK's ActionError: refused, asked again
+        except AUTOPILOT_ERRORS as exc:  # ActionError: refused, asked again
             self._error(f"cannot start the mission: {exc}")
             await asyncio.sleep(0.5)
             return False
@@ -932,7 +932,7 @@ class Service:
                     theirs = await self.client.download()
                 finally:
                     self._transfer_done()
-        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own errors; planned anew
+        except AUTOPILOT_ERRORS as exc:  # planned anew
             self._error(f"mission re-check failed: {exc}")
             self.guidance.invalidate("link_back")
             return
@@ -1049,7 +1049,7 @@ def _read_route_from_plan(path: str):
         plan = planning.read_plan(p)
     except CliError:
         raise
-    except Exception as exc:  # noqa: BLE001 - read_plan raises ValueError and friends
+    except (ValueError, OSError) as exc:  # a file that is not a usable plan (JSON errors are ValueErrors)
         raise CliError(f"--plan {path}: {exc}") from None
     items = getattr(plan, "items", plan)
     ll, alts = [], []

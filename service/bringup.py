@@ -31,6 +31,7 @@ import time
 from service.conventions import (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL,
                                  MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, deg_to_e7, e7_to_deg)
 from service.geodesy import offset_latlon
+from service.missions import AUTOPILOT_ERRORS
 from service.planning.mission import MissionItemInt
 
 __all__ = ["get_airborne", "takeoff_items", "BringupError"]
@@ -160,7 +161,7 @@ async def get_airborne(link, client, altitude: float, *, intake=None, event=None
             try:
                 await client.upload(items)
                 break
-            except Exception as exc:  # noqa: BLE001 - MAVSDK's MissionRawError: refused at boot
+            except AUTOPILOT_ERRORS as exc:  # MissionRawError: refused at boot
                 report["refusals"].append(f"upload: {exc}".split("; params:")[0][:120])
                 await tick(UPLOAD_RETRY_S)
         say("takeoff_mission", "splinegon: takeoff mission uploaded", items=len(items))
@@ -168,7 +169,7 @@ async def get_airborne(link, client, altitude: float, *, intake=None, event=None
             report["arm_attempts"] += 1
             try:
                 await client.arm()
-            except Exception as exc:  # noqa: BLE001 - ActionError: refused until the EKF is ready
+            except AUTOPILOT_ERRORS as exc:  # ActionError: refused until the EKF is ready
                 report["refusals"].append(f"arm: {exc}".split("; params:")[0][:120])
                 t_retry = time.monotonic() + RETRY_S
                 while time.monotonic() < t_retry:
@@ -183,7 +184,7 @@ async def get_airborne(link, client, altitude: float, *, intake=None, event=None
             try:
                 await client.start_mission()
                 started = True
-            except Exception as exc:  # noqa: BLE001 - MAVSDK's ActionError: refused until ready
+            except AUTOPILOT_ERRORS as exc:  # ActionError: refused until ready
                 report["refusals"].append(f"mode: {exc}".split("; params:")[0][:120])
                 await tick(RETRY_S)
         say("takeoff", "splinegon: taking off")

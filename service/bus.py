@@ -24,6 +24,8 @@ import math
 import threading
 from pathlib import Path
 
+import zenoh
+
 from service.errors import CliError
 
 __all__ = ["Bus", "make_config", "keys", "dumps", "CONNECT_RETRY_MS"]
@@ -87,8 +89,6 @@ def make_config(config_file: str | None = None, connect: list[str] | None = None
     user said where to go); ``multicast`` overrides. Raises :class:`CliError`
     naming the problem.
     """
-    import zenoh
-
     connect = list(connect or [])
     listen = list(listen or [])
     if config_file:
@@ -97,7 +97,7 @@ def make_config(config_file: str | None = None, connect: list[str] | None = None
             raise CliError(f"zenoh config {config_file!r}: no such file")
         try:
             cfg = zenoh.Config.from_file(str(path))
-        except Exception as exc:  # zenoh raises its own ZError
+        except zenoh.ZError as exc:
             raise CliError(f"zenoh config {config_file!r}: {_one_line(exc)}") from None
     else:
         cfg = zenoh.Config()
@@ -117,7 +117,7 @@ def make_config(config_file: str | None = None, connect: list[str] | None = None
             multicast = None if config_file else (False if (connect or listen) else None)
         if multicast is not None:
             cfg.insert_json5("scouting/multicast/enabled", "true" if multicast else "false")
-    except Exception as exc:  # noqa: BLE001 - zenoh's ZError: a bad endpoint or config, said at the CLI
+    except zenoh.ZError as exc:  # a bad endpoint or config, said at the CLI
         raise CliError(f"zenoh endpoints {connect + listen}: {_one_line(exc)}") from None
     return cfg
 
@@ -129,11 +129,9 @@ def _one_line(exc: Exception) -> str:
 
 def open_session(cfg):
     """``zenoh.open(cfg)``, with a zenoh failure turned into :class:`CliError`."""
-    import zenoh
-
     try:
         return zenoh.open(cfg)
-    except Exception as exc:  # noqa: BLE001 - zenoh's ZError: no port, no router, said at the CLI
+    except zenoh.ZError as exc:  # no port, no router, said at the CLI
         raise CliError(f"cannot open zenoh session: {_one_line(exc)}") from None
 
 
@@ -149,8 +147,6 @@ class Bus:
     """
 
     def __init__(self, vehicle: str, config):
-        import zenoh
-
         self.vehicle = vehicle
         self.keys = keys(vehicle)
         self._lock = threading.Lock()
@@ -177,7 +173,7 @@ class Bus:
             return
         try:
             query.reply(self.keys["map"], payload, encoding=self._enc)
-        except Exception as exc:  # noqa: BLE001 - a failed reply must not hurt zenoh's thread
+        except zenoh.ZError as exc:  # a querier gone before its reply
             self.errors += 1
             log.debug("map query reply failed: %s", exc)
 
@@ -185,7 +181,7 @@ class Bus:
         try:
             self._pubs[name].put(payload)
             self.published[name] += 1
-        except Exception as exc:  # noqa: BLE001 - a closed or broken session is counted
+        except zenoh.ZError as exc:  # a closed or broken session is counted
             self.errors += 1
             log.debug("zenoh put %s failed: %s", name, exc)
 
@@ -211,9 +207,9 @@ class Bus:
         for obj in (self._token, self._queryable, *self._pubs.values()):
             try:
                 obj.undeclare()
-            except Exception:  # noqa: BLE001 - closing twice is fine
+            except zenoh.ZError:  # closing twice is fine
                 pass
         try:
             self.session.close()
-        except Exception:  # noqa: BLE001 - zenoh's ZError: a session closed already
+        except zenoh.ZError:  # a session closed already
             pass

@@ -20,6 +20,8 @@ import asyncio
 import logging
 import math
 
+from mavsdk.exceptions import MavsdkError
+
 from service.conventions import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, NAV_COMMANDS, e7_to_deg
 from service.conventions import FIXED_WING_TYPES, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4
 from service.link import AutopilotInfo
@@ -36,6 +38,12 @@ log = logging.getLogger(__name__)
 UPLOAD_TRIES = 2
 UPLOAD_RETRY_S = 0.3
 _RETRYABLE = ("INVALID_SEQUENCE", "TIMEOUT", "PROTOCOL_ERROR", "TRANSFER_CANCELLED", "BUSY")
+
+
+#: what a call to the autopilot may raise without a bug in this code: MAVSDK's
+#: own errors (MissionRawError, ActionError, GeofenceError, a lost
+#: connection), a transfer that timed out, a socket that went away
+AUTOPILOT_ERRORS = (MavsdkError, TimeoutError, ConnectionError)
 
 
 def _retryable(exc) -> bool:
@@ -210,7 +218,7 @@ class MissionClient:
             try:
                 await self.mission.upload_mission(mitems)
                 break
-            except Exception as exc:  # noqa: BLE001 - MissionRawError carries the result
+            except AUTOPILOT_ERRORS as exc:  # MissionRawError carries the result
                 if attempt + 1 >= UPLOAD_TRIES or not _retryable(exc):
                     raise
                 # a failed transfer can leave the autopilot holding part of it

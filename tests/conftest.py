@@ -47,3 +47,23 @@ def tcp_port() -> int:
 @pytest.fixture
 def udp_port() -> int:
     return free_port(socket.SOCK_DGRAM)
+
+
+# -- how long each layer took (issue 13): printed at the end of every run --
+
+_LAYER_S: dict[str, list] = {"fast": [0, 0.0], "e2e": [0, 0.0]}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    t0 = time.monotonic()
+    yield
+    layer = "e2e" if item.get_closest_marker("e2e") else "fast"
+    _LAYER_S[layer][0] += 1
+    _LAYER_S[layer][1] += time.monotonic() - t0
+
+
+def pytest_terminal_summary(terminalreporter):
+    parts = [f"{name} {n} tests {s:.0f} s" for name, (n, s) in _LAYER_S.items() if n]
+    if parts:
+        terminalreporter.write_line("layers (set-up, call and tear-down, wall): " + "; ".join(parts))
