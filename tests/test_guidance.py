@@ -231,7 +231,10 @@ def test_a_waypoint_inside_an_obstacle_is_moved_clear_or_dropped():
     assert "waypoint_moved" in kinds(acts)
     q = g.targets[0]
     need = CFG.margin + CFG.tracking_allowance + ob.bound()
-    assert math.hypot(q[0], q[1] - 400.0) >= 40.0 + need - 0.5
+    # clear of the planning margin by a quarter turn radius, so that the
+    # route to it and on need not hug the margin on both sides
+    slack = 0.25 * CFG.turn_radius
+    assert 40.0 + need + slack - 0.5 <= math.hypot(q[0], q[1] - 400.0) <= 40.0 + need + slack + 1.0
     assert g.waypoint_report()[0]["moved"]
     # a waypoint deep inside a huge obstacle, nothing safe near: dropped
     g2 = Guidance(CFG, np.array([[0.0, 0.0], [2000.0, 0.0]]))

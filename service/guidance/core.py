@@ -49,6 +49,10 @@ HOME_REACHED_RADII = 2.0
 AUTO_MODES = frozenset({"AUTO", "MISSION", "AUTO.MISSION", "AUTO_MISSION"})
 #: a waypoint moved by less than this (m) since its last move is not reported again
 MOVE_REPORT_M = 5.0
+#: a moved waypoint stands this many turn radii clear of the planning margin
+#: (at least 1 m): 1 m clear, the route to it and on had to hug the margin
+#: on both sides (world seed 0: 50 s of no safe path, then skipped)
+MOVE_SLACK_RADII = 0.25
 #: the vehicle counts as on its flown path within this many turn radii of it
 ON_PATH_RADII = 2.0
 #: a conflict on the flown path closer than this many sim s of flight (or 2x the
@@ -905,7 +909,7 @@ class Guidance:
                 continue
 
             blocked = unary_union([g for _o, g in polys])
-            edge = blocked.buffer(1.0, quad_segs=8)
+            edge = blocked.buffer(max(1.0, MOVE_SLACK_RADII * self.cfg.turn_radius), quad_segs=8)
             geoms = [edge] if edge.geom_type == "Polygon" else list(edge.geoms)
             best = None
             for g in geoms:
