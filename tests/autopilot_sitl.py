@@ -13,6 +13,7 @@ listens on 18570+N and sends to 14550 (every instance).
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -356,11 +357,8 @@ def fly(autopilot, world_path, workdir: Path, *, upstream: str, spare: str, down
     """Run the laser proxy on ``upstream`` and ``serve --start`` through it until
     the route is complete (or ``max_wall_s``); watch ``spare`` meanwhile; at the
     end download the autopilot's mission from ``download_url`` (MAVSDK URL)."""
-    import json
     import sys
     import threading
-
-    import zenoh
 
     from conftest import free_port
     from service.bus import make_config, open_session
@@ -579,31 +577,43 @@ def exceptions_in(logs: dict) -> list[str]:
 EKF_WITHIN_FLOOR = 0.97
 
 
-def assert_service_figures(flight, figs: dict, margin: float, mean_error_goal: float,
-                           clearance: bool = False) -> None:
-    """What the service itself must show against a real autopilot: it ran and
-    raised nothing, what it closed is mapped to the error goal with nothing
-    spurious, the autopilot holds the mission it uploaded last, and its EKF
-    agrees with the autopilot's own position. A closed obstacle is held to the
-    mean-error goal or, where the goal is missed, to its own bound. Guidance's figures (the route
-    completed, every obstacle closed, the autopilot's track against the
-    margin) are printed; with ``clearance`` the track's clearance from every
-    true obstacle is asserted against the margin too."""
+def fly_until_passed(name: str, one_flight, tmp_path, retries: int, margin: float, mean_error_goal: float) -> None:
+    """Fly ``one_flight(work_dir) -> (flight, figures)`` until its figures pass
+    :func:`assert_service_figures`, at most ``1 + retries`` times: a real
+    autopilot's flight differs run to run, so a miss is flown again, and
+    printed (the closing notes count them). Each flight's figures go to
+    ``<work>/figures.json``."""
+    for attempt in range(1 + retries):
+        work = Path(tmp_path) / f"flight{attempt}"
+        work.mkdir()
+        flight, figs = one_flight(work)
+        (work / "figures.json").write_text(json.dumps(figs, indent=1, default=float))
+        print(f"\n{name} (flight {attempt}): " + json.dumps(figs, default=float))
+        try:
+            assert_service_figures(flight, figs, margin, mean_error_goal)
+            return
+        except AssertionError as exc:
+            if attempt == retries:
+                raise
+            print(f"\n{name}: flight {attempt} missed, flown again: {exc}")
+
+
+def assert_service_figures(flight, figs: dict, margin: float, mean_error_goal: float) -> None:
+    """Issue 11's goals against a real autopilot: the service ran and raised
+    nothing; every true obstacle is mapped and closed, with mean boundary
+    error <= ``mean_error_goal`` m and nothing spurious; the autopilot's own
+    track keeps ``margin`` m from every true obstacle; the autopilot holds
+    the mission uploaded last; the EKF agrees with the autopilot's own
+    position."""
     assert flight.state is not None, flight.logs.get("serve.err", "")[-3000:]
     assert not figs["exceptions"], figs["exceptions"]
     for ob in figs["obstacles"]:
-        if ob["mapped_id"] is not None and ob["closed"]:
-            # the goal, or a bound that says honestly it was not reached (seen
-            # once in CI: a superellipse whose track the autopilot flew through,
-            # 2.6 m mean error under a 15.4 m bound)
-            assert ob["mean_error_m"] <= max(mean_error_goal, ob["bound_m"] or 0.0), figs["obstacles"]
-            if ob["mean_error_m"] > mean_error_goal:
-                print(f"\nmean error goal missed: {ob}")
+        assert ob["mapped_id"] is not None and ob["closed"], figs["obstacles"]
+        assert ob["mean_error_m"] <= mean_error_goal, figs["obstacles"]
     assert not figs["extra_mapped_ids"], figs
     assert figs["mission_held"]["matches"], figs["mission_held"]
     assert figs["ekf"]["within"] >= EKF_WITHIN_FLOOR, figs["ekf"]
-    if clearance:
-        assert min(figs["clearance_m"]) >= margin, figs["clearance_m"]
+    assert min(figs["clearance_m"]) >= margin, figs["clearance_m"]
     print(f"\nguidance: route complete {figs['route_complete']}, closed "
           f"{sum(bool(o['closed']) for o in figs['obstacles'])}/{len(figs['obstacles'])}, clearance of the "
           f"autopilot's own track {figs['clearance_m']} m (margin {margin} m)")

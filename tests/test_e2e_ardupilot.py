@@ -25,16 +25,15 @@ The figures are printed (``-s``) and kept in ``<tmp>/figures.json``.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
 
-from autopilot_sitl import (ArduPlane, assert_service_figures, clearances, ekf_agreement, exceptions_in,
-                            find_arduplane, fly, map_figures, mission_matches, track_enu, _home_of)
+from autopilot_sitl import (ArduPlane, clearances, ekf_agreement, exceptions_in,
+                            find_arduplane, fly, fly_until_passed, map_figures, mission_matches, track_enu, _home_of)
 
 BINARY, WHY = find_arduplane()
-pytestmark = pytest.mark.skipif(BINARY is None, reason=WHY)
+pytestmark = [pytest.mark.e2e, pytest.mark.skipif(BINARY is None, reason=WHY)]
 
 WORLDS = Path(__file__).with_name("e2e_worlds")
 #: sim/wall (issue 11: 5 or more, so that it fits CI)
@@ -50,8 +49,9 @@ MAX_WALL_S = 420.0
 #: with a concave bean closed at 1.8 m mean error under a 0.9 m bound; on
 #: 2026-12-17 two in a row inside a fresh-clone CI run, EKF within 90 % and a
 #: bean at 1.2 m under a 0.94 m bound, while two flights by hand on the same
-#: code kept 0.13-0.36 m and 99-100 %). Every miss is printed; the map's
-#: accuracy under ArduPlane is open in issue 11.
+#: code kept 0.13-0.36 m and 99-100 %). Every miss is printed, and the
+#: flight that passes is held to every goal: a bound that owns up to a miss
+#: no longer passes it.
 RETRIES = 2
 
 
@@ -84,23 +84,13 @@ def test_serve_against_arduplane(world_name, tmp_path):
 
     path = WORLDS / f"{world_name}.toml"
     world = load_world(path)
-    for attempt in range(1 + RETRIES):
-        work = tmp_path / f"flight{attempt}"
-        work.mkdir()
+
+    def one(work):
         ap = ArduPlane(BINARY, work / "arduplane", _home_of(world), speedup=SPEEDUP)
         with ap:
             flight = fly(ap, path, work, upstream=f"tcp:127.0.0.1:{ap.port(1)}",
                          spare=f"tcp:127.0.0.1:{ap.port(2)}",
                          download_url=f"tcpout://127.0.0.1:{ap.port(2)}", max_wall_s=MAX_WALL_S)
-        figs = figures(flight, world)
-        (work / "figures.json").write_text(json.dumps(figs, indent=1, default=float))
-        print(f"\n{world_name} (flight {attempt}): " + json.dumps(figs, default=float))
-        try:
-            assert_service_figures(flight, figs, MARGIN, MEAN_ERROR_GOAL_M, clearance=True)
-            return
-        except AssertionError as exc:
-            if attempt == RETRIES:
-                raise
-            # a real autopilot's flight differs run to run; one miss is flown
-            # again, and printed (the closing notes count them)
-            print(f"\n{world_name}: flight {attempt} missed, flown again: {exc}")
+        return flight, figures(flight, world)
+
+    fly_until_passed(world_name, one, tmp_path, RETRIES, MARGIN, MEAN_ERROR_GOAL_M)

@@ -18,16 +18,15 @@ The same assertions as tests/test_e2e_ardupilot.py, on one world.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
 
-from autopilot_sitl import Px4, _home_of, assert_service_figures, find_px4, fly
-from test_e2e_ardupilot import MARGIN, MEAN_ERROR_GOAL_M, figures
+from autopilot_sitl import Px4, _home_of, find_px4, fly, fly_until_passed
+from test_e2e_ardupilot import MARGIN, MEAN_ERROR_GOAL_M, RETRIES, figures
 
 RUN_PX4, WHY = find_px4()
-pytestmark = pytest.mark.skipif(RUN_PX4 is None, reason=WHY)
+pytestmark = [pytest.mark.e2e, pytest.mark.skipif(RUN_PX4 is None, reason=WHY)]
 
 WORLD = Path(__file__).with_name("e2e_worlds") / "px4_circle_bean.toml"
 #: PX4_SIM_SPEED_FACTOR (issue 11: 5 or more)
@@ -35,19 +34,19 @@ SPEED = 5.0
 MAX_WALL_S = 420.0
 
 
-@pytest.mark.timeout(MAX_WALL_S + 120)
+@pytest.mark.timeout((1 + RETRIES) * (MAX_WALL_S + 120))
 def test_serve_against_px4(tmp_path):
     from sitl_stub.world import load_world
 
     world = load_world(WORLD)
-    px4 = Px4(RUN_PX4, tmp_path / "px4", _home_of(world)[:3], speed=SPEED)
-    with px4:
-        n = px4.instance
-        flight = fly(px4, WORLD, tmp_path, upstream=f"udpin:127.0.0.1:{px4.onboard_port}",
-                     spare=f"udpout:127.0.0.1:{18570 + n}",
-                     download_url=f"udpin://127.0.0.1:{px4.onboard_port}", max_wall_s=MAX_WALL_S)
-    figs = figures(flight, world, home_item=False)
-    (tmp_path / "figures.json").write_text(json.dumps(figs, indent=1, default=float))
-    print("\npx4: " + json.dumps(figs, default=float))
 
-    assert_service_figures(flight, figs, MARGIN, MEAN_ERROR_GOAL_M)
+    def one(work):
+        px4 = Px4(RUN_PX4, work / "px4", _home_of(world)[:3], speed=SPEED)
+        with px4:
+            n = px4.instance
+            flight = fly(px4, WORLD, work, upstream=f"udpin:127.0.0.1:{px4.onboard_port}",
+                         spare=f"udpout:127.0.0.1:{18570 + n}",
+                         download_url=f"udpin://127.0.0.1:{px4.onboard_port}", max_wall_s=MAX_WALL_S)
+        return flight, figures(flight, world, home_item=False)
+
+    fly_until_passed("px4", one, tmp_path, RETRIES, MARGIN, MEAN_ERROR_GOAL_M)
