@@ -54,10 +54,12 @@ TURN_RADIUS_FACTOR = 1.3
 
 
 def extend_parser(p) -> None:
+    from service.app import ServiceConfig  # its defaults are serve's: one place for both
+
     p.add_argument("--max-sim-time", type=float, default=DEFAULT_MAX_SIM_S,
                    help="give up after this many simulated seconds")
-    p.add_argument("--margin", type=float, default=20.0, help="safety margin, m")
-    p.add_argument("--standoff", type=float, default=50.0, help="orbit standoff from a boundary, m")
+    p.add_argument("--margin", type=float, default=ServiceConfig.margin, help="safety margin, m")
+    p.add_argument("--standoff", type=float, default=ServiceConfig.standoff, help="orbit standoff from a boundary, m")
     p.add_argument("--vehicle", default="uav1", help="vehicle name in zenoh keys")
     p.add_argument("--no-live", action="store_true", help="plain progress lines instead of a live display")
     p.add_argument("--stub-thread", action="store_true",

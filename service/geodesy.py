@@ -12,14 +12,13 @@ Pure: numpy and pymap3d.
 from __future__ import annotations
 
 import numpy as np
+import pymap3d
 
 __all__ = ["enu_to_latlon", "latlon_to_enu", "geodetic_to_enu", "enu_between", "offset_latlon"]
 
 
 def enu_to_latlon(xy, origin) -> np.ndarray:
     """(N, 2) ENU m about ``origin`` (on its altitude) -> (N, 2) lat, lon degrees."""
-    import pymap3d
-
     xy = np.asarray(xy, float).reshape(-1, 2)
     lat, lon, _ = pymap3d.enu2geodetic(xy[:, 0], xy[:, 1], np.zeros(len(xy)), *map(float, origin))
     return np.column_stack([np.asarray(lat, float), np.asarray(lon, float)])
@@ -27,8 +26,6 @@ def enu_to_latlon(xy, origin) -> np.ndarray:
 
 def latlon_to_enu(ll, origin) -> np.ndarray:
     """(N, 2) lat, lon degrees (at ``origin``'s altitude) -> (N, 2) ENU m about ``origin``."""
-    import pymap3d
-
     ll = np.asarray(ll, float).reshape(-1, 2)
     lat0, lon0, alt0 = map(float, origin)
     e, n, _ = pymap3d.geodetic2enu(ll[:, 0], ll[:, 1], np.full(len(ll), alt0), lat0, lon0, alt0)
@@ -37,16 +34,12 @@ def latlon_to_enu(ll, origin) -> np.ndarray:
 
 def geodetic_to_enu(lat, lon, alt, origin) -> tuple:
     """One point (lat deg, lon deg, alt m) -> (east, north, up) m about ``origin``."""
-    import pymap3d
-
     e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *map(float, origin))
     return float(e), float(n), float(u)
 
 
 def enu_between(xy, from_origin, to_origin) -> np.ndarray:
     """(N, 2) ENU m about ``from_origin`` -> the same places in ENU m about ``to_origin``."""
-    import pymap3d
-
     xy = np.asarray(xy, float).reshape(-1, 2)
     lat, lon, h = pymap3d.enu2geodetic(xy[:, 0], xy[:, 1], np.zeros(len(xy)), *map(float, from_origin))
     e, n, _ = pymap3d.geodetic2enu(lat, lon, h, *map(float, to_origin))
