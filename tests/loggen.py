@@ -12,7 +12,9 @@ each with its own seeded noise:
   with constant biases and white noise; written as HIGHRES_IMU (SI units),
   or ArduPilot-style as SCALED_IMU (form "scaled") or as RAW_IMU plus a
   second IMU on SCALED_IMU2 (form "ardupilot"), in milli-g and milli-rad/s.
-- ATTITUDE at ``att_rate`` Hz: the true roll, pitch and yaw with noise.
+- ATTITUDE at ``att_rate`` Hz: the true roll, pitch and yaw with noise,
+  and on request a slow roll/pitch error (first-order Gauss-Markov,
+  ``att_drift`` rad sd, ``att_drift_tau`` s), as an AHRS's tilt error.
 - GPS_RAW_INT at ``gps_rate`` Hz: position noise ``gps_noise`` m per axis,
   velocity noise ``gps_vel_noise`` m/s, h_acc / vel_acc as reported
   accuracies; glitches (position offsets) and outages (fix_type 1) on
@@ -88,6 +90,8 @@ class FlightSpec:
     accel_noise: float = 0.06             # m/s^2 per sample
     gyro_noise: float = 0.003             # rad/s per sample
     att_noise: float = 0.004              # rad, roll and pitch
+    att_drift: float = 0.0                # rad sd of the slow tilt error (roll and pitch)
+    att_drift_tau: float = 3.0            # s, its correlation time
     yaw_noise: float = 0.015              # rad
     #: a constant error of the autopilot's yaw (NED sense, rad): a magnetometer's
     yaw_offset: float = 0.0
@@ -258,6 +262,7 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
     max_cm = int(round(spec.laser_max_range * 100))
     min_cm = int(round(spec.laser_min_range * 100))
     sigma_att = spec.att_noise
+    drift = rng.normal(0.0, spec.att_drift, 2) if spec.att_drift > 0.0 else np.zeros(2)
     while True:
         if spec.duration is not None:
             if t >= spec.duration:
@@ -345,8 +350,11 @@ def generate(spec: FlightSpec, path) -> GeneratedLog:
         if t >= next_att:
             next_att += 1.0 / spec.att_rate
             yaw_m = _wrap(math.pi / 2 - psi + spec.yaw_offset + rng.normal(0.0, spec.yaw_noise))
-            emit(mav.attitude_encode(boot_ms, phi + rng.normal(0.0, sigma_att),
-                                     theta + rng.normal(0.0, sigma_att), yaw_m,
+            if spec.att_drift > 0.0:
+                a = math.exp(-1.0 / (spec.att_rate * spec.att_drift_tau))
+                drift = a * drift + math.sqrt(1.0 - a * a) * rng.normal(0.0, spec.att_drift, 2)
+            emit(mav.attitude_encode(boot_ms, phi + drift[0] + rng.normal(0.0, sigma_att),
+                                     theta + drift[1] + rng.normal(0.0, sigma_att), yaw_m,
                                      p_r, q_r, r_r))
         if t >= next_gps:
             next_gps += 1.0 / spec.gps_rate

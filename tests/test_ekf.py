@@ -414,3 +414,22 @@ def test_a_silent_imu_in_a_roll_in_widens_and_the_next_fixes_pass():
     assert not {"gps_glitch", "gps_reset", "gps_velocity_reset"} & set(kinds), kinds
     assert all(inside), [i for i, ok in enumerate(inside) if not ok]
     assert ekf.counters["imu:widened"] >= 1
+
+
+def test_a_slow_tilt_error_of_the_attitude_stays_inside_the_bound(logdir):
+    """ArduPlane SITL's case: a GPS far better than the accuracy it reports
+    (0.07 m against h_acc 0.3 m, floored at 0.5), and ATTITUDE's pitch off by
+    ~0.003 rad for seconds at a time. The levelled IMU then reads a slowly
+    varying accel bias of g times the tilt; a filter that takes its bias as
+    nearly constant follows the IMU away from the GPS while its bound shrinks."""
+    err, bound = [], []
+    for seed in (21, 22):
+        spec = turns_flight(seed=seed, gps_noise=0.07, gps_vel_noise=0.05, imu_form="ardupilot", imu_rate=50.0,
+                            att_rate=50.0, att_noise=0.001, att_drift=0.003, att_drift_tau=3.0)
+        r = navigate(cached(f"tilt_drift_s{seed}", spec, logdir))
+        sel = r["t"] > SETTLE_S
+        err.append(r["err"][sel])
+        bound.append(r["bound"][sel])
+    err, bound = np.concatenate(err), np.concatenate(bound)
+    inside = float(np.mean(err <= bound))
+    assert inside >= INSIDE_MIN, f"truth inside the 99 % region {inside:.3f} of the time"

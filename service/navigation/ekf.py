@@ -205,9 +205,15 @@ class EkfConfig:
     #: the levelled specific force by |f| * error (E1)
     level_error: float = 0.004
     level_error_tau: float = 0.04
-    #: bias random walks: gyro rad/s/sqrt(s), accel m/s^2/sqrt(s)
+    #: bias random walks: gyro rad/s/sqrt(s), accel m/s^2/sqrt(s). The accel
+    #: walk also carries the slow part of ATTITUDE's tilt error, which levels
+    #: the IMU and so reads as a body accel bias of g times the error: on
+    #: ArduPlane SITL its pitch is off by 0.003 rad (sd) with a correlation of
+    #: seconds (0.6 at 1-2 s against SIMSTATE), and a filter that took the bias
+    #: as near constant (2e-4) ran 0.45 m from the GPS along track on a straight
+    #: with its bound at 0.42 m (bench/RESULTS.md, EKF against ArduPlane)
     gyro_bias_walk: float = 2e-5
-    accel_bias_walk: float = 2e-4
+    accel_bias_walk: float = 3e-3
     #: initial bias uncertainty: gyro rad/s, accel m/s^2
     gyro_bias_init: float = 0.01
     accel_bias_init: float = 0.2
