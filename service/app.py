@@ -148,6 +148,7 @@ class ServiceConfig:
     exit_when_done: bool = False
     max_sim_time: float = 0.0          # s, 0 = no limit
     queue_size: int = 20000
+    tlog: str | None = None            # append every inbound MAVLink message to this .tlog
 
 
 #: serve's own flags: (flag, ServiceConfig field, help); type and default come from the field
@@ -172,6 +173,9 @@ def extend_parser(p) -> None:
         else:
             shown = "" if default is None else " (default %(default)s)"
             p.add_argument(flag, dest=name, type=float, default=default, help=help_ + shown)
+    p.add_argument("--tlog", metavar="FILE", default=None,
+                   help="append every MAVLink message the service receives to FILE (a .tlog that "
+                        "`splinegon replay` reads)")
 
 
 def config_from_args(args) -> ServiceConfig:
@@ -181,7 +185,7 @@ def config_from_args(args) -> ServiceConfig:
     return ServiceConfig(
         mavlink=args.mavlink, plan=args.plan, zenoh_config=args.zenoh_config,
         zenoh_connect=list(args.zenoh_connect or []), zenoh_listen=list(args.zenoh_listen or []),
-        vehicle=args.vehicle, state_dir=args.state_dir, **own)
+        vehicle=args.vehicle, state_dir=args.state_dir, tlog=getattr(args, "tlog", None), **own)
 
 
 def main(args) -> int:
@@ -380,7 +384,7 @@ class Service:
                                             initializer=planner_worker.init, initargs=(os.getpid(),))
         warm = loop.run_in_executor(self._pool, planner_worker.warm_up)
         self.link = MavLink(self.cfg.mavlink, heartbeat_timeout=self.cfg.link_timeout,
-                            queue_size=self.cfg.queue_size, on_event=on_link_event)
+                            queue_size=self.cfg.queue_size, on_event=on_link_event, tlog=self.cfg.tlog)
         self._tasks: set = set()
         try:
             await self.link.start()

@@ -62,6 +62,8 @@ def extend_parser(p) -> None:
     p.add_argument("--standoff", type=float, default=ServiceConfig.standoff, help="orbit standoff from a boundary, m")
     p.add_argument("--vehicle", default="uav1", help="vehicle name in zenoh keys")
     p.add_argument("--no-live", action="store_true", help="plain progress lines instead of a live display")
+    p.add_argument("--tlog", action="store_true",
+                   help="keep what the service receives as OUT/serve.tlog (for `splinegon replay`)")
     p.add_argument("--stub-thread", action="store_true",
                    help="run the stub in a thread of this process instead of a child process")
     p.add_argument("--link-cut", type=float, nargs=2, metavar=("START", "DURATION"), default=None,
@@ -208,7 +210,8 @@ def _service_config(world, args, port, router_ep, state_dir, speedup):
         altitude=v.altitude, start=True, exit_when_done=True, max_sim_time=args.max_sim_time,
         # heartbeats come at 1 Hz sim: 3 sim seconds of silence, but never under
         # 0.5 s wall, which a busy 2-core machine can stall for
-        link_timeout=max(0.5, 3.0 / speedup))
+        link_timeout=max(0.5, 3.0 / speedup),
+        tlog=str(Path(state_dir).parent / "serve.tlog") if getattr(args, "tlog", False) else None)
 
 
 async def run_demo(args) -> dict:

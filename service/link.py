@@ -182,8 +182,14 @@ class MavLink:
     def __init__(self, url: str, *, heartbeat_timeout: float = 3.0,
                  queue_size: int = DEFAULT_QUEUE, with_mavsdk: bool = True,
                  on_event: Callable[[str, dict], None] | None = None,
-                 source_system: int = SOURCE_SYSTEM, source_component: int = SOURCE_COMPONENT):
+                 source_system: int = SOURCE_SYSTEM, source_component: int = SOURCE_COMPONENT,
+                 tlog: str | None = None):
         self.url = check_url(url)
+        #: path of a .tlog that every decoded inbound message is appended to
+        #: (8-byte big-endian wall microseconds, then the packet: what
+        #: ``splinegon replay`` reads), or None
+        self.tlog_path = tlog
+        self._tlog = None
         self.heartbeat_timeout = float(heartbeat_timeout)
         self.stats = LinkStats()
         self.source_system = source_system
@@ -226,6 +232,11 @@ class MavLink:
             self._conn = await self._loop.run_in_executor(None, self._open)
         except (OSError, ValueError) as exc:
             raise CliError(f"cannot open MAVLink link {self.url!r}: {exc}") from None
+        if self.tlog_path:
+            try:
+                self._tlog = open(self.tlog_path, "ab")
+            except OSError as exc:
+                raise CliError(f"cannot write the telemetry log {self.tlog_path!r}: {exc.strerror or exc}") from None
         if self._with_mavsdk:
             await self._start_mavsdk()
         self._thread = threading.Thread(target=self._reader, name="mavlink-reader", daemon=True)
@@ -261,6 +272,9 @@ class MavLink:
                 except OSError:
                     pass
                 self._conn = None
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
 
     async def autopilot(self, timeout: float = 10.0):
         """The MAVSDK ``System`` of the autopilot on this link (asyncio wrapper).
@@ -491,12 +505,16 @@ class MavLink:
             return
         queued = False
         now = time.monotonic()
+        tlog = self._tlog
+        stamp = int(time.time() * 1e6).to_bytes(8, "big") if tlog is not None else b""
         for m in msgs:
             mtype = m.get_type()
             if mtype == "BAD_DATA":
                 self.stats.bad_frames += 1
                 continue
             self.stats.messages += 1
+            if tlog is not None:
+                tlog.write(stamp + m.get_msgbuf())
             watchers = self._watchers.get(mtype)
             if watchers:
                 self._feed_watchers(m, watchers)

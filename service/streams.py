@@ -326,9 +326,21 @@ async def prepare_telemetry(link, family: str, decoder, report: dict) -> None:
     """In the background, so that the service starts at once: ask for the
     streams (``report`` is filled in place), read the GPS latency into
     ``decoder.gps_latency_s``, then :func:`keep_streams` until cancelled."""
-    # the latency first: a fix fused before it is known is fused at the wrong time
-    decoder.gps_latency_s = await gps_latency(link, family)
-    report["gps_latency_s"] = decoder.gps_latency_s
-    log.info("GPS latency %.3f s", decoder.gps_latency_s)
-    report.update(await request_streams(link, family))
+    # both at once: an autopilot without some of the latency parameters makes
+    # their lookup wait ``tries * timeout`` wall seconds (20 sim s at 10x),
+    # and streams asked for only after it left the filter on ArduPilot's 1 Hz
+    # port defaults that long (a strict stub world: yaw rejected 140 times,
+    # 4 position resets, a kidney mapped at 1.7 m mean error). Fixes fused
+    # before the latency is known are stamped as if it were 0.
+    async def latency():
+        decoder.gps_latency_s = await gps_latency(link, family)
+        report["gps_latency_s"] = decoder.gps_latency_s
+        log.info("GPS latency %.3f s", decoder.gps_latency_s)
+
+    lat = asyncio.ensure_future(latency())
+    try:
+        report.update(await request_streams(link, family))
+        await lat
+    finally:
+        lat.cancel()
     await keep_streams(link, family, decoder.rates, report)

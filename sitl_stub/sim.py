@@ -252,8 +252,13 @@ class Simulator(EndpointHost):
         buf = self.pack(msg)
         mid = msg.get_msgId()
         for lk in links:
+            # a link's message intervals rate only the periodic streams: what
+            # an event sends (MISSION_CURRENT on a change of item, STATUSTEXT,
+            # MISSION_ITEM_REACHED) goes at once, as ArduPilot's send_message
+            # does (strict, MISSION_CURRENT's 1 Hz default held every
+            # set-current of the service 3-4 sim s at 10x)
             slowed = stream and self.slow_streams_while_receiving
-            if (lk.intervals or (slowed and lk.uploads)) and not lk.wants(mid, self.t, slowed):
+            if stream and (lk.intervals or (slowed and lk.uploads)) and not lk.wants(mid, self.t, slowed):
                 continue
             lk.queue(buf, stream)
 
