@@ -469,3 +469,35 @@ def test_streams_that_do_not_arrive_are_asked_again():
             peer.close()
 
     asyncio.run(main())
+
+
+def test_streams_are_asked_for_while_the_gps_latency_is_still_being_read():
+    """An autopilot without the latency parameters (no SIM_GPS1_LAG_MS, no
+    GPS1_DELAY_MS) keeps their lookup waiting ``tries * timeout`` wall
+    seconds; the streams must not wait with it (20 sim s of ArduPilot's 1 Hz
+    defaults at 10x put a strict stub world's estimator out)."""
+    from service.streams import MSG_IDS, prepare_telemetry
+    from service.telemetry import TelemetryDecoder
+
+    async def main():
+        peer = CommandAutopilot(free_port(), autopilot=3, max_hz=40.0)
+        peer.params = {}
+        link = await _linked(peer)
+        decoder = TelemetryDecoder()
+        report: dict = {}
+        task = asyncio.create_task(prepare_telemetry(link, "ardupilot", decoder, report))
+        try:
+            end = time.monotonic() + WAIT_S
+            while MSG_IDS["ATTITUDE"] not in peer.intervals and time.monotonic() < end:
+                await asyncio.sleep(0.02)
+            assert MSG_IDS["ATTITUDE"] in peer.intervals, "no stream asked for"
+            assert "gps_latency_s" not in report, "the streams waited for the latency lookup"
+            while "gps_latency_s" not in report and time.monotonic() < end:
+                await asyncio.sleep(0.05)
+            assert report["gps_latency_s"] == 0.0
+        finally:
+            task.cancel()
+            await link.close()
+            peer.close()
+
+    asyncio.run(main())

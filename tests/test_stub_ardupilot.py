@@ -195,3 +195,40 @@ def test_strict_a_link_receiving_a_mission_gets_its_streams_at_10_hz_as_arduplan
     assert 8.0 <= during_a["ATTITUDE"] <= 11.0, during_a
     assert during_b["ATTITUDE"] >= 20.0, during_b
     assert after["ATTITUDE"] >= 20.0, after
+
+
+def test_strict_mission_current_follows_a_set_current_at_once_whatever_its_stream_rate():
+    # ArduPlane answers DO_SET_MISSION_CURRENT with MISSION_CURRENT at once
+    # (docs/ardupilot-vs-stub.md), while its stream of MISSION_CURRENT runs at
+    # the port's 1 Hz default. Rated like a stream, the answer waited for the
+    # next tick, and every set-current of the service took 3-4 sim s at 10x.
+    with running(world("calm"), speedup=5, ardupilot_strict=True) as sim:
+        m = _link(sim)
+        try:
+            m.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                    M.MAVLINK_MSG_ID_ATTITUDE, 40000, 0, 0, 0, 0, 0)   # the clock to read
+            seen, res = _upload(m, _items(sim) + [(M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 0, 0,
+                                                    sim.world.origin[0] - 0.003, sim.world.origin[1], 80.0)])
+            assert res == M.MAV_MISSION_ACCEPTED
+            lags = []
+            for seq in (3, 2, 3):
+                att = None
+                while att is None:
+                    msg = m.recv_match(type="ATTITUDE", blocking=True, timeout=5)
+                    att = msg.time_boot_ms / 1000.0 if msg is not None else None
+                m.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MISSION_CURRENT, 0, seq, 0, 0, 0, 0, 0, 0)
+                t = None
+                end = time.monotonic() + 10
+                while time.monotonic() < end:
+                    msg = m.recv_match(type=["MISSION_CURRENT", "ATTITUDE"], blocking=True, timeout=2)
+                    if msg is None:
+                        continue
+                    if msg.get_type() == "ATTITUDE":
+                        t = msg.time_boot_ms / 1000.0
+                    elif msg.seq == seq:
+                        break
+                lags.append((t or att) - att)
+        finally:
+            m.close()
+    # within a few ATTITUDE periods of the command, not the 1 Hz stream's next tick
+    assert max(lags) < 0.5, lags
