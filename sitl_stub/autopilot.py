@@ -49,7 +49,7 @@ M = mavlink
 FORCE_DISARM_MAGIC = 21196
 
 # ArduPlane as measured (bench/ardupilot_vs_stub.py, docs/ardupilot-vs-stub.md); the
-# ``strict`` ones only with ``ardupilot_strict`` until the service copes with them.
+# ``strict`` ones with ``ardupilot_strict`` (the default; off: the lenient stub).
 #: strict: arming is refused this long after boot (sim s; measured 25.0-26.0 s: EKF, GPS, home)
 ARM_DELAY_S = 25.0
 ARM_REFUSAL_TEXT = "Arm: AHRS: waiting for home"

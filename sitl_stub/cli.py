@@ -45,7 +45,7 @@ def extend_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ardupilot-strict", action="store_true",
                    help="ArduPlane's measured behaviours: 1 Hz streams until requested, RAW_IMU/SCALED_IMU2, "
                         "GPS lag, arming refused 25 s after boot, RTL at the mission's end (default: the "
-                        "world's [autopilot] ardupilot_strict, false unless set)")
+                        "world's [autopilot] ardupilot_strict, true unless set)")
     p.add_argument("--lenient", action="store_true",
                    help="not those, whatever the world says: every stream at the world's rates from the "
                         "start, no GPS lag, no arming delay, no RTL at the mission's end")

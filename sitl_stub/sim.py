@@ -85,8 +85,7 @@ class Simulator(EndpointHost):
     ``armed``: the vehicle starts airborne and armed (default) or disarmed;
     ``plain_mission_requests``: ask for upload items with MISSION_REQUEST as ArduPilot does
     (default; False: MISSION_REQUEST_INT to clients that send MISSION_ITEM_INT);
-    ``ardupilot_strict``: ArduPlane's measured behaviours that today's service does not cope
-    with yet (1 Hz streams until requested, RAW_IMU/SCALED_IMU2, GPS lag, arming delay, RTL at
+    ``ardupilot_strict``: ArduPlane's measured behaviours (1 Hz streams until requested, RAW_IMU/SCALED_IMU2, GPS lag, arming delay, RTL at
     the end of the mission, ...; docs/ardupilot-vs-stub.md); None: the world's
     ``[autopilot] ardupilot_strict``.
     """
@@ -109,9 +108,7 @@ class Simulator(EndpointHost):
         self.truth: list[tuple] = []
         self.faults = FaultState(world.faults)
         strict = world.ardupilot_strict if ardupilot_strict is None else bool(ardupilot_strict)
-        #: streams slowed on a link while it receives a mission (strict: what
-        #: guidance does not cope with yet; the world suite's seeds 1, 6 and
-        #: 14 went inside the margin with it on by default)
+        #: streams slowed on a link while it receives a mission (strict)
         self.slow_streams_while_receiving = strict
         self.ap = Autopilot(world, self.rng, broadcast=self._broadcast, armed=armed,
                             plain_requests=plain_mission_requests, strict=strict)

@@ -172,9 +172,9 @@ class World:
     faults: Faults
     seed: int = 1
     source: str = "<world>"
-    #: ``[autopilot] ardupilot_strict``: behave as the measured ArduPlane also where the
-    #: service was not measured to cope (docs/ardupilot-vs-stub.md)
-    ardupilot_strict: bool = False
+    #: ``[autopilot] ardupilot_strict``: behave as the measured ArduPlane (the default;
+    #: false: the lenient stub of docs/ardupilot-vs-stub.md)
+    ardupilot_strict: bool = True
 
 
 def default_world_path() -> Path:
@@ -449,7 +449,7 @@ def parse_world(doc: dict, source: str = "<world>") -> World:
     faults = _faults(ctx, _table(ctx, doc, "faults", "faults"))
     ap = _table(ctx, doc, "autopilot", "autopilot")
     _check_keys(ctx, ap, {"ardupilot_strict"}, "autopilot")
-    strict = ap.get("ardupilot_strict", False)
+    strict = ap.get("ardupilot_strict", True)
     if not isinstance(strict, bool):
         ctx.fail("autopilot.ardupilot_strict", f"must be true or false, got {strict!r}")
     return World(name=name, origin=origin, vehicle=vehicle, wind=wind,
