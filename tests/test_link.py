@@ -501,3 +501,44 @@ def test_streams_are_asked_for_while_the_gps_latency_is_still_being_read():
             peer.close()
 
     asyncio.run(main())
+
+
+def test_the_link_keeps_what_it_decodes_as_a_tlog_that_replay_reads(tmp_path):
+    from service.replay import read_log
+    from stub_helpers import running, world
+
+    path = tmp_path / "serve.tlog"
+
+    async def main(port):
+        link = MavLink(f"tcp:127.0.0.1:{port}", with_mavsdk=False, tlog=str(path))
+        await link.start()
+        try:
+            await link.wait_heartbeat(WAIT_S)
+            end = time.monotonic() + WAIT_S
+            while link.stats.messages < 200 and time.monotonic() < end:
+                await asyncio.sleep(0.05)
+        finally:
+            await link.close()
+        return link.stats.messages
+
+    with running(world("calm"), speedup=10, ardupilot_strict=False) as sim:
+        n = asyncio.run(main(sim.ports[0]))
+    types = set()
+    rep = read_log(path, lambda m: types.add(m.get_type()))
+    assert n >= 200 and rep.messages == n, (n, rep)
+    assert {"HEARTBEAT", "ATTITUDE", "GPS_RAW_INT"} <= types, types
+
+
+def test_an_unwritable_tlog_is_a_cli_error(tmp_path):
+    from stub_helpers import running, world
+
+    async def main(port):
+        link = MavLink(f"tcp:127.0.0.1:{port}", with_mavsdk=False, tlog=str(tmp_path / "no" / "such.tlog"))
+        try:
+            with pytest.raises(CliError, match="telemetry log"):
+                await link.start()
+        finally:
+            await link.close()
+
+    with running(world("calm"), speedup=10, ardupilot_strict=False) as sim:
+        asyncio.run(main(sim.ports[0]))
