@@ -228,15 +228,19 @@ class MavLink:
         """
         self._loop = asyncio.get_running_loop()
         self._wakeup = asyncio.Event()
-        try:
-            self._conn = await self._loop.run_in_executor(None, self._open)
-        except (OSError, ValueError) as exc:
-            raise CliError(f"cannot open MAVLink link {self.url!r}: {exc}") from None
         if self.tlog_path:
+            # before the transport: a log that cannot be written leaves nothing open
             try:
                 self._tlog = open(self.tlog_path, "ab")
             except OSError as exc:
                 raise CliError(f"cannot write the telemetry log {self.tlog_path!r}: {exc.strerror or exc}") from None
+        try:
+            self._conn = await self._loop.run_in_executor(None, self._open)
+        except (OSError, ValueError) as exc:
+            if self._tlog is not None:
+                self._tlog.close()
+                self._tlog = None
+            raise CliError(f"cannot open MAVLink link {self.url!r}: {exc}") from None
         if self._with_mavsdk:
             await self._start_mavsdk()
         self._thread = threading.Thread(target=self._reader, name="mavlink-reader", daemon=True)
