@@ -52,6 +52,7 @@ from service.guidance import (CommandAction, EventAction, Guidance, GuidanceConf
 from service.link import MavLink, check_url
 from service.missions import AUTOPILOT_ERRORS, MissionClient, from_mavsdk, items_equal, mode_name, route_from_items, to_mavsdk
 from service.pipeline import Pipeline
+from service.signing import SigningKeyError, read_signing_key
 from service.planning.mission import do_jump, loiter_unlim
 from service.streams import prepare_telemetry, request_streams
 from service.telemetry import TelemetryDecoder
@@ -149,6 +150,8 @@ class ServiceConfig:
     max_sim_time: float = 0.0          # s, 0 = no limit
     queue_size: int = 20000
     tlog: str | None = None            # append every inbound MAVLink message to this .tlog
+    signing_key: str | None = None     # MAVLink 2 signing key file: sign every frame sent
+    setup_signing: bool = False        # install that key on the autopilot (SETUP_SIGNING) at connect
 
 
 #: serve's own flags: (flag, ServiceConfig field, help); type and default come from the field
@@ -176,6 +179,12 @@ def extend_parser(p) -> None:
     p.add_argument("--tlog", metavar="FILE", default=None,
                    help="append every MAVLink message the service receives to FILE (a .tlog that "
                         "`splinegon replay` reads)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key (64 hex digits or a passphrase): sign every frame sent, "
+                        "MAVSDK's mission protocol and commands included")
+    p.add_argument("--setup-signing", action="store_true",
+                   help="install --signing-key on the autopilot with SETUP_SIGNING once connected "
+                        "(ArduPilot stores it and then refuses unsigned writes)")
 
 
 def config_from_args(args) -> ServiceConfig:
@@ -185,7 +194,9 @@ def config_from_args(args) -> ServiceConfig:
     return ServiceConfig(
         mavlink=args.mavlink, plan=args.plan, zenoh_config=args.zenoh_config,
         zenoh_connect=list(args.zenoh_connect or []), zenoh_listen=list(args.zenoh_listen or []),
-        vehicle=args.vehicle, state_dir=args.state_dir, tlog=getattr(args, "tlog", None), **own)
+        vehicle=args.vehicle, state_dir=args.state_dir, tlog=getattr(args, "tlog", None),
+        signing_key=getattr(args, "signing_key", None), setup_signing=bool(getattr(args, "setup_signing", False)),
+        **own)
 
 
 def main(args) -> int:
@@ -215,7 +226,8 @@ class Service:
         self.counts = {"obstacles_found": 0, "boundaries_closed": 0, "replans": 0, "uploads": 0,
                        "upload_errors": 0, "no_safe_path": 0, "link_lost": 0, "link_back": 0,
                        "mission_reuploads": 0, "telemetry_errors": 0, "maps_published": 0,
-                       "fence_uploads": 0, "fence_errors": 0, "upload_refused": 0, "set_current_resent": 0}
+                       "fence_uploads": 0, "fence_errors": 0, "upload_refused": 0, "set_current_resent": 0,
+                       "link_refused": 0}
         self.latencies: list[float] = []
         self.errors: list[str] = []
         self.events_log: list[dict] = []
@@ -296,6 +308,14 @@ class Service:
     def prepare(self) -> None:
         """Check the link URL, the plan, the zenoh config, the state dir; CliError on a bad one."""
         check_url(self.cfg.mavlink)
+        self._signing_key = None
+        if self.cfg.signing_key:
+            try:
+                self._signing_key = read_signing_key(self.cfg.signing_key)
+            except SigningKeyError as exc:
+                raise CliError(f"--signing-key: {exc}") from None
+        elif self.cfg.setup_signing:
+            raise CliError("--setup-signing needs --signing-key FILE")
         if self.cfg.plan:
             self.route_ll, alt = _read_route_from_plan(self.cfg.plan)
             self.route_alt = alt
@@ -384,7 +404,8 @@ class Service:
                                             initializer=planner_worker.init, initargs=(os.getpid(),))
         warm = loop.run_in_executor(self._pool, planner_worker.warm_up)
         self.link = MavLink(self.cfg.mavlink, heartbeat_timeout=self.cfg.link_timeout,
-                            queue_size=self.cfg.queue_size, on_event=on_link_event, tlog=self.cfg.tlog)
+                            queue_size=self.cfg.queue_size, on_event=on_link_event, tlog=self.cfg.tlog,
+                            signing_key=self._signing_key)
         self._tasks: set = set()
         try:
             await self.link.start()
@@ -394,6 +415,10 @@ class Service:
             except TimeoutError as exc:
                 raise CliError(str(exc)) from None
             self.client = MissionClient(system, info)
+            if self.cfg.setup_signing:
+                ok = await self.link.setup_signing()
+                self._event({"kind": "signing_setup", "ok": ok,
+                             **({} if ok else {"reason": "no frame signed with the key came back"})})
             log.info("autopilot family %s, vehicle type %d", info.family, info.vehicle_type)
             if self.restored:
                 self._publish_map(force=True)
@@ -406,7 +431,8 @@ class Service:
                     await get_airborne(self.link, self.client, self.route_alt, event=self._event,
                                        intake=lambda: self._intake(self.link.drain(DRAIN_BATCH)))
                 except BringupError as exc:
-                    raise CliError(str(exc)) from None
+                    why = self.link.signing_problem()
+                    raise CliError(f"{exc}" + (f" ({why})" if why else "")) from None
             self._fences_wanted = asyncio.Event()
             # one transfer at a time on the link: autopilots (and the stub) run one
             # mission-protocol transfer per link, a second one breaks the first
@@ -534,6 +560,17 @@ class Service:
         if text and self.link is not None:
             self.link.statustext(text, severity)
         log.info("event %s", ev)
+
+    def _write_failed(self, op: str, exc) -> None:
+        """A write to the autopilot failed (the old state stays): logged, and
+        if the autopilot's signatures point at signing as the cause, a
+        ``link_refused`` event that says so (the service runs on)."""
+        self._error(f"{op} failed: {exc}")
+        why = self.link.signing_problem() if self.link is not None else None
+        if why is not None:
+            self.counts["link_refused"] += 1
+            self._event({"kind": "link_refused", "op": op, "reason": why,
+                         "error": str(exc).split("; params:")[0]})
 
     def _error(self, text: str) -> None:
         # MAVSDK errors append every parameter of the failed call: keep the reason
@@ -687,7 +724,7 @@ class Service:
             ok = True
         except AUTOPILOT_ERRORS as exc:  # the old mission stays
             self.counts["upload_errors"] += 1
-            self._error(f"mission upload failed: {exc}")
+            self._write_failed("mission upload", exc)
         obs = self.observation()
         if ok:
             self.timings["upload"].append((time.monotonic() - wall0, obs.t - obs0.t))
@@ -770,7 +807,7 @@ class Service:
                 if self.counts["uploads"] == upload + 1:
                     await self.client.set_current(seq)
         except AUTOPILOT_ERRORS as exc:
-            self._error(f"set current item {seq} failed: {exc}")
+            self._write_failed(f"set current item {seq}", exc)
 
     def _trace(self, mission, obs0, obs) -> None:
         """One JSON line per uploaded mission (ENU m: the pose when it was sent
@@ -798,7 +835,7 @@ class Service:
             if name == "rtl":
                 await self.client.action.return_to_launch()
         except AUTOPILOT_ERRORS as exc:
-            self._error(f"command {name} failed: {exc}")
+            self._write_failed(f"command {name}", exc)
 
     def _map_obstacles(self) -> list:
         """The map as guidance sees it (MapObstacle), rings cached per splinegon."""
@@ -890,7 +927,7 @@ class Service:
                     self._fence_busy_s = max(FENCE_BUSY_MIN_S, self.t - t0)
         except AUTOPILOT_ERRORS as exc:  # the old fence stays
             self.counts["fence_errors"] += 1
-            self._error(f"geofence upload failed: {exc}")
+            self._write_failed("geofence upload", exc)
             return
         self.counts["fence_uploads"] += 1
         self.counts["fence_polygons"] = len(rings)
@@ -907,7 +944,7 @@ class Service:
             if self.last_items:
                 await self.client.set_current(self.mission_first)
         except AUTOPILOT_ERRORS as exc:  # ActionError: refused, asked again
-            self._error(f"cannot start the mission: {exc}")
+            self._write_failed("start of the mission", exc)
             await asyncio.sleep(0.5)
             return False
         self._event({"kind": "mission_started"}, "splinegon: mission started", MAV_SEVERITY_NOTICE)
@@ -937,7 +974,7 @@ class Service:
                 finally:
                     self._transfer_done()
         except AUTOPILOT_ERRORS as exc:  # planned anew
-            self._error(f"mission re-check failed: {exc}")
+            self._write_failed("mission re-check", exc)
             self.guidance.invalidate("link_back")
             return
         ours = from_mavsdk(to_mavsdk(self.last_items))

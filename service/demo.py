@@ -64,6 +64,9 @@ def extend_parser(p) -> None:
     p.add_argument("--no-live", action="store_true", help="plain progress lines instead of a live display")
     p.add_argument("--tlog", action="store_true",
                    help="keep what the service receives as OUT/serve.tlog (for `splinegon replay`)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key (64 hex digits or a passphrase): the stub requires it on every "
+                        "write and the service signs every frame with it")
     p.add_argument("--stub-thread", action="store_true",
                    help="run the stub in a thread of this process instead of a child process")
     p.add_argument("--link-cut", type=float, nargs=2, metavar=("START", "DURATION"), default=None,
@@ -99,14 +102,16 @@ class StubProcess:
     ``truth`` (rows t, x, y, heading from truth.csv), ``stop()``, ``is_running()``.
     """
 
-    def __init__(self, world_path: str, speedup: float, endpoints, truth_path: str, link_cut=None):
+    def __init__(self, world_path: str, speedup: float, endpoints, truth_path: str, link_cut=None,
+                 signing_key: bytes | None = None):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         self._t = ctx.Value("d", 0.0)
         self._parent, child = ctx.Pipe()
         self._proc = ctx.Process(target=_stub_child, name="sitl-stub",
-                                 args=(world_path, speedup, list(endpoints), truth_path, link_cut, child, self._t),
+                                 args=(world_path, speedup, list(endpoints), truth_path, link_cut, child, self._t,
+                                       signing_key),
                                  daemon=True)
         self.truth_path = truth_path
         self.stats: dict = {}
@@ -161,7 +166,8 @@ def _read_truth(path) -> list:
     return rows
 
 
-def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval):  # pragma: no cover - child
+def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval,
+                signing_key=None):  # pragma: no cover - child
     import threading
 
     from service.cli import GIL_SWITCH_S
@@ -172,7 +178,8 @@ def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval
         world = _load_world(world_path)
         if link_cut:
             world = _with_link_cut(world, *link_cut)
-        sim = Simulator(world, speedup=speedup, endpoints=endpoints, truth_path=truth_path).start()
+        sim = Simulator(world, speedup=speedup, endpoints=endpoints, truth_path=truth_path,
+                        signing_key=signing_key).start()
     except BaseException as exc:  # noqa: BLE001 - reported to the parent
         conn.send(("error", str(exc)))
         return
@@ -211,7 +218,8 @@ def _service_config(world, args, port, router_ep, state_dir, speedup):
         # heartbeats come at 1 Hz sim: 3 sim seconds of silence, but never under
         # 0.5 s wall, which a busy 2-core machine can stall for
         link_timeout=max(0.5, 3.0 / speedup),
-        tlog=str(Path(state_dir).parent / "serve.tlog") if getattr(args, "tlog", False) else None)
+        tlog=str(Path(state_dir).parent / "serve.tlog") if getattr(args, "tlog", False) else None,
+        signing_key=getattr(args, "signing_key", None))
 
 
 async def run_demo(args) -> dict:
@@ -226,6 +234,13 @@ async def run_demo(args) -> dict:
     speedup = float(args.speedup) if args.speedup else DEFAULT_SPEEDUP
     if not speedup > 0:
         raise CliError(f"--speedup must be > 0, got {args.speedup}")
+    key = None
+    if getattr(args, "signing_key", None):
+        from service.signing import SigningKeyError, read_signing_key
+        try:
+            key = read_signing_key(args.signing_key)
+        except SigningKeyError as exc:
+            raise CliError(f"--signing-key: {exc}") from None
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -242,14 +257,14 @@ async def run_demo(args) -> dict:
         if args.stub_thread:
             try:
                 sim = Simulator(world, speedup=speedup, endpoints=endpoints,
-                                truth_path=str(out / "truth.csv"), keep_truth=True).start()
+                                truth_path=str(out / "truth.csv"), keep_truth=True, signing_key=key).start()
             except OSError as exc:
                 raise CliError(f"cannot start the SITL stub: {exc}") from None
         else:
             from sitl_stub.world import default_world_path
 
             sim = StubProcess(str(args.world or default_world_path()), speedup, endpoints,
-                              str(out / "truth.csv"), link_cut=args.link_cut).start()
+                              str(out / "truth.csv"), link_cut=args.link_cut, signing_key=key).start()
         cfg = _service_config(world, args, sim.ports[0], _connect_ep(args.zenoh_listen), state_dir, speedup)
         progress = _Progress(world, sim, live=not args.no_live)
         svc = Service(cfg)

@@ -17,6 +17,15 @@ that are never dropped.
 
 Every byte that crosses the link passes through this module: :meth:`MavLink._on_bytes`
 (in), :meth:`MavLink._write` (out).
+
+Signing (``signing_key``, ``serve --signing-key``): every frame that goes out
+is MAVLink 2 signed by one :class:`service.signing.Signer` on one rising
+timestamp: pymavlink's own sends by pymavlink from the signer's state, and
+MAVSDK's frames in :meth:`MavLink._write`, re-framed with the signature
+(sequence, system and component kept). Inbound frames are checked against
+the key and counted (:class:`LinkStats` ``signatures_good``/``signatures_bad``,
+``signed_in``) but all are accepted: the autopilot is the one that refuses,
+and :meth:`MavLink.signing_problem` reads from those counts why it would.
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ from service.conventions import (MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_INVA
                                  MAV_SEVERITY_INFO, MAV_STATE_ACTIVE, MAV_TYPE_GCS,
                                  use_mavlink2)
 from service.errors import CliError
+from service.signing import MAVLINK_IFLAG_SIGNED, Signer
 
 __all__ = ["MavLink", "LinkStats", "AutopilotInfo", "open_transport", "check_url",
            "TELEMETRY_TYPES", "MAV_AUTOPILOT_ARDUPILOTMEGA", "MAV_AUTOPILOT_PX4"]
@@ -61,6 +71,9 @@ READ_CHUNK = 65536
 #: default bound of the telemetry queue (messages); at 25x real time the stub
 #: sends ~4000 messages per wall second, so this holds ~5 s of falling behind
 DEFAULT_QUEUE = 20000
+#: wall s that setup_signing waits for a frame signed with the key, and between two SETUP_SIGNINGs
+SETUP_SIGNING_TIMEOUT_S = 10.0
+SETUP_SIGNING_RESEND_S = 1.0
 #: reconnect backoff for stream transports, s wall
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 5.0
@@ -78,6 +91,13 @@ class LinkStats:
     reconnects: int = 0
     link_lost: int = 0
     transport_errors: int = 0
+    #: inbound frames that carried a signature; of those checked against our
+    #: key, how many verified and how many did not (wrong key, stale timestamp)
+    signed_in: int = 0
+    signatures_good: int = 0
+    signatures_bad: int = 0
+    #: outbound frames signed
+    signed_out: int = 0
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -183,8 +203,11 @@ class MavLink:
                  queue_size: int = DEFAULT_QUEUE, with_mavsdk: bool = True,
                  on_event: Callable[[str, dict], None] | None = None,
                  source_system: int = SOURCE_SYSTEM, source_component: int = SOURCE_COMPONENT,
-                 tlog: str | None = None):
+                 tlog: str | None = None, signing_key: bytes | None = None):
         self.url = check_url(url)
+        #: signs every outgoing frame (None: nothing is signed)
+        self.signer = Signer(signing_key) if signing_key is not None else None
+        self._rx_parser = self.signer.parser() if self.signer is not None else None
         #: path of a .tlog that every decoded inbound message is appended to
         #: (8-byte big-endian wall microseconds, then the packet: what
         #: ``splinegon replay`` reads), or None
@@ -247,7 +270,10 @@ class MavLink:
         self._thread.start()
 
     def _open(self):
-        return open_transport(self.url, self.source_system, self.source_component)
+        conn = open_transport(self.url, self.source_system, self.source_component)
+        if self.signer is not None:
+            self.signer.install(conn.mav)
+        return conn
 
     async def _start_mavsdk(self) -> None:
         from mavsdk import logging as mlog
@@ -379,6 +405,7 @@ class MavLink:
             if src_component is not None:
                 mav.srcComponent = int(src_component)
             try:
+                self._pre_send()
                 getattr(mav, name + "_send")(*args)
                 return True
             except OSError as exc:
@@ -398,6 +425,7 @@ class MavLink:
             if conn is None:
                 return
             try:
+                self._pre_send()
                 conn.mav.statustext_send(severity, data)
                 self.stats.bytes_out += 60
             except OSError as exc:
@@ -409,22 +437,80 @@ class MavLink:
         with self._write_lock:
             if self._conn is not None:
                 try:
+                    self._pre_send()
                     self._conn.mav.heartbeat_send(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
                 except OSError:
                     self.stats.transport_errors += 1
 
+    def _pre_send(self) -> None:
+        """Before a pymavlink send (write lock held): its signature's timestamp current."""
+        if self.signer is not None:
+            self.signer.bump()
+            self.stats.signed_out += 1
+
     def _write(self, buf: bytes) -> None:
-        """Outbound bytes (MAVSDK's and ours) through pymavlink's transport."""
+        """Outbound bytes (MAVSDK's) through pymavlink's transport, signed with a key."""
         with self._write_lock:
             conn = self._conn
             if conn is None:
                 return
+            if self.signer is not None:
+                n0 = self.signer.frames_signed
+                buf = self.signer.sign_stream(buf)
+                self.stats.signed_out += self.signer.frames_signed - n0
+                if not buf:
+                    return
             try:
                 conn.write(buf)
                 self.stats.bytes_out += len(buf)
             except OSError as exc:
                 self.stats.transport_errors += 1
                 log.debug("write failed: %s", exc)
+
+    async def setup_signing(self, timeout: float = SETUP_SIGNING_TIMEOUT_S) -> bool:
+        """Install our key on the autopilot: SETUP_SIGNING (itself signed) with
+        our current timestamp, sent every SETUP_SIGNING_RESEND_S until a frame
+        of the autopilot verifies with the key (ArduPilot signs on every port
+        at once once it has a key, and sends no acknowledgement); False after
+        ``timeout`` s wall. ArduPilot keeps the key in its storage
+        (survives a reboot) and from then on refuses unsigned and wrongly
+        signed frames except RADIO_STATUS, and anything on its SERIAL0 (the
+        USB port, taken as secure)."""
+        if self.signer is None:
+            raise ValueError("setup_signing needs a signing key")
+        end = time.monotonic() + timeout
+        good0 = self.stats.signatures_good
+        while True:
+            sysid, compid = self.target()
+            with self._write_lock:
+                ts = self.signer.state.timestamp
+            self.send("setup_signing", sysid, compid, self.signer.key, ts)
+            resend = time.monotonic() + SETUP_SIGNING_RESEND_S
+            while time.monotonic() < min(resend, end):
+                if self.stats.signatures_good > good0:
+                    log.info("signing key installed on %d/%d", sysid, compid)
+                    return True
+                await asyncio.sleep(0.02)
+            if time.monotonic() >= end:
+                log.warning("SETUP_SIGNING: no frame signed with our key came back from %d/%d within %.0f s",
+                            sysid, compid, timeout)
+                return False
+
+    def signing_problem(self) -> str | None:
+        """Why the autopilot would refuse our writes because of signing, judged
+        from the signatures on its own frames (an autopilot that checks
+        signatures signs what it sends: ArduPilot, PX4 and the stub do); None
+        when nothing points at signing."""
+        st = self.stats
+        if self.signer is None:
+            if st.signed_in:
+                return ("the autopilot signs its frames (MAVLink 2 signing) and this link has no "
+                        "--signing-key: it refuses unsigned writes")
+            return None
+        if st.signatures_bad and not st.signatures_good:
+            return ("the autopilot's frames do not verify with --signing-key: it signs with another "
+                    "key and refuses ours")
+        return None
 
     # -- the reader thread --------------------------------------------------------
 
@@ -501,8 +587,9 @@ class MavLink:
         conn = self._conn
         if conn is None:
             return
+        parser = self._rx_parser if self._rx_parser is not None else conn.mav
         try:
-            msgs = conn.mav.parse_buffer(data) or []
+            msgs = parser.parse_buffer(data) or []
         except Exception as exc:  # noqa: BLE001 - a decoder bug must not kill the link
             self.stats.bad_frames += 1
             log.debug("undecodable bytes: %s", exc)
@@ -517,6 +604,8 @@ class MavLink:
                 self.stats.bad_frames += 1
                 continue
             self.stats.messages += 1
+            if m.get_header().incompat_flags & MAVLINK_IFLAG_SIGNED:  # carries one, good or not
+                self.stats.signed_in += 1
             if tlog is not None:
                 tlog.write(stamp + m.get_msgbuf())
             watchers = self._watchers.get(mtype)
@@ -539,6 +628,12 @@ class MavLink:
                 self.mission_reached.append(int(m.seq))
             elif mtype == "STATUSTEXT":
                 self.statustexts.append(m.text)
+        if self.signer is not None:
+            rx = self.signer.rx
+            self.stats.signatures_good = rx.goodsig_count
+            self.stats.signatures_bad = rx.badsig_count
+            with self._write_lock:
+                self.signer.follow()
         if queued and not self._wakeup_pending and self._loop is not None:
             self._wakeup_pending = True
             try:

@@ -121,8 +121,8 @@ def main(args) -> int:
     if getattr(args, "signing_key", None):
         try:
             key = read_signing_key(args.signing_key)
-        except OSError as exc:
-            raise StubArgumentError(f"--signing-key: cannot read {args.signing_key}: {exc.strerror or exc}") from None
+        except ValueError as exc:   # SigningKeyError: names the file and the problem
+            raise StubArgumentError(f"--signing-key: {exc}") from None
 
     if args.attach:
         from sitl_stub.proxy import Proxy

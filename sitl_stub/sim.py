@@ -20,21 +20,21 @@ autopilot's boot; ``speedup`` is sim seconds per wall second (``0`` or
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import logging
 import math
 import threading
 import time
-from pathlib import Path
-
 import numpy as np
 
 from sitl_stub.autopilot import Autopilot
 from sitl_stub.endpoints import EndpointHost, open_endpoint, parse_url
 from sitl_stub.faults import FaultState
 from sitl_stub.world import World
+# the one reader of a key file, shared with the service (pure: hashlib and the dialect)
+from service.signing import SIGNING_EPOCH, read_signing_key, signature_valid, signing_timestamp
 
-__all__ = ["Simulator", "DEFAULT_ENDPOINTS", "read_signing_key", "WRITE_MESSAGES"]
+__all__ = ["Simulator", "DEFAULT_ENDPOINTS", "read_signing_key", "WRITE_MESSAGES", "UNSIGNED_READS",
+           "SIGNING_EPOCH"]
 
 log = logging.getLogger(__name__)
 
@@ -49,28 +49,27 @@ TRUTH_RATE_HZ = 10.0
 #: message rates (Hz, sim time) not set by the world file
 RATES = {"heartbeat": 1.0, "sys_status": 1.0, "system_time": 1.0, "mission_current": 1.0,
          "global_position": 10.0, "vfr_hud": 4.0, "home": 0.2, "ext_sys_state": 1.0}
-#: with signing on, these are refused unless signed (commands and every write)
-WRITE_MESSAGES = {"COMMAND_LONG", "COMMAND_INT", "SET_MODE", "MISSION_COUNT", "MISSION_ITEM",
-                  "MISSION_ITEM_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
-                  "MISSION_WRITE_PARTIAL_LIST", "PARAM_SET", "SET_POSITION_TARGET_GLOBAL_INT",
-                  "SET_POSITION_TARGET_LOCAL_NED", "SETUP_SIGNING"}
-#: MAVLink 2 signing timestamps count 10 us units from 2015-01-01
-SIGNING_EPOCH = 1420070400
-
-
-def read_signing_key(path) -> bytes:
-    """32-byte MAVLink 2 secret key from a file: 64 hex digits, or a passphrase (SHA-256 of it,
-    as MAVProxy's ``signing setup`` does)."""
-    text = Path(path).read_bytes().strip()
-    try:
-        s = text.decode()
-        if len(s) == 64:
-            return bytes.fromhex(s)
-    except (UnicodeDecodeError, ValueError):
-        pass
-    if len(text) == 32:
-        return text
-    return hashlib.sha256(text).digest()
+#: with signing on, the only messages taken unsigned or wrongly signed: a
+#: peer's heartbeat, RADIO_STATUS (radios do not sign; ArduPilot lets it
+#: through too) and reads (downloads, parameter reads, time sync). Everything
+#: else, known or not, is refused unless signed with the key (ArduPilot
+#: refuses even reads on every port but SERIAL0).
+UNSIGNED_READS = frozenset({"HEARTBEAT", "RADIO_STATUS", "RADIO", "MISSION_REQUEST_LIST", "MISSION_REQUEST",
+                            "MISSION_REQUEST_INT", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "TIMESYNC",
+                            "PING", "AUTOPILOT_VERSION_REQUEST"})
+#: the writes a ground station or MAVSDK sends (missions, fences and rally points
+#: by the mission protocol, its clear and set-current, commands: arming, modes,
+#: message intervals, takeoff; parameters, files, setpoints, RC, home, origin):
+#: none of them is in UNSIGNED_READS, so every one is refused unless signed
+WRITE_MESSAGES = frozenset({
+    "COMMAND_LONG", "COMMAND_INT", "COMMAND_CANCEL", "SET_MODE", "MISSION_COUNT", "MISSION_ITEM",
+    "MISSION_ITEM_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "MISSION_WRITE_PARTIAL_LIST",
+    "MISSION_ACK", "FENCE_POINT", "RALLY_POINT", "PARAM_SET", "PARAM_EXT_SET", "FILE_TRANSFER_PROTOCOL",
+    "SET_POSITION_TARGET_GLOBAL_INT", "SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET",
+    "SET_HOME_POSITION", "SET_GPS_GLOBAL_ORIGIN", "RC_CHANNELS_OVERRIDE", "MANUAL_CONTROL",
+    "REQUEST_DATA_STREAM", "SETUP_SIGNING", "LOG_ERASE", "GPS_INJECT_DATA", "GPS_RTCM_DATA",
+    "SET_ACTUATOR_CONTROL_TARGET"})
+assert not UNSIGNED_READS & WRITE_MESSAGES
 
 
 class Simulator(EndpointHost):
@@ -117,9 +116,13 @@ class Simulator(EndpointHost):
             sg.secret_key = signing_key
             sg.sign_outgoing = True
             sg.link_id = 0
-            sg.timestamp = int((time.time() - SIGNING_EPOCH) * 1e5)
+            sg.timestamp = signing_timestamp()
         self.endpoints = []
-        self.counters = {"bad_frames": 0, "rejected_unsigned": 0, "reboots": 0, "clock_slips": 0}
+        #: rejected_unsigned: frames refused for their signature (unsigned or wrongly signed);
+        #: signed_writes: writes taken, each signature checked again here; unsigned_writes_accepted:
+        #: writes taken whose signature does not verify with the key (0 unless the check is broken)
+        self.counters = {"bad_frames": 0, "rejected_unsigned": 0, "reboots": 0, "clock_slips": 0,
+                         "signed_writes": 0, "unsigned_writes_accepted": 0}
         self.wall_elapsed = 0.0
         self._loop = None
         self._thread = None
@@ -148,7 +151,14 @@ class Simulator(EndpointHost):
         return self.world.faults.for_endpoint(url)
 
     def pack(self, msg) -> bytes:
-        """Encode with the autopilot's sequence numbers (and signature)."""
+        """Encode with the autopilot's sequence numbers (and signature: its
+        timestamp kept at least at the wall clock, as the spec asks, so a
+        client's new-stream check never finds it more than a minute behind)."""
+        if self.signing_key is not None:
+            sg = self.ap.mav.signing
+            now = signing_timestamp()
+            if sg.timestamp < now:
+                sg.timestamp = now
         return msg.pack(self.ap.mav)
 
     def link_up(self) -> bool:
@@ -166,7 +176,12 @@ class Simulator(EndpointHost):
             self.ap.stats[name] += 1
 
     def handle(self, link, m) -> None:
-        """One good message from ``link``: to the autopilot."""
+        """One good message from ``link``: to the autopilot. With signing on,
+        a write's signature is checked once more, independently of pymavlink's
+        parser, for the count of writes taken unsigned (see :attr:`counters`)."""
+        if self.signing_key is not None and m.get_type() not in UNSIGNED_READS:
+            ok = signature_valid(bytes(m.get_msgbuf()), self.signing_key)
+            self.counters["signed_writes" if ok else "unsigned_writes_accepted"] += 1
         self.ap.handle(link, m)
 
     # -- public (links, ports, flush_all: EndpointHost) ----------------------
@@ -400,6 +415,7 @@ class Simulator(EndpointHost):
 
 
 def _allow_unsigned(mav, msg_id) -> bool:
+    """pymavlink's question for an unsigned or wrongly signed frame: take it?"""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
     cls = mavlink.mavlink_map.get(msg_id)
-    return cls is None or cls.msgname not in WRITE_MESSAGES
+    return cls is not None and cls.msgname in UNSIGNED_READS
