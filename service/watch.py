@@ -4,6 +4,9 @@ On start it asks for the latest map with ``get`` (the service's queryable
 answers it, so a late joiner sees the map at once), then prints each map
 update and each event as it arrives. Samples go through ``RingChannel``
 handlers: a slow terminal drops old updates, it never blocks zenoh.
+
+With ``--http [HOST:]PORT`` it serves a live map of every vehicle in a
+browser instead (:mod:`service.web.server`).
 """
 
 from __future__ import annotations
@@ -34,6 +37,9 @@ def extend_parser(p) -> None:
                    help="exit after this many seconds (0: no limit)")
     p.add_argument("--json", action="store_true", help="print each map as one JSON line")
     p.add_argument("--no-events", action="store_true", help="do not print events")
+    p.add_argument("--http", metavar="[HOST:]PORT", default=None,
+                   help="serve a live map of every vehicle (splinegon/*/...) on this address "
+                        "(default host 127.0.0.1) instead of printing; --vehicle and --count do not apply")
 
 
 def summarize(doc: dict) -> str:
@@ -75,6 +81,9 @@ def _get_latest(session, key: str):
 
 
 def main(args) -> int:
+    if getattr(args, "http", None):
+        from service.web.server import run
+        return run(args)
     import zenoh
 
     connect = args.zenoh_connect or ([] if args.zenoh_config else [DEFAULT_CONNECT])
