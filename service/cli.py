@@ -22,6 +22,7 @@ COMMANDS = {
     "serve": ("service.app", "run the service against a live autopilot"),
     "replay": ("service.replay", "estimate and map offline over a recorded .tlog"),
     "watch": ("service.watch", "subscribe to the zenoh map and print each update"),
+    "router": ("service.router", "run a zenoh router (the ground station's) from a zenoh config file"),
     "plot": ("service.plot", "draw a map.json (and a trajectory CSV)"),
 }
 
