@@ -36,6 +36,7 @@ from aiohttp import WSMsgType, web
 
 from service.bus import make_config, open_session
 from service.errors import CliError
+from service.watch import DEFAULT_CONNECT
 from service.web.hub import FLEET, KINDS, Client, Hub, Inbox, parse_key
 
 __all__ = ["parse_http", "WebWatcher", "make_app", "run", "STATIC", "DEFAULT_HOST"]
@@ -227,7 +228,7 @@ def make_app(watcher: WebWatcher) -> web.Application:
 
 async def _serve(args, host: str, port: int) -> int:
     loop = asyncio.get_running_loop()
-    connect = args.zenoh_connect or ([] if args.zenoh_config else [_default_connect()])
+    connect = args.zenoh_connect or ([] if args.zenoh_config else [DEFAULT_CONNECT])
     watcher = WebWatcher(make_config(args.zenoh_config, connect=connect), loop)
     runner = web.AppRunner(make_app(watcher), access_log=None)
     await runner.setup()
@@ -256,11 +257,6 @@ async def _serve(args, host: str, port: int) -> int:
         await runner.cleanup()
         watcher.close()
     return 0
-
-
-def _default_connect() -> str:
-    from service.watch import DEFAULT_CONNECT
-    return DEFAULT_CONNECT
 
 
 def run(args) -> int:
