@@ -36,13 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mapping import Splinegon
+from service.bus import Bus, make_config
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # noqa: E402  (the tests' loopback helpers)
-
-from conftest import free_port, wait_listening  # noqa: E402
-
-from mapping import Splinegon  # noqa: E402
-from service.bus import Bus, make_config  # noqa: E402
 
 #: the service's publication periods at 1x, wall s (service/app.py STATE_PERIOD_S, MAP_INTERVAL_S)
 STATE_PERIOD_S = 0.1
@@ -113,6 +110,25 @@ def _publish(ep: str, n: int, stop: threading.Event, counts: list) -> None:
     finally:
         for b in buses:
             b.close()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_listening(port: int, proc, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            if proc.poll() is not None:
+                raise RuntimeError(f"process exited ({proc.returncode}) before port {port} listened")
+            time.sleep(0.05)
+    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
 
 
 def _cpu_s(pid: int) -> float:

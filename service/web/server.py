@@ -182,7 +182,10 @@ async def _send_loop(ws, client: Client) -> None:
         client.wake.clear()
         batch = client.take()
         if batch:
-            await ws.send_str("[" + ",".join(batch) + "]")
+            try:
+                await ws.send_str("[" + ",".join(batch) + "]")
+            except (ConnectionError, RuntimeError):  # the page went mid-send; its handler cleans up
+                return
 
 
 def make_app(watcher: WebWatcher) -> web.Application:
