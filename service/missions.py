@@ -45,6 +45,13 @@ _RETRYABLE = ("INVALID_SEQUENCE", "TIMEOUT", "PROTOCOL_ERROR", "TRANSFER_CANCELL
 #: connection), a transfer that timed out, a socket that went away
 AUTOPILOT_ERRORS = (MavsdkError, TimeoutError, ConnectionError)
 
+#: wall s a set-current and a geofence upload are given before they count as
+#: failed (TimeoutError). MAVSDK 4.1 puts no limit of its own on them: against
+#: an autopilot that refuses the writes (MAVLink signing with another key, or
+#: none) both waited for ever, holding the service's transfer lock
+SET_CURRENT_TIMEOUT_S = 10.0
+FENCE_TIMEOUT_S = 30.0
+
 
 def _retryable(exc) -> bool:
     """A transfer that went wrong on the way (not a mission the autopilot refused)."""
@@ -234,7 +241,10 @@ class MissionClient:
 
     async def set_current(self, seq: int) -> None:
         """Make item ``seq`` the one the autopilot flies to next (MAV_CMD_DO_SET_MISSION_CURRENT)."""
-        await self.mission.set_current_mission_item(int(seq))
+        try:
+            await asyncio.wait_for(self.mission.set_current_mission_item(int(seq)), SET_CURRENT_TIMEOUT_S)
+        except asyncio.TimeoutError:
+            raise TimeoutError(f"set current item {seq}: no confirmation within {SET_CURRENT_TIMEOUT_S:.0f} s") from None
 
     async def upload_fences(self, polygons) -> None:
         """Upload exclusion polygons: ``polygons`` is a list of ``[(lat, lon), ...]`` rings, degrees.
@@ -244,12 +254,18 @@ class MissionClient:
         from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceData, Point, Polygon
 
         if not polygons:
-            await self.geofence.clear_geofence()
+            await self._fence_call(self.geofence.clear_geofence(), "clear")
             return
         data = GeofenceData(polygons=[
             Polygon([Point(float(lat), float(lon)) for lat, lon in ring], FenceType.EXCLUSION)
             for ring in polygons], circles=[])
-        await self.geofence.upload_geofence(data)
+        await self._fence_call(self.geofence.upload_geofence(data), "upload")
+
+    async def _fence_call(self, coro, what: str) -> None:
+        try:
+            await asyncio.wait_for(coro, FENCE_TIMEOUT_S)
+        except asyncio.TimeoutError:
+            raise TimeoutError(f"geofence {what}: no answer within {FENCE_TIMEOUT_S:.0f} s") from None
 
     async def arm(self) -> None:
         await self.action.arm()
