@@ -23,7 +23,7 @@ __all__ = ["extend_parser", "main", "StubArgumentError", "CLI_ERRORS"]
 
 class StubArgumentError(ValueError):
     """A bad flag or world file: the message names the problem (exit status 2).
-    The stub imports nothing of service/, so it has its own."""
+    The stub imports nothing of service/ but its signing-key reader, so it has its own."""
 
 
 #: errors the ``splinegon`` dispatcher reports in one line with exit status 2

@@ -14,13 +14,15 @@ ROOT = Path(__file__).resolve().parents[1]
 #: package -> the project packages it may import (itself included)
 ALLOWED = {
     "mapping": ("mapping",),
-    "sitl_stub": ("sitl_stub",),
+    # the stub reads its --signing-key with the service's one reader (a leaf)
+    "sitl_stub": ("sitl_stub", "service.signing"),
     "service.navigation": ("service.navigation",),
     "service.planning": ("service.planning", "service.conventions", "service.geodesy"),
     "service.guidance": ("service.guidance", "service.planning", "service.conventions"),
-    # leaves: the MAVLink conventions, the geodesy
+    # leaves: the MAVLink conventions, the geodesy, MAVLink signing
     "service.conventions": ("service.conventions",),
     "service.geodesy": ("service.geodesy",),
+    "service.signing": ("service.signing",),
 }
 PROJECT = ("mapping", "sitl_stub", "service")
 
