@@ -596,7 +596,7 @@ class Service:
             armed=bool(hb.armed) if hb is not None else False,
             mission_current=None if cur is None else int(cur) - self.mission_first,
             latency_s=self._plan_time, link_ok=bool(self.link is not None and self.link.connected),
-            upload_latency_s=self._evade_upload_time)
+            upload_latency_s=self._evade_upload_time, wind=self.est.wind.wind, airspeed=self.est.wind.airspeed)
 
     def _guide(self) -> None:
         """One guidance step (at most every GUIDE_PERIOD_S sim s, at once when
@@ -1008,7 +1008,7 @@ class Service:
             self._last_state_t = self.t
             st = dict(self.est.state())     # its values None before the first estimate
             if st:
-                st.update(mode=self.mode, next_wp=self.next_wp, route_complete=self.done,
+                st.update(mode=self.mode, orbit_id=self.orbit_id, next_wp=self.next_wp, route_complete=self.done,
                           link=self.link.connected,
                           dropped=self.link.stats.dropped, bad_frames=self.link.stats.bad_frames)
                 self.bus.publish_state(st)

@@ -497,6 +497,8 @@ def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> di
         "flight_time_s": (finished - started) if started is not None and finished is not None else None,
         "route_complete": svc.done,
         **sc,
+        # the service's wind estimate (VFR_HUD airspeed against the EKF) beside the world's
+        "wind": {"estimated": svc.est.wind.wind, "true": list(world.wind)},
         "scan_to_map_latency_ms": {"p50": float(np.percentile(lat, 50) * 1e3) if len(lat) else None,
                                    "p99": float(np.percentile(lat, 99) * 1e3) if len(lat) else None,
                                    "n": int(len(lat))},

@@ -26,7 +26,9 @@ import numpy as np
 
 from service.geodesy import enu_to_latlon, geodetic_to_enu
 from service.navigation.ekf import EkfConfig, GpsEkf
+from service.navigation.wind import WindEstimator
 from service.navigation.samples import (
+    AirspeedSample,
     AttitudeSample,
     GlobalPositionSample,
     GpsSample,
@@ -107,7 +109,9 @@ class Pipeline:
         self._next_row_t = -math.inf
         self._last_scan_t: dict[str, float] = {}
         self.autopilot_position: GlobalPositionSample | None = None
+        self.wind = WindEstimator()
         self._dispatch = {
+            AirspeedSample: self._airspeed,
             ImuSample: self._imu,
             AttitudeSample: self._attitude,
             GpsSample: self._gps,
@@ -154,6 +158,15 @@ class Pipeline:
     def _global_position(self, s: GlobalPositionSample) -> list:
         self.counters["global_position"] += 1
         self.autopilot_position = s
+        return []
+
+    def _airspeed(self, s: AirspeedSample) -> list:
+        self.counters["airspeed"] += 1
+        p = self.ekf.pose()
+        if p is None:
+            self.counters["airspeed:no_pose"] += 1
+            return []
+        self.wind.update(s.t, s.airspeed, (p.vx, p.vy), p.heading, pose_t=p.t)
         return []
 
     def _gps(self, s: GpsSample) -> list:
@@ -263,6 +276,8 @@ class Pipeline:
             "dead_reckoning": st["dead_reckoning"], "gps_glitching": st["gps_glitching"],
             "gps_quality": st["gps_quality"],
             "test_ratio": {k: v["test_ratio"] for k, v in st["sensors"].items()},
+            "wind": None if self.wind.wind is None else list(self.wind.wind),
+            "airspeed": self.wind.airspeed,
         }
 
     @property
@@ -291,6 +306,7 @@ class Pipeline:
         out = dict(self.counters)
         out["imu"] = self._n_imu
         out.update({"ekf:" + k: v for k, v in self.ekf.counters.items()})
+        out.update({"wind:" + k: v for k, v in self.wind.counters.items()})
         return out
 
     @property

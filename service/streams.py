@@ -38,7 +38,8 @@ log = logging.getLogger(__name__)
 MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 0, 2, 3, 4
 #: MAVLink message ids of what is asked for
 MSG_IDS = {"HEARTBEAT": 0, "SYSTEM_TIME": 2, "GPS_RAW_INT": 24, "RAW_IMU": 27, "ATTITUDE": 30,
-           "GLOBAL_POSITION_INT": 33, "MISSION_CURRENT": 42, "HIGHRES_IMU": 105, "SCALED_IMU2": 116}
+           "GLOBAL_POSITION_INT": 33, "MISSION_CURRENT": 42, "VFR_HUD": 74, "HIGHRES_IMU": 105,
+           "SCALED_IMU2": 116}
 #: a denied rate is asked again at the next lower of these (Hz)
 RATE_LADDER_HZ = (50.0, 40.0, 25.0, 20.0, 10.0, 5.0, 2.0, 1.0)
 #: wall s to wait for one COMMAND_ACK / PARAM_VALUE
@@ -49,7 +50,7 @@ REQUEST_COMPONENT = 193
 #: ArduPilot stream groups (MAV_DATA_STREAM) for REQUEST_DATA_STREAM: the
 #: fallback when SET_MESSAGE_INTERVAL gets no answer
 STREAM_OF = {"RAW_IMU": 1, "SCALED_IMU2": 1, "GPS_RAW_INT": 2, "SYSTEM_TIME": 2, "MISSION_CURRENT": 2,
-             "GLOBAL_POSITION_INT": 6, "ATTITUDE": 10}
+             "GLOBAL_POSITION_INT": 6, "ATTITUDE": 10, "VFR_HUD": 11}
 #: GPS position latency behind GPS_RAW_INT.time_usec when the autopilot does not
 #: say (s): ArduPilot's u-blox driver default
 DEFAULT_GPS_LATENCY_S = 0.12
@@ -64,16 +65,17 @@ def wanted_streams(family: str) -> dict[str, float]:
     never sent more than half a fix late (duplicates are dropped).
     MISSION_CURRENT at the autopilot's own rate: asked at 10 Hz on the stub,
     the world suite kept the margin on 22 of 36 worlds against 29 (PX4
-    refuses an interval for it).
+    refuses an interval for it). VFR_HUD's airspeed, against the EKF's
+    ground velocity, is the wind estimate (service.navigation.wind).
     """
     if family == "px4":
         # PX4 SIH at 5x real time granted 50 Hz but sent 15-17 Hz, in bursts
         # after stalls of up to 0.5 s (sim) in which fixes arrived ahead of the
         # IMU; 25 Hz is asked instead
         return {"HIGHRES_IMU": 25.0, "ATTITUDE": 25.0, "GLOBAL_POSITION_INT": 25.0, "GPS_RAW_INT": 10.0,
-                "SYSTEM_TIME": 1.0}
+                "SYSTEM_TIME": 1.0, "VFR_HUD": 4.0}
     return {"RAW_IMU": 50.0, "ATTITUDE": 50.0, "GLOBAL_POSITION_INT": 50.0, "GPS_RAW_INT": 10.0,
-            "SYSTEM_TIME": 1.0}
+            "SYSTEM_TIME": 1.0, "VFR_HUD": 4.0}
 
 
 async def _ack(q: asyncio.Queue, command: int, timeout: float):

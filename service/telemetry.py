@@ -49,6 +49,7 @@ import numpy as np
 from service.conventions import (MAV_AUTOPILOT_INVALID, MAV_FRAME_BODY_FRD, MAV_FRAME_GLOBAL, MAV_FRAME_LOCAL_NED,
                                  cdeg_heading_to_enu, e7_to_deg, yaw_ned_to_enu)
 from service.navigation.samples import (
+    AirspeedSample,
     AttitudeSample,
     GlobalPositionSample,
     GpsSample,
@@ -57,6 +58,9 @@ from service.navigation.samples import (
 )
 
 __all__ = ["TelemetryDecoder", "G0", "RAW_IMU_ASSUMED_SCALE", "IMU_PRIORITY"]
+
+#: an airspeed above this (m/s) is no fixed wing's: rejected and counted
+MAX_AIRSPEED_MPS = 150.0
 
 #: standard gravity, m/s^2 (ArduPilot's GRAVITY_MSS)
 G0 = 9.80665
@@ -170,6 +174,7 @@ class TelemetryDecoder:
             "DISTANCE_SENSOR": self._distance_sensor,
             "HEARTBEAT": self._heartbeat,
             "SYSTEM_TIME": self._system_time,
+            "VFR_HUD": self._vfr_hud,
         }
 
     @property
@@ -440,6 +445,19 @@ class TelemetryDecoder:
         b = -m.orientation * math.pi / 4
         return ScanSample(t, np.array([math.remainder(b, 2 * math.pi)]), np.array([rng]),
                           dmax * 0.01, dmin * 0.01, False, sigma, f"{mtype}:{m.id}")
+
+    # -- air data -------------------------------------------------------
+    def _vfr_hud(self, m, mtype):
+        """VFR_HUD's airspeed at the newest time of this link (it has no stamp)."""
+        clk = self._clock
+        if clk.last_raw is None:
+            self.counters[mtype + ":no_time"] += 1
+            return None
+        va = float(m.airspeed)
+        if not math.isfinite(va) or va < 0.0 or va > MAX_AIRSPEED_MPS:
+            self.counters[mtype + ":absurd"] += 1
+            return None
+        return AirspeedSample(clk.last_raw + clk.offset, va)
 
     # -- bookkeeping ----------------------------------------------------
     def _heartbeat(self, m, mtype):

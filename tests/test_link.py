@@ -394,10 +394,10 @@ def test_streams_fall_back_to_request_data_stream():
             rep = await request_streams(link, "ardupilot", timeout=0.3)
             assert rep["method"] == "REQUEST_DATA_STREAM"
             end = time.monotonic() + WAIT_S
-            while len(peer.streams) < 4 and time.monotonic() < end:
+            while len(peer.streams) < 5 and time.monotonic() < end:
                 await asyncio.sleep(0.05)
-            # RAW_SENSORS (RAW_IMU), EXTENDED_STATUS (GPS), POSITION, EXTRA1 (ATTITUDE)
-            assert peer.streams == {1: 50, 2: 10, 6: 50, 10: 50}
+            # RAW_SENSORS (RAW_IMU), EXTENDED_STATUS (GPS), POSITION, EXTRA1 (ATTITUDE), EXTRA2 (VFR_HUD)
+            assert peer.streams == {1: 50, 2: 10, 6: 50, 10: 50, 11: 4}
         finally:
             await link.close()
             peer.close()

@@ -188,12 +188,23 @@ class Guidance:
 
     # -- the step ------------------------------------------------------------------
 
+    def _air(self, obs: Observation) -> None:
+        """The track model in the wind now estimated: what the gate, the guard
+        and the escapes predict is flown over the ground (guidance.track)."""
+        w, va = obs.wind, obs.airspeed
+        if w is None or va is None or not (math.isfinite(va) and va > 0):
+            w, va = (0.0, 0.0), 0.0
+        w = (round(float(w[0]), 2), round(float(w[1]), 2))
+        if (w, va) != (self.track_model.wind, self.track_model.airspeed):
+            self.track_model = replace(self.track_model, wind=w, airspeed=float(va))
+
     def view(self, obs: Observation) -> Observation:
         """``obs`` with each open obstacle's ring replaced by the seen ring plus
         where its unseen side may lie (service.guidance.unseen): guidance plans
         and checks against that, never against a chord across a gap."""
         if obs.pose is None:
             return obs
+        self._air(obs)
 
         cap = UNSEEN_CAP_FRACTION * self.cfg.laser_range
         out = []

@@ -12,6 +12,13 @@ sense is shorter, which may sweep across an obstacle, and the turn onto each
 new line starts early. :func:`predict` simulates that law over the first few
 hundred metres; beyond them the chords are what it flies.
 
+In a wind the law steers the ground velocity (ArduPlane's L1 works on the
+GPS ground speed vector) while the bank limit binds the turn through the air:
+the heading turns at most at airspeed / turn radius, and downwind the ground
+track of that turn is (1 + W/Va)^2 times wider. The model's ``wind`` and
+``airspeed`` (the service's estimate, service.navigation.wind) carry that;
+with no wind the prediction is the still-air one.
+
 ENU metres, radians CCW from east. Pure (numpy and math).
 """
 
@@ -24,7 +31,7 @@ import numpy as np
 
 from .types import MissionPlan
 
-__all__ = ["TrackModel", "predict", "predict_loiter", "flown_path"]
+__all__ = ["TrackModel", "predict", "predict_loiter", "flown_path", "air_heading"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,30 @@ class TrackModel:
     #: m predicted before the chords take over (at least this many turn radii)
     horizon_radii: float = 8.0
     horizon_min_m: float = 400.0
+    #: (wx, wy) m/s ENU, where the air moves to; ``airspeed`` m/s (0: the
+    #: speed given to :func:`predict` is the airspeed, in still air)
+    wind: tuple = (0.0, 0.0)
+    airspeed: float = 0.0
+
+    def air(self, speed: float) -> tuple[float, float, float]:
+        """(airspeed m/s, wind x, wind y) for a vehicle at ground ``speed`` m/s."""
+        wx, wy = float(self.wind[0]), float(self.wind[1])
+        if self.airspeed > 0.0:
+            return max(float(self.airspeed), 5.0), wx, wy
+        return max(float(speed), 8.0), 0.0, 0.0
+
+
+def _ground(psi: float, va: float, wx: float, wy: float) -> tuple[float, float, float]:
+    """Ground velocity (gx, gy) m/s and speed of air heading ``psi`` rad."""
+    gx, gy = va * math.cos(psi) + wx, va * math.sin(psi) + wy
+    return gx, gy, max(math.hypot(gx, gy), 1.0)
+
+
+def air_heading(course: float, va: float, wx: float, wy: float) -> float:
+    """The air heading (rad) whose ground velocity runs along ``course`` (rad)
+    at airspeed ``va`` in the wind (wx, wy) m/s: the crab into a cross wind."""
+    cross = -wx * math.sin(course) + wy * math.cos(course)      # wind left of the course
+    return course - math.asin(max(-1.0, min(1.0, cross / max(va, 1e-6))))
 
 
 def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[np.ndarray, int]:
@@ -53,10 +84,10 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
     vehicle's position when None)."""
     tg = np.asarray(targets, float).reshape(-1, 2)
     x, y, psi = float(pose[0]), float(pose[1]), float(pose[2])
-    v = max(float(speed), 8.0)
-    l1 = max(model.damping * model.period * v / math.pi, 1.0)
+    va, wx, wy = model.air(speed)
     k_gain = 4.0 * model.damping ** 2
-    kmax = 1.0 / max(model.turn_radius, 1.0)
+    amax = va * va / max(model.turn_radius, 1.0)     # the bank limit, m/s^2
+    lk = model.damping * model.period / math.pi
     horizon = max(model.horizon_min_m, model.horizon_radii * model.turn_radius)
     ds = model.step
     ax, ay = (x, y) if prev is None else (float(prev[0]), float(prev[1]))
@@ -80,15 +111,20 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
             ux, uy = ux / ln, uy / ln
         rx, ry = x - ax, y - ay
         xt = ux * ry - uy * rx                          # + left of the line
-        hx, hy = math.cos(psi), math.sin(psi)
-        nu2 = math.atan2(ux * hy - uy * hx, ux * hx + uy * hy)   # + heading left of the line
+        gx, gy, vg = _ground(psi, va, wx, wy)
+        hx, hy = gx / vg, gy / vg
+        l1 = max(lk * vg, 1.0)
+        nu2 = math.atan2(ux * hy - uy * hx, ux * hx + uy * hy)   # + course left of the line
         nu1 = max(-math.pi / 4, min(math.pi / 4, math.asin(max(-1.0, min(1.0, xt / l1)))))
         nu = max(-math.pi / 2, min(math.pi / 2, nu1 + nu2))
-        # lateral acceleration to the right, as curvature (+ left) bank-limited
-        kappa = max(-kmax, min(kmax, -k_gain * math.sin(nu) / l1))
-        psi += kappa * ds
-        x += ds * math.cos(psi)
-        y += ds * math.sin(psi)
+        # lateral acceleration (+ left), bank-limited; it turns the heading
+        # through the air, the ground velocity follows with the wind
+        acc = max(-amax, min(amax, -k_gain * vg * vg * math.sin(nu) / l1))
+        dt = ds / vg
+        psi += acc / va * dt
+        gx, gy, vg = _ground(psi, va, wx, wy)
+        x += gx * dt
+        y += gy * dt
         flown += ds
         out.append((x, y))
     return np.asarray(out, float), j
@@ -105,12 +141,12 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float)
     R = float(loiter.radius)
     ccw = -1.0 if loiter.clockwise else 1.0
     x, y, psi = float(pose[0]), float(pose[1]), float(pose[2])
-    v = max(float(speed), 8.0)
-    l1 = max(model.damping * model.period * v / math.pi, 1.0)
+    va, wx, wy = model.air(speed)
+    lk = model.damping * model.period / math.pi
     k_gain = 4.0 * model.damping ** 2
     omega = 2.0 * math.pi / model.period
     kx, kv = omega * omega, 2.0 * model.damping * omega
-    kmax = 1.0 / max(min(model.turn_radius, R), 1.0)
+    amax = va * va / max(min(model.turn_radius, R), 1.0)
     ds = model.step
     out = [(x, y)]
     flown = 0.0
@@ -118,7 +154,8 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float)
         rx, ry = x - cx, y - cy
         dist = max(math.hypot(rx, ry), 1e-6)
         ux, uy = rx / dist, ry / dist
-        vx, vy = v * math.cos(psi), v * math.sin(psi)
+        vx, vy, v = _ground(psi, va, wx, wy)
+        l1 = max(lk * v, 1.0)
         xtrack_vel = ux * vy - uy * vx              # + moving CCW round the centre
         ltrack_vel = -(vx * ux + vy * uy)           # + moving toward the centre
         nu = max(-math.pi / 2, min(math.pi / 2, math.atan2(xtrack_vel, ltrack_vel)))
@@ -130,10 +167,12 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float)
             pd = max(pd, 0.0)
         acc_circ = ccw * (pd + tangent * tangent / max(0.5 * R, R + err))
         acc = acc_cap if (err > 0.0 and ccw * acc_cap < ccw * acc_circ) else acc_circ
-        kappa = max(-kmax, min(kmax, acc / (v * v)))
-        psi += kappa * ds
-        x += ds * math.cos(psi)
-        y += ds * math.sin(psi)
+        acc = max(-amax, min(amax, acc))
+        dt = ds / v
+        psi += acc / va * dt
+        vx, vy, v = _ground(psi, va, wx, wy)
+        x += vx * dt
+        y += vy * dt
         flown += ds
         out.append((x, y))
     return np.asarray(out, float)
@@ -160,7 +199,10 @@ def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackM
         if passed < len(wps):
             return np.vstack([head, wps[passed:], mission.loiter.polyline()])
         d = head[-1] - head[-2] if len(head) >= 2 else np.zeros(2)
-        psi = math.atan2(d[1], d[0]) if float(np.hypot(*d)) > 1e-9 else at[2]
+        psi = at[2]
+        if float(np.hypot(*d)) > 1e-9:
+            va, wx, wy = model.air(speed)
+            psi = air_heading(math.atan2(d[1], d[0]), va, wx, wy)
         at = (float(head[-1][0]), float(head[-1][1]), psi)
     length = max(model.horizon_min_m, model.horizon_radii * model.turn_radius) + 2 * math.pi * mission.loiter.radius
     return np.vstack([head, predict_loiter(at, speed, mission.loiter, model, length)[1:]])

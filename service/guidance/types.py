@@ -54,7 +54,9 @@ class Observation:
     (our numbering: 0 is the first uploaded waypoint) or None; ``latency_s``
     the sim seconds a plan plus its upload has recently taken;
     ``upload_latency_s`` the sim seconds an evasion's upload alone has
-    recently taken (sent to landed), or None before one has been timed.
+    recently taken (sent to landed), or None before one has been timed;
+    ``wind`` (wx, wy) m/s ENU (where the air moves to) and ``airspeed`` m/s as
+    estimated (service.navigation.wind), or None while unknown.
     """
 
     t: float
@@ -67,6 +69,8 @@ class Observation:
     latency_s: float = 0.0
     link_ok: bool = True
     upload_latency_s: float | None = None
+    wind: tuple | None = None
+    airspeed: float | None = None
 
     @property
     def speed(self) -> float:

@@ -1,7 +1,9 @@
 """GPS/INS navigation (paper section III): telemetry samples and the EKF. Pure."""
 
 from service.navigation.ekf import EkfConfig, GpsEkf, Pose, region_radius
+from service.navigation.wind import WindEstimator
 from service.navigation.samples import (
+    AirspeedSample,
     AttitudeSample,
     GlobalPositionSample,
     GpsSample,
@@ -19,4 +21,6 @@ __all__ = [
     "GpsSample",
     "ImuSample",
     "ScanSample",
+    "AirspeedSample",
+    "WindEstimator",
 ]

@@ -20,6 +20,7 @@ __all__ = [
     "GpsSample",
     "ScanSample",
     "GlobalPositionSample",
+    "AirspeedSample",
 ]
 
 
@@ -117,3 +118,15 @@ class GlobalPositionSample:
     vy: float
     vz: float
     heading: float
+
+
+@dataclass(frozen=True, slots=True)
+class AirspeedSample:
+    """The autopilot's airspeed (VFR_HUD), m/s, at ``t`` (the newest time of the
+    link's clock: VFR_HUD carries no time stamp of its own). At the few hundred
+    metres a mapping flight holds, calibrated and true airspeed differ by a few
+    per cent; the wind estimate (:mod:`service.navigation.wind`) takes it as true.
+    """
+
+    t: float
+    airspeed: float
