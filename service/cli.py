@@ -23,6 +23,7 @@ COMMANDS = {
     "replay": ("service.replay", "estimate and map offline over a recorded .tlog"),
     "watch": ("service.watch", "subscribe to the zenoh map and print each update"),
     "router": ("service.router", "run a zenoh router (the ground station's) from a zenoh config file"),
+    "fleet": ("service.fleet", "fuse every vehicle's map into the fleet map on splinegon/fleet/map"),
     "plot": ("service.plot", "draw a map.json (and a trajectory CSV)"),
 }
 
@@ -59,7 +60,8 @@ def _contract_args(name: str, p: argparse.ArgumentParser) -> None:
     elif name == "plot":
         p.add_argument("map", metavar="MAP.json")
         p.add_argument("-o", "--output", default=None, help="PNG file (default: MAP.png)")
-        p.add_argument("--trajectory", metavar="CSV", help="trajectory CSV to draw")
+        p.add_argument("--trajectory", metavar="CSV", action="append", default=[],
+                       help="trajectory CSV to draw, repeatable (one track per vehicle)")
 
 
 def build_parser() -> argparse.ArgumentParser:
