@@ -1,8 +1,14 @@
 """``splinegon plot``: draw a map.json as the paper's figures do (ENU metres).
 
 Vertices are drawn as '*', junctions as 'o', the arcs as the densified
-boundary; an optional trajectory CSV (``x``, ``y`` columns, ENU m) is drawn
-as a line. matplotlib is imported only here, with the Agg backend.
+boundary; optional trajectory CSVs (``x``, ``y`` columns, ENU m) are drawn
+as lines, one colour and legend entry per track. A fleet map
+(``splinegon/fleet/map``, docs/architecture.md) names the vehicles that saw
+each obstacle beside it; its tracks come from several ``--trajectory`` files
+or from a directory holding ``<name>/trajectory.csv`` per vehicle, each
+labelled by ``<name>`` (a file's parent directory when the file is called
+``trajectory.csv``, else its stem). matplotlib is imported only here, with
+the Agg backend.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import numpy as np
 
 from service.errors import CliError
 
-__all__ = ["main", "plot_map", "read_trajectory_csv"]
+__all__ = ["main", "plot_map", "read_trajectory_csv", "trajectory_files"]
 
 
 def read_trajectory_csv(path) -> np.ndarray:
@@ -44,11 +50,38 @@ def read_trajectory_csv(path) -> np.ndarray:
     return np.asarray(out, float).reshape(-1, 2)
 
 
+def trajectory_files(paths) -> list[tuple[str, Path]]:
+    """(label, CSV path) for each ``--trajectory`` argument: a file, or a
+    directory holding ``trajectory.csv`` and/or ``<name>/trajectory.csv``
+    (a fleet demo's outputs). ValueError naming a path that has none."""
+    out = []
+    for p in paths or []:
+        p = Path(p)
+        if p.is_dir():
+            found = ([p / "trajectory.csv"] if (p / "trajectory.csv").is_file() else []) + \
+                sorted(q for q in p.glob("*/trajectory.csv") if q.is_file())
+            if not found:
+                raise ValueError(f"{p}: no trajectory.csv in it or in its subdirectories")
+            out += [(_label(q), q) for q in found]
+        else:
+            out.append((_label(p), p))
+    return out
+
+
+def _label(path: Path) -> str:
+    path = Path(path)
+    if path.name in ("trajectory.csv", "truth.csv") and path.resolve().parent.name:
+        return path.resolve().parent.name
+    return path.stem
+
+
 def plot_map(doc: dict, ax=None, trajectory=None, truth=None):
     """Draw a map document on ``ax`` (a new figure if None); returns the axes.
 
-    ``trajectory``: (M, 2) ENU m, drawn as a line; ``truth``: optional list of
-    (K, 2) true boundaries (ENU m), drawn dashed for comparison.
+    ``trajectory``: (M, 2) ENU m, drawn as a line, or a list of (label,
+    (M, 2)) tracks, one colour and legend entry each; ``truth``: optional
+    list of (K, 2) true boundaries (ENU m), drawn dashed for comparison. A
+    fleet map's obstacles are labelled with the vehicles that saw them.
     """
     import matplotlib
 
@@ -69,18 +102,30 @@ def plot_map(doc: dict, ax=None, trajectory=None, truth=None):
         ax.plot(sg.junctions[:, 0], sg.junctions[:, 1], "o", mfc="none", color="k", ms=5, ls="none")
         c = sg.vertices.mean(axis=0)
         state = "closed" if ob["closed"] else "open"
-        ax.annotate(f"#{ob['id']} ({state}, \u00b1{ob['bound_m']:.1f} m)", c, ha="center", fontsize=8)
+        who = ob.get("vehicles")
+        who = ("\n" + "+".join(map(str, who))) if isinstance(who, list) and who else ""
+        ax.annotate(f"#{ob['id']} ({state}, \u00b1{ob['bound_m']:.1f} m){who}", c, ha="center", fontsize=8)
     for tb in truth or []:
         tb = np.asarray(tb, float)
         tb = np.vstack([tb, tb[:1]])
         ax.plot(tb[:, 0], tb[:, 1], "--", color="0.5", lw=1)
-    if trajectory is not None and len(trajectory):
+    if trajectory is not None and len(trajectory) and not isinstance(trajectory[0], tuple):
         tr = np.asarray(trajectory, float)
         ax.plot(tr[:, 0], tr[:, 1], "-", color="tab:green", lw=0.8)
+    elif trajectory is not None:
+        colours = plt.get_cmap("tab10")
+        for i, (label, tr) in enumerate(trajectory):
+            tr = np.asarray(tr, float).reshape(-1, 2)
+            if len(tr):
+                ax.plot(tr[:, 0], tr[:, 1], "-", color=colours(i % 10), lw=0.8, label=str(label))
+        if len(trajectory):
+            ax.legend(loc="best", fontsize=8, title="tracks")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.set_title(f"{doc['vehicle']}  t={doc['t']:.1f} s  obstacles={len(doc['obstacles'])}"
+    fleet = doc.get("vehicles")
+    fleet = f" ({', '.join(map(str, fleet))})" if isinstance(fleet, list) and fleet else ""
+    ax.set_title(f"{doc['vehicle']}{fleet}  t={doc['t']:.1f} s  obstacles={len(doc['obstacles'])}"
                  "   * vertex   o junction")
     ax.grid(True, lw=0.3)
     return ax
@@ -101,7 +146,7 @@ def save_png(fig, path) -> None:
 
 
 def main(args) -> int:
-    """``splinegon plot MAP.json [-o FILE.png] [--trajectory CSV]``."""
+    """``splinegon plot MAP.json [-o FILE.png] [--trajectory CSV|DIR ...]``."""
     from mapping.mapio import read_map_json
 
     try:
@@ -109,11 +154,16 @@ def main(args) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     traj = None
-    if getattr(args, "trajectory", None):
+    paths = getattr(args, "trajectory", None) or []
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    if paths:
         try:
-            traj = read_trajectory_csv(args.trajectory)
+            tracks = [(label, read_trajectory_csv(p)) for label, p in trajectory_files(paths)]
         except ValueError as exc:
             raise CliError(str(exc)) from None
+        # one file keeps the single-track drawing; several get a colour and a legend each
+        traj = tracks[0][1] if len(tracks) == 1 and not Path(paths[0]).is_dir() else tracks
     out = Path(args.output) if args.output else Path(args.map).with_suffix(".png")
     if not out.parent.exists():
         raise CliError(f"{out}: directory {out.parent} does not exist")

@@ -5,6 +5,12 @@ answers it, so a late joiner sees the map at once), then prints each map
 update and each event as it arrives. Samples go through ``RingChannel``
 handlers: a slow terminal drops old updates, it never blocks zenoh.
 
+``--vehicle '*'`` (any key expression chunk with ``*``) watches every
+vehicle and the fused fleet map (``splinegon/fleet/map``): the latest map of
+each by one ``get``, then every update, each line prefixed by its vehicle
+(``fleet`` for the fleet map, whose line also names the vehicles fused and
+who saw each obstacle).
+
 With ``--http [HOST:]PORT`` it serves a live map of every vehicle in a
 browser instead (:mod:`service.web.server`).
 """
@@ -52,16 +58,48 @@ def summarize(doc: dict) -> str:
         b = o.get("bound_m")
         bound = f"{b:.2f} m" if isinstance(b, (int, float)) else "-"
         parts.append(f"#{o.get('id')}: {nv} v, {'closed' if o.get('closed') else 'open'}, bound {bound}")
+        who = o.get("vehicles")
+        if isinstance(who, list) and who:
+            parts[-1] += " by " + "+".join(map(str, who))
     t = doc.get("t")
     ts = f"{t:.1f}" if isinstance(t, (int, float)) else "?"
-    return f"map t={ts} s obstacles={len(obs)} closed={closed}" + (" | " + "; ".join(parts) if parts else "")
+    fleet = doc.get("vehicles")
+    fleet = f" vehicles={','.join(map(str, fleet))}" if isinstance(fleet, list) else ""
+    return f"map t={ts} s obstacles={len(obs)} closed={closed}{fleet}" + (" | " + "; ".join(parts) if parts else "")
 
 
-def _emit(doc: dict, as_json: bool, source: str) -> None:
+def _emit(doc: dict, as_json: bool, source: str, vehicle: str | None = None) -> None:
+    """One map line; ``vehicle`` (the key's ``<v>``) is named only when watching many."""
     if as_json:
-        print(json.dumps({"source": source, "map": doc}), flush=True)
-    else:
+        line = {"source": source, "map": doc} if vehicle is None else \
+            {"source": source, "vehicle": vehicle, "map": doc}
+        print(json.dumps(line), flush=True)
+    elif vehicle is None:
         print(f"[{source}] {summarize(doc)}", flush=True)
+    else:
+        print(f"[{source} {vehicle}] {summarize(doc)}", flush=True)
+
+
+def _vehicle_of(key) -> str:
+    parts = str(key).split("/")
+    return parts[1] if len(parts) >= 3 else str(key)
+
+
+def _get_all(session, key: str, want_fleet: bool = True) -> dict:
+    """{vehicle: latest map} of every queryable answering ``key`` (a wildcard),
+    asked again for GET_TIMEOUT_S while nothing (or no fleet map) has answered."""
+    end = time.monotonic() + GET_TIMEOUT_S
+    got: dict = {}
+    while True:
+        for reply in session.get(key, timeout=GET_TRY_S):
+            if reply.ok is not None:
+                try:
+                    got[_vehicle_of(reply.ok.key_expr)] = json.loads(reply.ok.payload.to_bytes())
+                except ValueError:
+                    pass
+        if (got and (not want_fleet or "fleet" in got)) or time.monotonic() >= end:
+            return got
+        time.sleep(0.1)
 
 
 def _get_latest(session, key: str):
@@ -89,15 +127,24 @@ def main(args) -> int:
     connect = args.zenoh_connect or ([] if args.zenoh_config else [DEFAULT_CONNECT])
     session = open_session(make_config(args.zenoh_config, connect=connect))
     k = keys(args.vehicle)
+    many = "*" in args.vehicle
     received = 0
     try:
-        sub = session.declare_subscriber(k["map"], zenoh.handlers.RingChannel(16))
+        # many vehicles: a deeper ring, so one vehicle's burst does not push out the others'
+        sub = session.declare_subscriber(k["map"], zenoh.handlers.RingChannel(256 if many else 16))
         evs = session.declare_subscriber(k["events"], zenoh.handlers.RingChannel(256))
-        latest = _get_latest(session, k["map"])
-        if latest is not None:
-            _emit(latest, args.json, "latest")
-        elif not args.json:
-            print(f"no map on {k['map']} yet; waiting for updates", file=sys.stderr, flush=True)
+        if many:
+            latest = _get_all(session, k["map"])
+            for v in sorted(latest, key=lambda v: (v == "fleet", v)):
+                _emit(latest[v], args.json, "latest", v)
+            if not latest and not args.json:
+                print(f"no map on {k['map']} yet; waiting for updates", file=sys.stderr, flush=True)
+        else:
+            latest = _get_latest(session, k["map"])
+            if latest is not None:
+                _emit(latest, args.json, "latest")
+            elif not args.json:
+                print(f"no map on {k['map']} yet; waiting for updates", file=sys.stderr, flush=True)
         end = time.monotonic() + args.duration if args.duration > 0 else None
         while end is None or time.monotonic() < end:
             got = False
@@ -109,7 +156,7 @@ def main(args) -> int:
                 except ValueError:
                     print("undecodable map sample ignored", file=sys.stderr)
                     continue
-                _emit(doc, args.json, "update")
+                _emit(doc, args.json, "update", _vehicle_of(s.key_expr) if many else None)
                 received += 1
                 if args.count and received >= args.count:
                     break
@@ -117,7 +164,8 @@ def main(args) -> int:
             if e is not None:
                 got = True
                 if not args.no_events and not args.json:
-                    print(f"[event] {e.payload.to_bytes().decode(errors='replace')}", flush=True)
+                    tag = f"event {_vehicle_of(e.key_expr)}" if many else "event"
+                    print(f"[{tag}] {e.payload.to_bytes().decode(errors='replace')}", flush=True)
             if not got:
                 time.sleep(POLL_S)
     except KeyboardInterrupt:
