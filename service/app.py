@@ -993,7 +993,11 @@ class Service:
         now = time.monotonic()
         if not force and (not self._map_dirty or now - self._last_map_pub < MAP_INTERVAL_S):
             return
-        self.bus.publish_map(self.map_document())
+        doc = self.map_document()
+        if self._map_pending_rx is not None:
+            # wall time the scan that changed the map arrived (for the fleet map's latency figure)
+            doc["stamp"] = {"scan_rx_unix": round(time.time() - (now - self._map_pending_rx), 6)}
+        self.bus.publish_map(doc)
         self.counts["maps_published"] += 1
         done = time.monotonic()
         if self._map_pending_rx is not None:
