@@ -147,7 +147,7 @@ class Contribution:
     bound_m: float
     n_measurements: int
     coverage: float | None
-    digest: tuple = ()
+    digest: int = 0
     _polygon: Polygon | None = field(default=None, repr=False)
 
     @property
@@ -189,9 +189,11 @@ class FusedObstacle:
         return sorted({c.vehicle for c in self.members})
 
 
-def _digest(ob: dict, origin) -> tuple:
-    return (tuple(origin), bool(ob["closed"]), float(ob["bound_m"]), int(ob["n_measurements"]),
-            tuple(float(x) for v in ob["vertices"] for x in v), tuple(float(t) for t in ob["tangents"]))
+def _digest(ob: dict, origin) -> int:
+    """A hash of what the fusion reads of one obstacle (64 bits: a collision is
+    as likely as never)."""
+    return hash((tuple(origin), bool(ob["closed"]), float(ob["bound_m"]), int(ob["n_measurements"]),
+                 repr(ob["vertices"]), repr(ob["tangents"]), repr(ob.get("coverage"))))
 
 
 def contribution(vehicle: str, ob: dict, from_origin, to_origin, convert=enu_between) -> Contribution:
@@ -237,10 +239,14 @@ def _linked(a: Contribution, b: Contribution) -> bool:
     return float(np.median(other.splinegon.distance(small.polyline))) <= gate
 
 
-def associate(contribs: list[Contribution]) -> list[list[int]]:
+def associate(contribs: list[Contribution], cache: dict | None = None) -> list[list[int]]:
     """Groups (lists of indices into ``contribs``) of obstacles that are one:
     linked pairs of different vehicles (:data:`ASSOC_OVERLAP`,
-    :data:`ASSOC_GATE_M`), closed transitively; every index in exactly one group."""
+    :data:`ASSOC_GATE_M`), closed transitively; every index in exactly one group.
+
+    ``cache``: a dict kept between calls, {pair of (key, digest): linked}; it
+    is pruned to the pairs tested in this call."""
+    used = {}
     n = len(contribs)
     parent = list(range(n))
 
@@ -254,13 +260,20 @@ def associate(contribs: list[Contribution]) -> list[list[int]]:
         polys = [c.polygon for c in contribs]
         tree = shapely.STRtree(polys)
         reach = ASSOC_GATE_M + ASSOC_BOUND_CAP_M
-        for i, c in enumerate(contribs):
-            for j in tree.query(polys[i].buffer(reach, quad_segs=2)):
-                j = int(j)
-                if j <= i or contribs[j].vehicle == c.vehicle or find(i) == find(j):
-                    continue
-                if _linked(c, contribs[j]):
-                    parent[find(j)] = find(i)
+        near = tree.query(polys, predicate="dwithin", distance=reach)
+        for i, j in zip(near[0].tolist(), near[1].tolist()):
+            c = contribs[i]
+            if j <= i or contribs[j].vehicle == c.vehicle or find(i) == find(j):
+                continue
+            pair = ((c.key, c.digest), (contribs[j].key, contribs[j].digest))
+            hit = None if cache is None else cache.get(pair)
+            linked = _linked(c, contribs[j]) if hit is None else hit
+            used[pair] = linked
+            if linked:
+                parent[find(j)] = find(i)
+    if cache is not None:
+        cache.clear()
+        cache.update(used)
     groups: dict[int, list[int]] = {}
     for i in range(n):
         groups.setdefault(find(i), []).append(i)
@@ -323,8 +336,33 @@ def fuse_group(members: list[Contribution], max_vertices: int = MAX_VERTICES) ->
 
 # -- the fusion's state --------------------------------------------------------------
 
-def _r(x, nd=4):
-    return [round(float(v), nd) for v in x]
+def _r(x, nd=4) -> list:
+    """Rounded to ``nd`` decimals as plain floats (nested lists for arrays)."""
+    return np.round(np.asarray(x, float), nd).tolist()
+
+
+def _obstacle_json(fid: int, f: FusedObstacle) -> dict:
+    """One fleet obstacle as the map JSON has it (docs/architecture.md, Map JSON), plus
+    ``vehicles`` and ``sources``."""
+    sg = f.splinegon
+    pl = sg.polyline(POLYLINE_SPACING_M)
+    segs = sg.segments
+    return {
+        "id": int(fid),
+        "closed": bool(f.closed),
+        "vertices": _r(sg.vertices),
+        "tangents": _r(sg.tangents, 9),
+        "segments": [{"junction": j, "curvatures": k} for j, k in
+                     zip(_r([s.junction for s in segs]), _r([s.curvatures for s in segs], 9))],
+        "polyline": _r(pl),
+        "bound_m": round(float(f.bound_m), 4),
+        "n_measurements": int(sum(c.n_measurements for c in f.members)),
+        "coverage": round(1.0 if f.closed else max(c.seen_fraction for c in f.members), 4),
+        "center": _r(pl.mean(axis=0)),
+        "vehicles": f.vehicles,
+        "sources": [{"vehicle": c.vehicle, "id": c.id, "closed": c.closed,
+                     "bound_m": round(c.bound_m, 4)} for c in f.members],
+    }
 
 
 class FleetFusion:
@@ -349,6 +387,9 @@ class FleetFusion:
         self._contribs: dict[tuple, Contribution] = {}   # (vehicle, id) -> in the fleet frame
         self._fused: dict[frozenset, FusedObstacle] = {}  # group digests -> its fusion
         self._ids: dict[tuple, int] = {}                  # (vehicle, id) -> fleet id
+        self._links: dict[tuple, bool] = {}               # pair of (key, digest) -> linked
+        self._json: dict[int, tuple] = {}                 # fleet id -> (fused obstacle, its JSON)
+        self._taken: dict[str, tuple] = {}                # vehicle -> (its map, its contributions)
         self._next_id = 1
         self.counts = {"maps": 0, "refused": 0, "fusions": 0, "refits": 0}
 
@@ -380,7 +421,13 @@ class FleetFusion:
     def _contributions(self) -> list[Contribution]:
         out, keep = [], set()
         for vehicle, doc in sorted(self.maps.items()):
+            last = self._taken.get(vehicle)
+            if last is not None and last[0] is doc:   # the same map as last time: nothing to convert
+                out += last[1]
+                keep.update(c.key for c in last[1])
+                continue
             origin = _origin(doc)
+            mine = []
             for ob in doc["obstacles"]:
                 try:
                     key = (vehicle, int(ob["id"]))
@@ -391,7 +438,9 @@ class FleetFusion:
                 except (KeyError, TypeError, ValueError):
                     continue  # one bad obstacle does not stop the fleet map
                 keep.add(key)
-                out.append(c)
+                mine.append(c)
+            self._taken[vehicle] = (doc, mine)
+            out += mine
         for k in set(self._contribs) - keep:
             del self._contribs[k]
         return out
@@ -401,7 +450,7 @@ class FleetFusion:
         if self.origin is None:
             return []
         contribs = self._contributions()
-        groups = [[contribs[i] for i in g] for g in associate(contribs)]
+        groups = [[contribs[i] for i in g] for g in associate(contribs, self._links)]
         fused, cache = [], {}
         for g in groups:
             gkey = frozenset((c.key, c.digest) for c in g)
@@ -433,27 +482,15 @@ class FleetFusion:
         ``vehicles`` whose maps are fused, and per obstacle ``vehicles`` and
         ``sources`` ([{vehicle, id, closed, bound_m}]); ``t`` the newest of
         the vehicles' own clocks (s), ``vehicle_t`` each of them."""
-        obs = []
+        obs, cache = [], {}
         for fid, f in self.obstacles():
-            sg = f.splinegon
-            pl = sg.polyline(POLYLINE_SPACING_M)
-            covs = [c.seen_fraction for c in f.members]
-            obs.append({
-                "id": int(fid),
-                "closed": bool(f.closed),
-                "vertices": [_r(v) for v in sg.vertices],
-                "tangents": _r(sg.tangents, 9),
-                "segments": [{"junction": _r(s.junction), "curvatures": _r(s.curvatures, 9)}
-                             for s in sg.segments],
-                "polyline": [_r(p) for p in pl],
-                "bound_m": round(float(f.bound_m), 4),
-                "n_measurements": int(sum(c.n_measurements for c in f.members)),
-                "coverage": round(1.0 if f.closed else max(covs), 4),
-                "center": _r(pl.mean(axis=0)),
-                "vehicles": f.vehicles,
-                "sources": [{"vehicle": c.vehicle, "id": c.id, "closed": c.closed,
-                             "bound_m": round(c.bound_m, 4)} for c in f.members],
-            })
+            # an unchanged fleet obstacle keeps its JSON (the same object: a
+            # serialiser may keep its bytes too)
+            hit = self._json.get(fid)
+            ob = hit[1] if hit is not None and hit[0] is f else _obstacle_json(fid, f)
+            cache[fid] = (f, ob)
+            obs.append(ob)
+        self._json = cache
         vt = {}
         for v, d in self.maps.items():
             t = d.get("t")

@@ -31,7 +31,7 @@ import threading
 import time
 
 from mapping.fusion import FLEET_VEHICLE, FleetFusion
-from service.bus import Bus, keys, make_config
+from service.bus import Bus, dumps, keys, make_config
 from service.geodesy import enu_between
 
 __all__ = ["FleetService", "main", "extend_parser", "MAPS_KEY", "DEFAULT_CONNECT"]
@@ -84,6 +84,7 @@ class FleetService:
         self._pending: dict[str, bytes] = {}
         self._refetch = True
         self.stamps: dict[str, float] = {}
+        self._bytes: dict[int, tuple] = {}
         self.counts = {"received": 0, "coalesced": 0, "undecodable": 0, "published": 0, "fetched": 0,
                        "stale": 0}
         self.fuse_s: list[float] = []
@@ -173,10 +174,24 @@ class FleetService:
         if self.stamps:
             doc["stamp"] = {"scan_rx_unix": max(self.stamps.values()),
                             "vehicles": dict(sorted(self.stamps.items())), "fused_unix": time.time()}
-        self.bus.publish_map(doc)
+        self.bus.publish_map(self._serialise(doc))
         self.counts["published"] += 1
         self.fuse_s.append(time.monotonic() - t0)
         del self.fuse_s[:-1000]
+
+    def _serialise(self, doc: dict) -> bytes:
+        """The fleet map's JSON bytes; an obstacle the fusion left unchanged (the
+        same object) keeps its bytes from the previous publication."""
+        parts, cache = [], {}
+        for ob in doc["obstacles"]:
+            hit = self._bytes.get(ob["id"])
+            if hit is None or hit[0] is not ob:
+                hit = (ob, dumps(ob))
+            cache[ob["id"]] = hit
+            parts.append(hit[1])
+        self._bytes = cache
+        head = dumps({**doc, "obstacles": None})
+        return head.replace(b'"obstacles":null', b'"obstacles":[' + b",".join(parts) + b"]", 1)
 
     def close(self) -> None:
         self._stop.set()

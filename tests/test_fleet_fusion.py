@@ -202,3 +202,26 @@ def test_associate_links_only_other_vehicles(two_vehicles):
     ca2 = contribution("uavA", {**a["obstacles"][0], "id": 7}, OA, O, enu_between)
     assert associate([ca, cb]) == [[0, 1]]
     assert associate([ca, ca2]) == [[0], [1]]    # one vehicle's own map is not re-merged here
+
+
+def test_fused_geometry_averages_what_the_bound_does_not_claim():
+    """On pairs with independent offsets the fused splinegon is nearer the truth
+    than the contributors on average, and its bound still covers the truth."""
+    from mapping import Splinegon
+    fused, contrib = [], []
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        tr = TRUE["long"]
+        ta, tb = (enu_between(tr, O, o) for o in (OA, OB))
+        a = vmap("uavA", OA, [obstacle(1, observe(tr, OA, rng, offset=rng.normal(0, 0.5, 2)), ta)])
+        b = vmap("uavB", OB, [obstacle(4, observe(tr, OB, rng, offset=rng.normal(0, 0.5, 2)), tb)])
+        fus = FleetFusion(origin=O, convert=enu_between)
+        fus.update(a)
+        fus.update(b)
+        ob = fus.document()["obstacles"][0]
+        assert true_coverage(ob, tr) >= 0.99
+        fused.append(Splinegon.from_vertices(ob["vertices"], ob["tangents"]).distance(tr).mean())
+        for d, t in ((a, ta), (b, tb)):
+            o = d["obstacles"][0]
+            contrib.append(Splinegon.from_vertices(o["vertices"], o["tangents"]).distance(t).mean())
+    assert np.mean(fused) < np.mean(contrib)
