@@ -13,7 +13,8 @@ arrived meanwhile (maps that arrive while it fuses are coalesced into the
 next fusion, never queued), fuses and publishes. At start, and when a
 vehicle's liveliness token appears, it ``get``s the vehicles' maps from their
 services' queryables, so a fuser started after the vehicles has their maps
-at once.
+at once. ``--out FILE`` also keeps the latest fleet map in a map.json
+(for ``splinegon plot``).
 
 Stamps (for the latency figure of bench/bench_fleet.py): a vehicle map's
 optional ``stamp.scan_rx_unix`` (the wall time the service received the scan
@@ -29,9 +30,12 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 from mapping.fusion import FLEET_VEHICLE, FleetFusion
+from mapping.mapio import write_map_json
 from service.bus import Bus, dumps, keys, make_config
+from service.errors import CliError
 from service.geodesy import enu_between
 
 __all__ = ["FleetService", "main", "extend_parser", "MAPS_KEY", "DEFAULT_CONNECT"]
@@ -47,6 +51,8 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 GET_TIMEOUT_S = 2.0
 #: s the fuser thread sleeps when nothing arrives (it is woken on arrival)
 IDLE_S = 0.5
+#: s between writes of ``--out`` (and once at exit)
+WRITE_EVERY_S = 1.0
 
 
 def _vehicle_of(key: str) -> str | None:
@@ -72,7 +78,7 @@ class FleetService:
         the pure fusion (a new one, converting with :func:`service.geodesy.enu_between`, if None).
     """
 
-    def __init__(self, config, fusion: FleetFusion | None = None):
+    def __init__(self, config, fusion: FleetFusion | None = None, out: str | None = None):
         import zenoh
 
         self.fusion = fusion or FleetFusion(convert=enu_between)
@@ -85,6 +91,9 @@ class FleetService:
         self._refetch = True
         self.stamps: dict[str, float] = {}
         self._bytes: dict[int, tuple] = {}
+        self.out = out
+        self._last_doc: dict | None = None
+        self._last_write = -float("inf")
         self.counts = {"received": 0, "coalesced": 0, "undecodable": 0, "published": 0, "fetched": 0,
                        "stale": 0}
         self.fuse_s: list[float] = []
@@ -176,8 +185,17 @@ class FleetService:
                             "vehicles": dict(sorted(self.stamps.items())), "fused_unix": time.time()}
         self.bus.publish_map(self._serialise(doc))
         self.counts["published"] += 1
+        self._last_doc = doc
+        if self.out and time.monotonic() - self._last_write >= WRITE_EVERY_S:
+            self.write()
         self.fuse_s.append(time.monotonic() - t0)
         del self.fuse_s[:-1000]
+
+    def write(self) -> None:
+        """Write the latest fleet map to ``out`` (validated, atomically), if any."""
+        if self.out and self._last_doc is not None:
+            write_map_json(self.out, self._last_doc)
+            self._last_write = time.monotonic()
 
     def _serialise(self, doc: dict) -> bytes:
         """The fleet map's JSON bytes; an obstacle the fusion left unchanged (the
@@ -197,6 +215,10 @@ class FleetService:
         self._stop.set()
         self._wake.set()
         self._thread.join(5.0)
+        try:
+            self.write()
+        except OSError as exc:  # said, but the session still closes
+            log.error("fleet: cannot write %s: %s", self.out, exc)
         for obj in (self._sub, self._alive):
             try:
                 obj.undeclare()
@@ -210,15 +232,20 @@ def extend_parser(p) -> None:
                    help=f"router endpoint, repeatable (default without a config file: {DEFAULT_CONNECT})")
     p.add_argument("--zenoh-config", metavar="FILE", help="zenoh 1.x JSON5 config file")
     p.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: no limit)")
+    p.add_argument("--out", metavar="FILE.json", default=None,
+                   help="also keep the latest fleet map in this map.json (written atomically, at most every "
+                        f"{WRITE_EVERY_S:g} s, and at exit), for splinegon plot")
 
 
 def main(args) -> int:
     """``splinegon fleet``: run the fuser until SIGINT/SIGTERM (or ``--duration``), exit 0."""
     connect = args.zenoh_connect or ([] if args.zenoh_config else [DEFAULT_CONNECT])
     cfg = make_config(args.zenoh_config, connect=connect)
+    if args.out and not Path(args.out).resolve().parent.is_dir():
+        raise CliError(f"{args.out}: directory {Path(args.out).parent} does not exist")
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    fleet = FleetService(cfg)
+    fleet = FleetService(cfg, out=args.out)
     try:
         print(f"fleet map on {fleet.keys['map']} (fusing {MAPS_KEY})", file=sys.stderr, flush=True)
         stop.wait(args.duration if args.duration > 0 else None)

@@ -78,15 +78,16 @@ def _fleet_docs(session):
     return sub, got
 
 
-def test_fleet_command_fuses_publishes_and_answers_a_late_joiner(network):
+def test_fleet_command_fuses_publishes_and_answers_a_late_joiner(network, tmp_path):
     ep, buses, procs = network
+    out = tmp_path / "fleet-map.json"
     a, b = maps()
     a["stamp"] = {"scan_rx_unix": time.time()}
     buses["uavA"].publish_map(a)             # before the fuser: it gets it from the queryable
     sub_s = open_session(make_config(connect=[ep]))
     sub, got = _fleet_docs(sub_s)
     fleet = subprocess.Popen([sys.executable, "-m", "service", "fleet", "--zenoh-connect", ep,
-                              "--duration", str(2 * WAIT_S)], stderr=subprocess.PIPE, text=True)
+                              "--duration", str(2 * WAIT_S), "--out", str(out)], stderr=subprocess.PIPE, text=True)
     procs.append(fleet)
     try:
         assert _wait_for(lambda: got), "no fleet map from the fuser's get of uavA's map"
@@ -116,6 +117,8 @@ def test_fleet_command_fuses_publishes_and_answers_a_late_joiner(network):
         fleet.send_signal(signal.SIGINT)
         assert fleet.wait(WAIT_S) == 0
         assert "fleet maps published" in fleet.stderr.read()
+        from mapping.mapio import read_map_json
+        assert read_map_json(out)["vehicles"] == ["uavA", "uavB"]   # --out: the latest, at exit
     finally:
         sub.undeclare()
         sub_s.close()
@@ -190,4 +193,7 @@ def test_fleet_bad_config_is_a_one_line_error(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "z.json5" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "service", "fleet", "--out", str(tmp_path / "no" / "f.json")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "does not exist" in r.stderr
 
