@@ -17,13 +17,22 @@ Extensions to that schema (docs/sitl-stub.md) (all optional):
   ``[sensors.attitude]`` rate_hz, noise_deg.
 - ``[mission] preload`` (default true): the route is on the autopilot at start.
 - ``[faults]`` (see :class:`Faults`).
+- a fleet: ``[[vehicle]]`` tables instead of ``[vehicle]`` + ``[mission]``, each
+  with ``name``, ``start``, ``heading_deg``, ``altitude`` and ``route`` (ENU m),
+  optionally the ``[vehicle]`` fields; an optional ``[fleet]`` table gives the
+  fleet's shared defaults (airspeed, max_bank_deg, roll_rate_deg, wp_radius,
+  loiter_radius) and ``altitude_separation_m`` (default 20): the vehicles share
+  the 2D map, not the air, so two vehicles closer in altitude are refused
+  (:func:`fleet_copies` makes N copies of a one-vehicle world, spread round it).
 
 All positions ENU metres about ``origin``; ``*_deg`` angles as docs/architecture.md says.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,8 +43,8 @@ from sitl_stub import shapes as _shapes
 
 __all__ = [
     "WorldError", "World", "VehicleParams", "ImuParams", "GpsParams", "LaserParams",
-    "AttitudeParams", "Sensors", "Window", "Faults", "load_world", "parse_world",
-    "default_world_path", "GRAVITY",
+    "AttitudeParams", "Sensors", "Window", "Faults", "FleetVehicle", "load_world", "parse_world",
+    "fleet_copies", "default_world_path", "GRAVITY", "ALTITUDE_SEPARATION_M", "FLEET_COPY_ALT_STEP_M",
 ]
 
 GRAVITY = 9.80665
@@ -43,6 +52,17 @@ GRAVITY = 9.80665
 IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
 #: the start must be at least this far from every obstacle (m)
 START_CLEARANCE = 5.0
+#: default least altitude difference between two vehicles of a fleet (m): the
+#: 2D map is shared, the air is not (``[fleet] altitude_separation_m``)
+ALTITUDE_SEPARATION_M = 20.0
+#: altitude step between the copies of :func:`fleet_copies` (m)
+FLEET_COPY_ALT_STEP_M = 25.0
+#: a fleet copy's start is pushed out until this far from every obstacle (m)
+FLEET_COPY_START_CLEARANCE_M = 100.0
+#: vehicle names: zenoh key chunks and directory names
+_NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+#: names a vehicle may not take: ``splinegon/fleet/map`` is the fused fleet map
+RESERVED_NAMES = frozenset({"fleet"})
 
 
 class WorldError(ValueError):
@@ -156,6 +176,16 @@ class Faults:
         return float(e.get("packet_loss", self.packet_loss)), float(e.get("corruption", self.corruption))
 
 
+@dataclass(frozen=True, eq=False)
+class FleetVehicle:
+    """One vehicle of a fleet world: its ``name`` (the ``<v>`` of its zenoh keys),
+    its parameters and its ``route`` (N, 2) ENU m."""
+
+    name: str
+    vehicle: VehicleParams
+    route: np.ndarray
+
+
 @dataclass(frozen=True)
 class World:
     """A loaded world. ``origin`` (lat deg, lon deg, alt m AMSL); ENU metres elsewhere."""
@@ -175,6 +205,78 @@ class World:
     #: ``[autopilot] ardupilot_strict``: behave as the measured ArduPlane (the default;
     #: false: the lenient stub of docs/ardupilot-vs-stub.md)
     ardupilot_strict: bool = True
+    #: a fleet world's vehicles (``[[vehicle]]``), in file order; empty for a
+    #: one-vehicle world. ``vehicle`` and ``route`` are then the first one's
+    vehicles: tuple = ()
+    altitude_separation_m: float = ALTITUDE_SEPARATION_M
+
+    @property
+    def is_fleet(self) -> bool:
+        """True for a world of ``[[vehicle]]`` tables (even one)."""
+        return bool(self.vehicles)
+
+    @property
+    def vehicle_names(self) -> list[str]:
+        return [v.name for v in self.vehicles]
+
+    def for_vehicle(self, name: str) -> "World":
+        """The one-vehicle world one simulator flies: this world with vehicle
+        ``name``'s parameters and route, and the seed offset by its index (so
+        that no two vehicles draw the same noise). KeyError for an unknown name."""
+        for i, fv in enumerate(self.vehicles):
+            if fv.name == name:
+                return dataclasses.replace(self, vehicle=fv.vehicle, route=fv.route, vehicles=(),
+                                           seed=self.seed + i)
+        raise KeyError(f"{self.source}: no vehicle named {name!r} (vehicles: {', '.join(self.vehicle_names)})")
+
+
+def fleet_copies(world: World, n: int, alt_step: float = FLEET_COPY_ALT_STEP_M) -> World:
+    """A fleet of ``n`` copies of a one-vehicle ``world``, spread round it.
+
+    Copy k (names ``uav1`` .. ``uavN``) is the vehicle's start, heading and
+    route turned by 360 k / n degrees about the centre of the world's
+    obstacles (of its route when it has none), so that the copies come at the
+    obstacles from different sides; its altitude is the world's plus
+    ``k * alt_step`` m. A turned start nearer an obstacle than
+    ``FLEET_COPY_START_CLEARANCE_M`` is pushed out from the centre until it is
+    not. Deterministic: the same world and ``n`` give the same fleet.
+    Raises :class:`WorldError` for a fleet world or ``n`` < 1.
+    """
+    if world.is_fleet:
+        raise WorldError(f"{world.source}: already a fleet world ([[vehicle]]): copies need a one-vehicle world")
+    if int(n) != n or n < 1:
+        raise WorldError(f"{world.source}: the number of vehicles must be an integer >= 1, got {n!r}")
+    if alt_step < world.altitude_separation_m:
+        raise WorldError(f"copies' altitude step {alt_step} m is below the separation "
+                         f"{world.altitude_separation_m} m")
+    from shapely.geometry import Point
+    from shapely.ops import unary_union
+
+    polys = [sh.polygon() for sh in world.shapes]
+    if polys:
+        c = np.asarray(unary_union(polys).centroid.coords[0], float)
+    elif len(world.route):
+        c = np.asarray(world.route, float).mean(axis=0)
+    else:
+        c = np.asarray(world.vehicle.start, float)
+    v0 = world.vehicle
+    out = []
+    for k in range(int(n)):
+        a = 2.0 * math.pi * k / n
+        rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        start = c + rot @ (np.asarray(v0.start, float) - c)
+        route = (np.asarray(world.route, float).reshape(-1, 2) - c) @ rot.T + c
+        radial = start - c
+        norm = float(np.hypot(*radial))
+        u = radial / norm if norm > 1e-9 else np.array([math.cos(a - math.pi / 2), math.sin(a - math.pi / 2)])
+        for _ in range(200):
+            if all(pg.distance(Point(*start)) >= FLEET_COPY_START_CLEARANCE_M for pg in polys):
+                break
+            start = start + 10.0 * u
+        vp = dataclasses.replace(v0, start=(float(start[0]), float(start[1])), heading=v0.heading + a,
+                                 altitude=v0.altitude + k * alt_step)
+        out.append(FleetVehicle(f"uav{k + 1}", vp, route))
+    return dataclasses.replace(world, vehicle=out[0].vehicle, route=out[0].route, vehicles=tuple(out))
 
 
 def default_world_path() -> Path:
@@ -335,7 +437,7 @@ def _shape(ctx, ob, where):
 def parse_world(doc: dict, source: str = "<world>") -> World:
     """Validate a parsed TOML document into a :class:`World`; raises :class:`WorldError`."""
     ctx = _Ctx(source)
-    _check_keys(ctx, doc, {"name", "seed", "origin", "vehicle", "wind", "sensors", "mission",
+    _check_keys(ctx, doc, {"name", "seed", "origin", "vehicle", "fleet", "wind", "sensors", "mission",
                            "obstacle", "faults", "autopilot"}, "")
     name = doc.get("name", Path(source).stem)
     if not isinstance(name, str):
@@ -349,31 +451,24 @@ def parse_world(doc: dict, source: str = "<world>") -> World:
     origin = (_num(ctx, o, "lat", "origin", lo=-89.0, hi=89.0), _num(ctx, o, "lon", "origin", lo=-180.0, hi=180.0),
               _num(ctx, o, "alt", "origin", 0.0))
 
-    v = _table(ctx, doc, "vehicle", "vehicle", required=True)
-    _check_keys(ctx, v, {"start", "heading_deg", "airspeed", "altitude", "max_bank_deg", "roll_rate_deg",
-                         "wp_radius", "loiter_radius"}, "vehicle")
-    bank = _num(ctx, v, "max_bank_deg", "vehicle", 35.0, positive=True)
-    if bank >= 80:
-        ctx.fail("vehicle.max_bank_deg", f"must be < 80, got {bank!r}")
-    vehicle = VehicleParams(
-        start=_vec2(ctx, v, "start", "vehicle"),
-        heading=math.radians(90.0 - _num(ctx, v, "heading_deg", "vehicle", 0.0)),
-        airspeed=_num(ctx, v, "airspeed", "vehicle", 18.0, positive=True),
-        altitude=_num(ctx, v, "altitude", "vehicle", 100.0),
-        max_bank=math.radians(bank),
-        roll_rate=math.radians(_num(ctx, v, "roll_rate_deg", "vehicle", 60.0, positive=True)),
-        wp_radius=_num(ctx, v, "wp_radius", "vehicle", 30.0, positive=True),
-        loiter_radius=_num(ctx, v, "loiter_radius", "vehicle", 60.0, positive=True),
-    )
-    if vehicle.loiter_radius < vehicle.min_turn_radius:
-        ctx.fail("vehicle.loiter_radius", f"must be >= the minimum turn radius "
-                 f"{vehicle.min_turn_radius:.1f} m, got {vehicle.loiter_radius!r}")
+    fleet_doc = doc.get("fleet")
+    if isinstance(doc.get("vehicle"), list):
+        vehicles, separation = _fleet(ctx, doc)
+        vehicle = vehicles[0].vehicle
+    else:
+        if fleet_doc is not None:
+            ctx.fail("fleet", "only with [[vehicle]] tables (a fleet world); this file has one [vehicle]")
+        v = _table(ctx, doc, "vehicle", "vehicle", required=True)
+        _check_keys(ctx, v, _VEHICLE_KEYS, "vehicle")
+        vehicle = _vehicle(ctx, v, "vehicle", {})
+        vehicles, separation = (), ALTITUDE_SEPARATION_M
 
     w = _table(ctx, doc, "wind", "wind")
     _check_keys(ctx, w, {"speed", "from_deg"}, "wind")
     ws = _num(ctx, w, "speed", "wind", 0.0, nonneg=True)
-    if ws >= 0.8 * vehicle.airspeed:
-        ctx.fail("wind.speed", f"must be < 0.8 airspeed = {0.8 * vehicle.airspeed:.1f} m/s, got {ws!r}")
+    slowest = min([vehicle.airspeed] + [fv.vehicle.airspeed for fv in vehicles])
+    if ws >= 0.8 * slowest:
+        ctx.fail("wind.speed", f"must be < 0.8 airspeed = {0.8 * slowest:.1f} m/s, got {ws!r}")
     wfrom = math.radians(_num(ctx, w, "from_deg", "wind", 0.0))
     # wind blowing FROM compass bearing b moves air towards b + 180
     wind = (-ws * math.sin(wfrom), -ws * math.cos(wfrom))
@@ -426,7 +521,11 @@ def parse_world(doc: dict, source: str = "<world>") -> World:
 
     m = _table(ctx, doc, "mission", "mission")
     _check_keys(ctx, m, {"waypoints", "preload"}, "mission")
+    if vehicles and "waypoints" in m:
+        ctx.fail("mission.waypoints", "a fleet world gives each [[vehicle]] its own route (vehicle[i].route)")
     route = _points(ctx, m["waypoints"], "mission.waypoints", 1) if "waypoints" in m else np.zeros((0, 2))
+    if vehicles:
+        route = vehicles[0].route
     preload = m.get("preload", True)
     if not isinstance(preload, bool):
         ctx.fail("mission.preload", f"must be true or false, got {preload!r}")
@@ -437,11 +536,13 @@ def parse_world(doc: dict, source: str = "<world>") -> World:
     shapes = [_shape(ctx, ob, f"obstacle[{i}]") for i, ob in enumerate(obs)]
     polys = [sh.polygon() for sh in shapes]
     from shapely.geometry import Point
-    start = Point(*vehicle.start)
+    starts = ([(f" of vehicle[{k}] ({fv.name})", fv.vehicle.start) for k, fv in enumerate(vehicles)]
+              if vehicles else [("", vehicle.start)])
     for i, pg in enumerate(polys):
-        if pg.distance(start) < START_CLEARANCE:
-            ctx.fail(f"obstacle[{i}]", f"lies under the start position {list(vehicle.start)} "
-                     f"(closer than {START_CLEARANCE} m)")
+        for who, xy in starts:
+            if pg.distance(Point(*xy)) < START_CLEARANCE:
+                ctx.fail(f"obstacle[{i}]", f"lies under the start position{who} {list(xy)} "
+                         f"(closer than {START_CLEARANCE} m)")
         for j in range(i):
             if pg.intersects(polys[j]):
                 ctx.fail(f"obstacle[{i}]", f"overlaps obstacle[{j}]")
@@ -455,7 +556,80 @@ def parse_world(doc: dict, source: str = "<world>") -> World:
     return World(name=name, origin=origin, vehicle=vehicle, wind=wind,
                  sensors=Sensors(imu, gps, laser, att), route=route, preload_mission=preload,
                  shapes=shapes, shape_specs=list(obs), faults=faults, seed=seed, source=source,
-                 ardupilot_strict=strict)
+                 ardupilot_strict=strict, vehicles=tuple(vehicles), altitude_separation_m=separation)
+
+
+#: the keys of a ``[vehicle]`` table (and of a ``[[vehicle]]`` one, with name and route)
+_VEHICLE_KEYS = {"start", "heading_deg", "airspeed", "altitude", "max_bank_deg", "roll_rate_deg",
+                 "wp_radius", "loiter_radius"}
+#: the ``[vehicle]`` keys a ``[fleet]`` table may give every vehicle
+_SHARED_KEYS = {"airspeed", "max_bank_deg", "roll_rate_deg", "wp_radius", "loiter_radius"}
+
+
+def _vehicle(ctx, v, where, shared) -> VehicleParams:
+    """A :class:`VehicleParams` from a vehicle table; a key it lacks comes from
+    ``shared`` (a ``[fleet]`` table), then from the defaults."""
+    def num(key, default, **kw):
+        if key not in v and key in shared:
+            return _num(ctx, shared, key, "fleet", default, **kw)
+        return _num(ctx, v, key, where, default, **kw)
+
+    bank = num("max_bank_deg", 35.0, positive=True)
+    if bank >= 80:
+        ctx.fail(f"{where}.max_bank_deg" if "max_bank_deg" in v or "max_bank_deg" not in shared
+                 else "fleet.max_bank_deg", f"must be < 80, got {bank!r}")
+    vehicle = VehicleParams(
+        start=_vec2(ctx, v, "start", where),
+        heading=math.radians(90.0 - _num(ctx, v, "heading_deg", where, 0.0)),
+        airspeed=num("airspeed", 18.0, positive=True),
+        altitude=_num(ctx, v, "altitude", where, 100.0),
+        max_bank=math.radians(bank),
+        roll_rate=math.radians(num("roll_rate_deg", 60.0, positive=True)),
+        wp_radius=num("wp_radius", 30.0, positive=True),
+        loiter_radius=num("loiter_radius", 60.0, positive=True),
+    )
+    if vehicle.loiter_radius < vehicle.min_turn_radius:
+        ctx.fail(f"{where}.loiter_radius", f"must be >= the minimum turn radius "
+                 f"{vehicle.min_turn_radius:.1f} m, got {vehicle.loiter_radius!r}")
+    return vehicle
+
+
+def _fleet(ctx, doc) -> tuple[list, float]:
+    """The ``[[vehicle]]`` tables of a fleet world and its altitude separation (m)."""
+    f = _table(ctx, doc, "fleet", "fleet")
+    _check_keys(ctx, f, _SHARED_KEYS | {"altitude_separation_m"}, "fleet")
+    separation = _num(ctx, f, "altitude_separation_m", "fleet", ALTITUDE_SEPARATION_M, nonneg=True)
+    tables = doc["vehicle"]
+    if not tables:
+        ctx.fail("vehicle", "an empty [[vehicle]] array: give at least one vehicle")
+    out: list[FleetVehicle] = []
+    for k, v in enumerate(tables):
+        where = f"vehicle[{k}]"
+        if not isinstance(v, dict):
+            ctx.fail(where, "must be a table")
+        _check_keys(ctx, v, _VEHICLE_KEYS | {"name", "route"}, where)
+        for key in ("name", "start", "altitude", "route"):
+            if key not in v:
+                ctx.fail(f"{where}.{key}", "missing (every [[vehicle]] has a name, a start, an altitude "
+                         "and a route)")
+        name = v["name"]
+        if not isinstance(name, str) or not _NAME_RE.match(name):
+            ctx.fail(f"{where}.name", f"must be 1-32 letters, digits, '_' or '-' (a zenoh key chunk), "
+                     f"got {name!r}")
+        if name in RESERVED_NAMES:
+            ctx.fail(f"{where}.name", f"{name!r} is reserved (splinegon/{name}/map is the fused fleet map)")
+        for j, other in enumerate(out):
+            if other.name == name:
+                ctx.fail(f"{where}.name", f"{name!r} is already the name of vehicle[{j}]: names must differ")
+        params = _vehicle(ctx, v, where, f)
+        for j, other in enumerate(out):
+            if abs(other.vehicle.altitude - params.altitude) < separation:
+                ctx.fail(f"{where}.altitude", f"{params.altitude:g} m is within {separation:g} m of "
+                         f"vehicle[{j}] ({other.name}) at {other.vehicle.altitude:g} m: vehicles are "
+                         f"separated by altitude (fleet.altitude_separation_m)")
+        route = _points(ctx, v["route"], f"{where}.route", 1)
+        out.append(FleetVehicle(name, params, route))
+    return out, separation
 
 
 def _faults(ctx, f) -> Faults:
