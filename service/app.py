@@ -51,6 +51,8 @@ from service.guidance import (CommandAction, EventAction, Guidance, GuidanceConf
                               PlanAction, PlanResult, UploadAction)
 from service.link import MavLink, check_url
 from service.missions import AUTOPILOT_ERRORS, MissionClient, from_mavsdk, items_equal, mode_name, route_from_items, to_mavsdk
+from service.guidance.peers import is_foreign, resolve_peers
+from service.peers import ForeignIds, PeerMaps, foreign_obstacles
 from service.pipeline import Pipeline
 from service.signing import SigningKeyError, read_signing_key
 from service.planning.mission import do_jump, loiter_unlim
@@ -104,6 +106,9 @@ RING_SPACING_M = 1.0
 #: DO_JUMP repeats of an orbit's lap (the service re-plans long before)
 ORBIT_REPEATS = 10
 STATE_SCHEMA = "splinegon.state/1"
+#: wall s between two looks at the other vehicles' maps (each look parses and
+#: converts only what changed)
+PEER_REFRESH_S = 0.25
 
 
 #: how long the service waits at exit for a plan already running in the worker
@@ -152,6 +157,13 @@ class ServiceConfig:
     tlog: str | None = None            # append every inbound MAVLink message to this .tlog
     signing_key: str | None = None     # MAVLink 2 signing key file: sign every frame sent
     setup_signing: bool = False        # install that key on the autopilot (SETUP_SIGNING) at connect
+    #: the fleet: other vehicles' maps (splinegon/*/map) are avoided, and an
+    #: obstacle another vehicle closed is not orbited again when its bound is at
+    #: most peer_bound_factor x our typical closed bound (the median of ours, or
+    #: peer_typical_bound_m before we closed any)
+    ignore_peers: bool = False
+    peer_bound_factor: float = 2.0
+    peer_typical_bound_m: float = 2.5
 
 
 #: serve's own flags: (flag, ServiceConfig field, help); type and default come from the field
@@ -164,6 +176,9 @@ SERVE_FLAGS = (
     ("--altitude", "altitude", "mission altitude above home, m (default: the route's)"),
     ("--start", "start", "arm the vehicle and start the mission (off: the operator does)"),
     ("--exit-when-done", "exit_when_done", "exit once the route is flown"),
+    ("--ignore-peers", "ignore_peers", "do not subscribe to the other vehicles' maps (splinegon/*/map)"),
+    ("--peer-bound-factor", "peer_bound_factor",
+     "an obstacle another vehicle closed is not orbited again while its bound is at most this times ours"),
 )
 
 
@@ -274,6 +289,17 @@ class Service:
         self._persist_now = False
         self._last_persist = 0.0
         self._last_state_t = -math.inf
+        #: the other vehicles' maps (service.peers), None with ignore_peers
+        self.peers = None
+        self._foreign_ids = ForeignIds()
+        self._foreign_cache: dict = {}
+        self._foreign: list = []
+        self._peer_seen = -1
+        self._peer_refresh = -math.inf
+        self._peer_key = None
+        self._peer_view = None
+        #: own id -> (vehicle, its id, its bound) of the closed foreign obstacle standing in for it
+        self.closed_elsewhere: dict = {}
 
     # -- what the demo and the state report read -------------------------------------
 
@@ -398,6 +424,8 @@ class Service:
                 pass
 
         self.bus = Bus(self.cfg.vehicle, self._zenoh_cfg)
+        if not self.cfg.ignore_peers:
+            self.peers = PeerMaps(self.bus.session, self.cfg.vehicle)
         # planning is pure CPU: a worker process gives it the other core instead
         # of a thread fighting the telemetry loop for the GIL
         self._pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"),
@@ -450,6 +478,8 @@ class Service:
         finally:
             if self.link is not None:
                 await self.link.close()
+            if self.peers is not None:
+                self.peers.close()
             if self.bus is not None:
                 self.bus.close()
             if not warm.done():
@@ -759,9 +789,15 @@ class Service:
             targets = list(mission.targets)
             text = (f"splinegon: orbit obstacle {targets[0]}" if mission.kind == "orbit" and targets
                     else f"splinegon: {mission.kind} ({mission.reason})")
+            extra = {}
+            if mission.kind == "orbit":
+                # where the targets are (ENU m): the fleet's score counts laps per true obstacle
+                rings = {o.id: o.ring for o in obs0.obstacles}
+                extra["centers"] = [np.round(np.asarray(rings[i], float).mean(axis=0), 1).tolist()
+                                    for i in targets if i in rings and len(rings[i])]
             self._event({"kind": kind, "plan": mission.kind, "reason": mission.reason, "items": len(items),
                          "obstacle_id": targets[0] if targets else None, "obstacle_ids": targets,
-                         "sent_t": round(obs0.t, 2), **phases}, text, MAV_SEVERITY_INFO)
+                         "sent_t": round(obs0.t, 2), **phases, **extra}, text, MAV_SEVERITY_INFO)
             self.bus.publish_mission(self._mission_doc(items, mission))
             if mission.kind == "route":
                 self._fences_wanted.set()
@@ -855,7 +891,48 @@ class Service:
             out.append(MapObstacle(id=-(k + 1), ring=np.asarray(pts, float).reshape(-1, 2), closed=False,
                                    bound_m=math.inf))
         self._ring_cache = cache
-        return out
+        return self._with_peers(out)
+
+    def _with_peers(self, own: list) -> list:
+        """``own`` with the other vehicles' obstacles (service.peers ->
+        service.guidance.peers.resolve_peers): each avoided with its vehicle's
+        bound; an own open track that a trusted foreign closed one covers handed
+        to guidance as closed, and kept out of its orbits (``orbit_done``)."""
+        if self.peers is None or self.est.origin is None:
+            return own
+        now = time.monotonic()
+        if self.peers.version != self._peer_seen and now - self._peer_refresh >= PEER_REFRESH_S:
+            self._peer_seen, self._peer_refresh = self.peers.version, now
+            self._foreign = foreign_obstacles(self.peers.docs(), tuple(self.est.origin), self._foreign_ids,
+                                              self._foreign_cache)
+            self._peer_key = None
+        if not self._foreign:
+            return own
+        mine = [o.bound_m for o in own if o.closed and o.id >= 0 and math.isfinite(o.bound_m)]
+        typical = float(np.median(mine)) if mine else self.cfg.peer_typical_bound_m
+        accept = self.cfg.peer_bound_factor * typical
+        key = (round(accept, 2), self._peer_seen,
+               tuple((o.id, o.closed, id(o.ring), len(o.ring), o.ring[:1].tobytes()) for o in own))
+        if key != self._peer_key:
+            self._peer_key, self._peer_view = key, resolve_peers(own, self._foreign, accept)
+            self._note_covered(self._peer_view)
+        view = self._peer_view
+        if self.guidance is not None:
+            self.guidance.orbit_done.update(view.no_orbit)
+        return list(view.obstacles)
+
+    def _note_covered(self, view) -> None:
+        """An event the first time a foreign closed obstacle stands in for an own track."""
+        bounds = {o.id: o.bound_m for o in view.obstacles}
+        for own_id, fid in view.covered.items():
+            if own_id in self.closed_elsewhere:
+                continue
+            name, their = self._foreign_ids.source(fid) or ("?", -1)
+            self.closed_elsewhere[own_id] = {"vehicle": name, "their_id": their,
+                                             "bound_m": round(float(bounds.get(own_id, math.nan)), 2)}
+            self.counts["closed_elsewhere"] = self.counts.get("closed_elsewhere", 0) + 1
+            self._event({"kind": "closed_elsewhere", "obstacle_id": own_id, **self.closed_elsewhere[own_id]},
+                        f"splinegon: obstacle {own_id} closed by {name}", MAV_SEVERITY_INFO)
 
     def _pose(self):
         p = self.est.pose()          # None before the first fix
@@ -901,7 +978,7 @@ class Service:
             # missions first: a fence transfer holds the link for a while, so it
             # waits until no plan is pending and no mapped obstacle is still open
             while (self.guidance is None or self.mode != "route"
-                   or any(not o.closed for o in self.est.map.obstacles)
+                   or any(not o.closed for o in self._map_obstacles() if 0 <= o.id and not is_foreign(o.id))
                    or not self.guidance.quiet(self.observation(), self._fence_busy_s)):
                 await asyncio.sleep(0.05)
             if self.link.connected and self.est.origin is not None:
@@ -1030,7 +1107,8 @@ class Service:
                 "waypoints": g.waypoint_report() if g is not None else None,
                 "waypoint_states": list(g.wp_state) if g is not None else self._saved.get("wp_state"),
                 "route_complete": self.done, "mode": self.mode, "orbit_id": self.orbit_id,
-                "orbit_done_ids": sorted(g.orbit_done) if g is not None else self._saved.get("orbit_done_ids", []),
+                "orbit_done_ids": (sorted(i for i in g.orbit_done if not is_foreign(i)) if g is not None
+                                   else self._saved.get("orbit_done_ids", [])),
                 "streams": self.streams, "counts": self.counts}
 
     def _persist(self, force: bool = False) -> None:
