@@ -9,6 +9,9 @@ to score the result; the service never sees it.
 
 Outputs in ``--out`` (docs/architecture.md, Command line): map.json, map.geojson, map.png,
 mission.plan, trajectory.csv, truth.csv, summary.json.
+
+A fleet world (``[[vehicle]]``) or ``--vehicles N`` runs service.demo_fleet
+instead: one stub and one service per vehicle, this one router.
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ import numpy as np
 
 from service.errors import CliError
 
-__all__ = ["main", "extend_parser", "run_demo", "score", "DEFAULT_SPEEDUP"]
+__all__ = ["main", "extend_parser", "run_demo", "score", "fly", "write_outputs", "connect_endpoint", "load_demo_world",
+           "read_truth", "to_world_enu", "with_link_cut", "demo_speedup", "demo_signing_key", "make_out_dir",
+           "StubProcess", "DEFAULT_SPEEDUP"]
 
 log = logging.getLogger(__name__)
 
@@ -71,17 +76,23 @@ def extend_parser(p) -> None:
                    help="run the stub in a thread of this process instead of a child process")
     p.add_argument("--link-cut", type=float, nargs=2, metavar=("START", "DURATION"), default=None,
                    help="cut the MAVLink link for DURATION sim seconds at sim time START")
+    p.add_argument("--vehicles", type=int, default=None, metavar="N",
+                   help="fly N copies of the (one-vehicle) world's vehicle, their routes turned round the "
+                        "world, names uav1..uavN, altitudes 25 m apart (outputs in OUT/<name>/)")
 
 
 
 def main(args) -> int:
     summary = asyncio.run(run_demo(args))
-    return 0 if summary is not None else 2
+    if summary is None:
+        return 2
+    # a fleet whose vehicle ended without its outputs
+    return 1 if summary.get("failed_vehicles") else 0
 
 
 # ----------------------------------------------------------------------------
 
-def _load_world(path):
+def load_demo_world(path):
     from sitl_stub.world import WorldError, default_world_path, load_world
 
     try:
@@ -103,7 +114,7 @@ class StubProcess:
     """
 
     def __init__(self, world_path: str, speedup: float, endpoints, truth_path: str, link_cut=None,
-                 signing_key: bytes | None = None):
+                 signing_key: bytes | None = None, fleet=None):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
@@ -111,7 +122,7 @@ class StubProcess:
         self._parent, child = ctx.Pipe()
         self._proc = ctx.Process(target=_stub_child, name="sitl-stub",
                                  args=(world_path, speedup, list(endpoints), truth_path, link_cut, child, self._t,
-                                       signing_key),
+                                       signing_key, fleet),
                                  daemon=True)
         self.truth_path = truth_path
         self.stats: dict = {}
@@ -149,10 +160,10 @@ class StubProcess:
         if self._proc.is_alive():
             self._proc.terminate()
             self._proc.join(5)
-        self.truth = _read_truth(self.truth_path)
+        self.truth = read_truth(self.truth_path)
 
 
-def _read_truth(path) -> list:
+def read_truth(path) -> list:
     rows = []
     try:
         with open(path) as f:
@@ -167,7 +178,7 @@ def _read_truth(path) -> list:
 
 
 def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval,
-                signing_key=None):  # pragma: no cover - child
+                signing_key=None, fleet=None):  # pragma: no cover - child
     import threading
 
     from service.cli import GIL_SWITCH_S
@@ -175,9 +186,13 @@ def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval
 
     sys.setswitchinterval(GIL_SWITCH_S)
     try:
-        world = _load_world(world_path)
+        world = load_demo_world(world_path)
+        if fleet is not None:
+            # (copies or None, vehicle name): that vehicle's one-vehicle world
+            from service.demo_fleet import vehicle_world
+            world = vehicle_world(world, *fleet)
         if link_cut:
-            world = _with_link_cut(world, *link_cut)
+            world = with_link_cut(world, *link_cut)
         sim = Simulator(world, speedup=speedup, endpoints=endpoints, truth_path=truth_path,
                         signing_key=signing_key).start()
     except BaseException as exc:  # noqa: BLE001 - reported to the parent
@@ -206,12 +221,12 @@ def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval
         pass
 
 
-def _service_config(world, args, port, router_ep, state_dir, speedup):
+def _service_config(world, args, port, router_ep, state_dir, speedup, vehicle=None):
     from service.app import ServiceConfig
 
     v = world.vehicle
     return ServiceConfig(
-        mavlink=f"tcp:127.0.0.1:{port}", zenoh_connect=[router_ep], vehicle=args.vehicle,
+        mavlink=f"tcp:127.0.0.1:{port}", zenoh_connect=[router_ep], vehicle=vehicle or args.vehicle,
         state_dir=str(state_dir), turn_radius=TURN_RADIUS_FACTOR * v.min_turn_radius,
         margin=args.margin, standoff=args.standoff, laser_range=world.sensors.laser.max_range,
         altitude=v.altitude, start=True, exit_when_done=True, max_sim_time=args.max_sim_time,
@@ -224,32 +239,66 @@ def _service_config(world, args, port, router_ep, state_dir, speedup):
 
 async def run_demo(args) -> dict:
     """Run the demo described by ``args`` (the ``demo`` flags); returns the summary dict."""
-    from service.app import Service
     from service.bus import make_config, open_session
-    from sitl_stub.sim import Simulator
 
-    world = _load_world(args.world)
+    world = load_demo_world(args.world)
+    n = getattr(args, "vehicles", None)
+    if world.is_fleet or (n is not None and n != 1):
+        from service.demo_fleet import run_fleet
+
+        return await run_fleet(args, world)
     if args.link_cut:
-        world = _with_link_cut(world, *args.link_cut)
+        world = with_link_cut(world, *args.link_cut)
+    speedup = demo_speedup(args)
+    key = demo_signing_key(args)
+    out = make_out_dir(args.out)
+    router = open_session(make_config(listen=[args.zenoh_listen], mode="router"))
+    try:
+        summary, _svc = await fly(args, world, out, connect_endpoint(args.zenoh_listen), speedup, key)
+        _print_summary(summary)
+        return summary
+    finally:
+        router.close()
+
+
+def demo_speedup(args) -> float:
     speedup = float(args.speedup) if args.speedup else DEFAULT_SPEEDUP
     if not speedup > 0:
         raise CliError(f"--speedup must be > 0, got {args.speedup}")
-    key = None
-    if getattr(args, "signing_key", None):
-        from service.signing import SigningKeyError, read_signing_key
-        try:
-            key = read_signing_key(args.signing_key)
-        except SigningKeyError as exc:
-            raise CliError(f"--signing-key: {exc}") from None
-    out = Path(args.out)
+    return speedup
+
+
+def demo_signing_key(args) -> bytes | None:
+    if not getattr(args, "signing_key", None):
+        return None
+    from service.signing import SigningKeyError, read_signing_key
+    try:
+        return read_signing_key(args.signing_key)
+    except SigningKeyError as exc:
+        raise CliError(f"--signing-key: {exc}") from None
+
+
+def make_out_dir(path) -> Path:
+    out = Path(path)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CliError(f"--out {out}: {exc.strerror}") from None
+    return out
+
+
+async def fly(args, world, out: Path, router_ep: str, speedup: float, key, fleet=None, vehicle=None,
+               label: str = "demo"):
+    """One vehicle: its stub, its service (connected to the router at
+    ``router_ep``), flown until done; its outputs written in ``out``.
+    ``fleet``: (copies or None, name) for the stub child to pick that vehicle
+    of a fleet world; ``vehicle``: the service's name. Returns (summary, service)."""
+    from service.app import Service
+    from sitl_stub.sim import Simulator
+
     state_dir = out / "state"
     if (state_dir / "state.json").exists():
         (state_dir / "state.json").unlink()  # a demo starts from an empty map
-    router = open_session(make_config(listen=[args.zenoh_listen], mode="router"))
     wall0 = time.monotonic()
     sim = None
     try:
@@ -264,9 +313,9 @@ async def run_demo(args) -> dict:
             from sitl_stub.world import default_world_path
 
             sim = StubProcess(str(args.world or default_world_path()), speedup, endpoints,
-                              str(out / "truth.csv"), link_cut=args.link_cut, signing_key=key).start()
-        cfg = _service_config(world, args, sim.ports[0], _connect_ep(args.zenoh_listen), state_dir, speedup)
-        progress = _Progress(world, sim, live=not args.no_live)
+                              str(out / "truth.csv"), link_cut=args.link_cut, signing_key=key, fleet=fleet).start()
+        cfg = _service_config(world, args, sim.ports[0], router_ep, state_dir, speedup, vehicle=vehicle)
+        progress = _Progress(world, sim, live=not args.no_live, label=label)
         svc = Service(cfg)
         svc.prepare()
         progress.svc = svc
@@ -284,15 +333,13 @@ async def run_demo(args) -> dict:
         wall = time.monotonic() - wall0
         summary = write_outputs(out, world, sim, svc, wall, speedup)
         summary["second_endpoint_port"] = sim.ports[1]
-        _print_summary(summary)
-        return summary
+        return summary, svc
     finally:
         if sim is not None and sim.is_running():
             sim.stop()
-        router.close()
 
 
-def _connect_ep(listen_ep: str) -> str:
+def connect_endpoint(listen_ep: str) -> str:
     """Where the service connects for a router listening on ``listen_ep``."""
     proto, _, addr = listen_ep.partition("/")
     host, _, port = addr.rpartition(":")
@@ -301,7 +348,7 @@ def _connect_ep(listen_ep: str) -> str:
     return f"{proto}/{host}:{port}"
 
 
-def _with_link_cut(world, start, duration):
+def with_link_cut(world, start, duration):
     import dataclasses
 
     from sitl_stub.world import Window
@@ -317,8 +364,9 @@ def _with_link_cut(world, start, duration):
 class _Progress:
     """Live progress: sim time, speedup, obstacles found/closed, waypoints, errors."""
 
-    def __init__(self, world, sim, live: bool):
+    def __init__(self, world, sim, live: bool, label: str = "demo"):
         self.world = world
+        self.label = label
         self.sim = sim
         self.svc = None
         self.live = None
@@ -364,7 +412,7 @@ class _Progress:
             elif time.monotonic() - self._last_line >= 5.0:
                 self._last_line = time.monotonic()
                 r = self._row()
-                print(f"demo: sim {r['sim']:.0f} s ({r['speedup']:.1f}x), obstacles {r['found']} found "
+                print(f"{self.label}: sim {r['sim']:.0f} s ({r['speedup']:.1f}x), obstacles {r['found']} found "
                       f"{r['closed']} closed, waypoint {r['wp']}/{r['route']}, mode {r['mode']}, "
                       f"errors {r['errors']}", flush=True)
 
@@ -378,7 +426,7 @@ class _Progress:
 # outputs and scoring
 # ----------------------------------------------------------------------------
 
-def _to_world_enu(xy, from_origin, world_origin):
+def to_world_enu(xy, from_origin, world_origin):
     """ENU m about ``from_origin`` -> ENU m about ``world_origin`` (through WGS84)."""
     from service.geodesy import enu_between
 
@@ -402,7 +450,7 @@ def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float 
     origin = (doc["origin"]["lat"], doc["origin"]["lon"], doc["origin"]["alt"])
     mapped = []
     for ob in doc["obstacles"]:
-        poly = _to_world_enu(ob["polyline"], origin, world.origin)
+        poly = to_world_enu(ob["polyline"], origin, world.origin)
         mapped.append((ob, poly))
     used = set()
     per = []
@@ -450,7 +498,7 @@ def score(world, doc: dict, truth_xy: np.ndarray, margin: float, reach_m: float 
         state = told.get("state", "pending")
         target = wp
         if told.get("moved_to") is not None:
-            target = _to_world_enu(np.asarray([told["moved_to"]], float), origin, world.origin)[0]
+            target = to_world_enu(np.asarray([told["moved_to"]], float), origin, world.origin)[0]
         d = (float(np.min(np.hypot(truth_xy[:, 0] - target[0], truth_xy[:, 1] - target[1])))
              if len(truth_xy) else math.inf)
         reached.append({"waypoint": wp.tolist(), "state": state, "moved": bool(told.get("moved")),
@@ -484,7 +532,7 @@ def write_outputs(out: Path, world, sim, svc, wall: float, speedup: float) -> di
     _write_plan(out / "mission.plan", svc)
     truth_xy = np.asarray([(r[1], r[2]) for r in sim.truth], float).reshape(-1, 2)
     if getattr(sim, "truth_path", None) is None and (out / "truth.csv").exists() and not len(truth_xy):
-        truth_xy = np.asarray([(r[1], r[2]) for r in _read_truth(out / "truth.csv")], float).reshape(-1, 2)
+        truth_xy = np.asarray([(r[1], r[2]) for r in read_truth(out / "truth.csv")], float).reshape(-1, 2)
     sc = score(world, doc, truth_xy, svc.cfg.margin,
                waypoints=svc.guidance.waypoint_report() if svc.guidance is not None else None)
     _plot(out / "map.png", doc, rows, world, truth_xy)
@@ -542,12 +590,12 @@ def _plot(path: Path, doc, rows, world, truth_xy) -> None:
     from service.plot import plot_map, save_png
 
     origin = (doc["origin"]["lat"], doc["origin"]["lon"], doc["origin"]["alt"])
-    truth_rings = [_to_world_enu(np.asarray(s.polygon().exterior.coords)[:-1], world.origin, origin)
+    truth_rings = [to_world_enu(np.asarray(s.polygon().exterior.coords)[:-1], world.origin, origin)
                    for s in world.shapes]
     traj = np.asarray([(r[3], r[4]) for r in rows], float).reshape(-1, 2)
     fig, ax = plt.subplots(figsize=(9, 9))
     plot_map(doc, ax=ax, trajectory=traj, truth=truth_rings)
-    tr = _to_world_enu(truth_xy, world.origin, origin)
+    tr = to_world_enu(truth_xy, world.origin, origin)
     if len(tr):
         ax.plot(tr[:, 0], tr[:, 1], ":", color="tab:orange", lw=0.8, label="true track")
     save_png(fig, path)

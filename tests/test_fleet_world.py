@@ -1,0 +1,283 @@
+"""The fleet without flying (issue 12): world files with several vehicles, the
+other vehicles' obstacles in our frame, and the rule that an obstacle another
+vehicle closed is not circumnavigated again.
+
+Why: a fleet shares one 2D map but not the air, so a world whose vehicles
+share an altitude, or a name (their zenoh keys), must fail at once with the
+key named; a foreign obstacle converted through the wrong origin would be
+avoided in the wrong place; and a vehicle that orbits what another one has
+already closed wastes the fleet's time. All pure or on loopback zenoh; no
+MAVLink.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from service.geodesy import enu_to_latlon, latlon_to_enu
+from service.guidance import EventAction, Guidance, GuidanceConfig, MapObstacle, Observation, PlanAction, solve
+from service.guidance.peers import FOREIGN_ID_BASE, is_foreign, resolve_peers
+from service.guidance import UploadAction
+from service.peers import ForeignIds, foreign_obstacles
+from sitl_stub.world import WorldError, default_world_path, fleet_copies, load_world, parse_world
+
+ORIGIN = {"lat": 51.6, "lon": -1.6, "alt": 100.0}
+CFG = GuidanceConfig(turn_radius=40.0, margin=20.0, standoff=50.0, laser_range=120.0)
+ROUTE = np.array([[0.0, 800.0], [600.0, 800.0]])
+
+
+def _fleet_doc(*vehicles, **over):
+    d = {"origin": dict(ORIGIN), "vehicle": [dict(v) for v in vehicles],
+         "obstacle": [{"shape": "circle", "center": [0.0, 200.0], "radius": 40.0}]}
+    d.update(over)
+    return d
+
+
+def _v(name, alt, start=(0.0, -400.0), route=((0.0, 600.0),), **kw):
+    return {"name": name, "start": list(start), "heading_deg": 0.0, "altitude": alt,
+            "route": [list(p) for p in route], **kw}
+
+
+# -- world files ---------------------------------------------------------------
+
+def test_a_fleet_world_parses_each_vehicle_with_shared_defaults():
+    w = parse_world(_fleet_doc(_v("a", 100.0), _v("b", 130.0, start=(300.0, -400.0), airspeed=20.0, loiter_radius=100.0),
+                               fleet={"max_bank_deg": 30.0, "airspeed": 16.0}))
+    assert w.is_fleet and w.vehicle_names == ["a", "b"]
+    a, b = w.vehicles
+    assert a.vehicle.airspeed == 16.0 and b.vehicle.airspeed == 20.0          # own value beats the fleet's
+    assert math.isclose(a.vehicle.max_bank, math.radians(30.0)) and math.isclose(b.vehicle.max_bank, math.radians(30.0))
+    assert w.vehicle is a.vehicle and np.array_equal(w.route, a.route)       # the first one's, for old readers
+    one = w.for_vehicle("b")
+    assert not one.is_fleet and one.vehicle.start == (300.0, -400.0) and one.vehicle.altitude == 130.0
+    assert one.seed == w.seed + 1                                            # no two vehicles draw the same noise
+    with pytest.raises(KeyError):
+        w.for_vehicle("c")
+
+
+def test_a_one_vehicle_world_is_unchanged():
+    w = load_world(default_world_path())
+    assert not w.is_fleet and w.vehicles == () and len(w.route) >= 2
+
+
+@pytest.mark.parametrize("doc,where", [
+    (_fleet_doc({"start": [0.0, -400.0], "altitude": 100.0, "route": [[0.0, 600.0]]}), "vehicle[0].name: missing"),
+    (_fleet_doc(_v("a", 100.0), _v("a", 200.0)), "vehicle[1].name: 'a' is already the name of vehicle[0]"),
+    (_fleet_doc(_v("a", 100.0), _v("b", 110.0)), "vehicle[1].altitude: 110 m is within 20 m of vehicle[0] (a)"),
+    (_fleet_doc(_v("a", 100.0), _v("b", 140.0), fleet={"altitude_separation_m": 50.0}),
+     "vehicle[1].altitude: 140 m is within 50 m"),
+    (_fleet_doc(_v("fleet", 100.0)), "vehicle[0].name: 'fleet' is reserved"),
+    (_fleet_doc(_v("a b", 100.0)), "vehicle[0].name: must be"),
+    (_fleet_doc({"name": "a", "start": [0.0, -400.0], "altitude": 100.0}), "vehicle[0].route: missing"),
+    (_fleet_doc(_v("a", 100.0), mission={"waypoints": [[0.0, 1.0]]}), "mission.waypoints: a fleet world"),
+    (_fleet_doc(_v("a", 100.0, start=(0.0, 200.0))), "obstacle[0]: lies under the start position of vehicle[0] (a)"),
+    (_fleet_doc(_v("a", 100.0, speed=3.0)), "vehicle[0].speed: unknown key"),
+    ({"origin": dict(ORIGIN), "vehicle": {"start": [0, -400]}, "fleet": {}}, "fleet: only with [[vehicle]]"),
+])
+def test_a_bad_fleet_world_names_the_key(doc, where):
+    with pytest.raises(WorldError) as exc:
+        parse_world(doc, source="f.toml")
+    msg = str(exc.value)
+    assert msg.startswith("f.toml: ") and where in msg and "\n" not in msg
+
+
+def test_a_bad_fleet_world_is_exit_2_at_the_demo(tmp_path):
+    p = tmp_path / "same_alt.toml"
+    p.write_text('[origin]\nlat = 51.6\nlon = -1.6\nalt = 100.0\n'
+                 '[[vehicle]]\nname = "a"\nstart = [0.0, -400.0]\naltitude = 100.0\nroute = [[0.0, 600.0]]\n'
+                 '[[vehicle]]\nname = "b"\nstart = [100.0, -400.0]\naltitude = 105.0\nroute = [[0.0, 600.0]]\n')
+    r = subprocess.run([sys.executable, "-m", "service", "demo", "--world", str(p), "--out", str(tmp_path / "o"),
+                        "--no-live"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "vehicle[1].altitude" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+    r = subprocess.run([sys.executable, "-m", "service", "demo", "--vehicles", "0", "--out", str(tmp_path / "o"),
+                        "--zenoh-listen", "tcp/127.0.0.1:1",
+                        "--no-live"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--vehicles" in r.stderr
+
+
+def test_copies_are_spread_round_the_world_apart_in_altitude():
+    w = load_world(default_world_path())
+    f = fleet_copies(w, 4)
+    assert f.vehicle_names == ["uav1", "uav2", "uav3", "uav4"]
+    alts = [v.vehicle.altitude for v in f.vehicles]
+    assert min(np.diff(sorted(alts))) >= f.altitude_separation_m
+    assert f.vehicles[0].vehicle.start == w.vehicle.start and np.allclose(f.vehicles[0].route, w.route)
+    starts = np.array([v.vehicle.start for v in f.vehicles])
+    c = starts.mean(axis=0)
+    ang = np.sort(np.degrees(np.arctan2(*(starts - c).T[::-1])) % 360)
+    assert np.all(np.diff(ang) > 45)                      # from different sides
+    polys = [s.polygon() for s in w.shapes]
+    from shapely.geometry import Point
+    for v in f.vehicles:
+        assert min(pg.distance(Point(*v.vehicle.start)) for pg in polys) >= 100.0
+    assert np.allclose(fleet_copies(w, 4).vehicles[2].route, f.vehicles[2].route)   # deterministic
+
+
+# -- foreign obstacles in our frame ------------------------------------------------
+
+def _doc(vehicle, origin, obstacles):
+    return {"schema": "splinegon.map/1", "vehicle": vehicle, "t": 1.0,
+            "origin": {"lat": origin[0], "lon": origin[1], "alt": origin[2]},
+            "obstacles": [{"id": i, "closed": c, "polyline": np.asarray(r).tolist(), "bound_m": b,
+                           "n_measurements": 100, "coverage": 1.0 if c else 0.5} for i, r, c, b in obstacles]}
+
+
+def _circle(cx, cy, r, n=360):
+    a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)])
+
+
+def test_a_foreign_obstacle_lands_where_it_is_through_two_origins():
+    ours = (51.6, -1.6, 150.0)
+    theirs = (51.603, -1.596, 125.0)          # ~330 m north, ~280 m east of ours
+    # a circle at a known place (lat, lon), written in their frame
+    center_ll = np.array([[51.6015, -1.5985]])
+    c_theirs = latlon_to_enu(center_ll, theirs)[0]
+    c_ours = latlon_to_enu(center_ll, ours)[0]
+    doc = _doc("uav2", theirs, [(7, _circle(*c_theirs, 40.0), True, 1.8), (8, _circle(*(c_theirs + 300), 30.0), False, None)])
+    ids = ForeignIds()
+    cache = {}
+    out = foreign_obstacles({"uav2": doc}, ours, ids, cache)
+    a, b = out
+    assert np.allclose(a.ring.mean(axis=0), c_ours, atol=0.05)
+    assert np.allclose(np.hypot(*(a.ring - c_ours).T), 40.0, atol=0.05)   # same shape (no flat-earth skew)
+    assert a.closed and a.bound_m == 1.8 and not b.closed and math.isinf(b.bound_m)
+    # independent check: their ENU point -> lat/lon -> our ENU
+    p = enu_to_latlon(_circle(*c_theirs, 40.0)[:1], theirs)
+    assert np.allclose(latlon_to_enu(p, ours)[0], a.ring[0], atol=1e-6)
+    # ids: disjoint from ours and from glimpses, stable across updates
+    assert a.id >= FOREIGN_ID_BASE and is_foreign(a.id) and a.id != b.id
+    again = foreign_obstacles({"uav2": doc, "uav3": _doc("uav3", ours, [(7, _circle(0, 0, 20), True, 1.0)])},
+                              ours, ids, cache)
+    assert [o.id for o in again[:2]] == [a.id, b.id] and again[0].ring is a.ring      # cached, not reconverted
+    assert again[2].id not in (a.id, b.id) and ids.source(again[2].id) == ("uav3", 7)
+
+
+# -- the not-again rule, driving Guidance directly -----------------------------------
+
+def _obs(t, pose, obstacles):
+    return Observation(t=t, pose=pose, velocity=(18 * math.cos(pose[2]), 18 * math.sin(pose[2])),
+                       obstacles=tuple(obstacles), autopilot_mode="AUTO")
+
+
+def _fly(g, o, acts):
+    seen, todo = list(acts), list(acts)
+    while todo:
+        a = todo.pop(0)
+        more = (g.planned(solve(a.request), o) if isinstance(a, PlanAction)
+                else g.uploaded(a.mission, True, o) if isinstance(a, UploadAction) else [])
+        seen += more
+        todo += more
+    return seen
+
+
+def _guided(foreign, accept=5.0):
+    """A vehicle on its route finds an open obstacle beside it; ``foreign``
+    are the other vehicles' obstacles (our frame). Returns (guidance, the
+    actions of the tick that saw it, the view)."""
+    g = Guidance(CFG, ROUTE)
+    _fly(g, _obs(0.0, (0.0, 0.0, math.pi / 2), []), g.tick(_obs(0.0, (0.0, 0.0, math.pi / 2), [])))
+    own = MapObstacle(id=1, ring=_circle(300.0, 400.0, 60.0, 90)[:40], closed=False, bound_m=math.inf,
+                      coverage=0.4)           # the near side only: open
+    view = resolve_peers([own], foreign, accept)
+    g.orbit_done.update(view.no_orbit)
+    acts = g.tick(_obs(10.0, (150.0, 250.0, math.pi / 2), view.obstacles))
+    return g, acts, view
+
+
+def _orbits(acts):
+    return [a.request for a in acts if isinstance(a, PlanAction) and a.request.kind == "orbit"]
+
+
+def test_an_obstacle_another_vehicle_closed_is_not_orbited_again():
+    theirs = MapObstacle(id=FOREIGN_ID_BASE + 3, ring=_circle(300.5, 399.0, 60.5), closed=True, bound_m=1.9,
+                         coverage=1.0, fitted=True)
+    g, acts, view = _guided([theirs])
+    assert _orbits(acts) == []
+    (o,) = view.obstacles                       # ours, closed with their ring and bound (one, not two)
+    assert o.id == 1 and o.closed and o.bound_m == 1.9 and view.covered == {1: theirs.id}
+    assert {1, theirs.id} <= g.orbit_done
+    # and later ticks do not orbit it either
+    assert _orbits(g.tick(_obs(12.0, (160.0, 300.0, math.pi / 2), view.obstacles))) == []
+
+
+def test_without_it_or_with_a_worse_bound_the_vehicle_maps_it_itself():
+    _g, acts, _v = _guided([])
+    assert [r.targets for r in _orbits(acts)] == [(1,)]
+    poor = MapObstacle(id=FOREIGN_ID_BASE + 3, ring=_circle(300.5, 399.0, 60.5), closed=True, bound_m=12.0,
+                       coverage=1.0, fitted=True)
+    _g, acts, view = _guided([poor], accept=5.0)
+    assert [r.targets for r in _orbits(acts)] == [(1,)]
+    assert view.covered == {} and {o.id for o in view.obstacles} == {1, poor.id}   # theirs still avoided
+
+
+def test_foreign_obstacles_elsewhere_are_avoided_never_orbited():
+    far_open = MapObstacle(id=FOREIGN_ID_BASE + 9, ring=_circle(0.0, 500.0, 50.0), closed=False, bound_m=math.inf,
+                           coverage=0.5, fitted=True)
+    g = Guidance(CFG, ROUTE)
+    view = resolve_peers([], [far_open], 5.0)
+    g.orbit_done.update(view.no_orbit)
+    o = _obs(0.0, (0.0, 0.0, math.pi / 2), view.obstacles)
+    seen = _fly(g, o, g.tick(o))
+    ups = [a.mission for a in seen if isinstance(a, UploadAction)]
+    assert ups and all(m.kind != "orbit" for m in ups) and not _orbits(seen)
+    # the route keeps the margin from it (it lies across the first leg)
+    from shapely.geometry import LineString, Polygon
+    assert LineString(ups[-1].flown()).distance(Polygon(far_open.ring)) >= CFG.margin - 1.0
+
+
+def test_an_own_closed_obstacle_wins_and_open_duplicates_are_left_out():
+    mine = MapObstacle(id=2, ring=_circle(0, 0, 50), closed=True, bound_m=1.5, coverage=1.0, fitted=True)
+    theirs_closed = MapObstacle(id=FOREIGN_ID_BASE + 1, ring=_circle(0.5, 0, 50), closed=True, bound_m=1.0)
+    theirs_open = MapObstacle(id=FOREIGN_ID_BASE + 2, ring=_circle(0, 0.5, 50)[:100], closed=False, bound_m=math.inf)
+    view = resolve_peers([mine], [theirs_closed, theirs_open], 5.0)
+    assert [o.id for o in view.obstacles] == [2] and view.dropped == {theirs_closed.id, theirs_open.id}
+
+
+# -- a peer that never comes --------------------------------------------------------
+
+def test_peer_maps_never_wait_and_keep_only_the_others():
+    import zenoh
+
+    from conftest import free_port
+    from service.bus import make_config, open_session
+    from service.peers import PeerMaps
+
+    port = free_port()
+    router = open_session(make_config(listen=[f"tcp/127.0.0.1:{port}"], mode="router"))
+    try:
+        mine = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        other = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        t0 = time.monotonic()
+        peers = PeerMaps(mine, "uav1")
+        assert time.monotonic() - t0 < 1.0 and peers.docs() == {}     # nobody there: no wait
+        doc = _doc("uav2", (51.6, -1.6, 100.0), [(1, _circle(0, 0, 10), True, 1.0)])
+        deadline = time.monotonic() + 10.0
+        while "uav2" not in peers.docs() and time.monotonic() < deadline:
+            for v in ("uav1", "uav2", "fleet"):
+                other.put(f"splinegon/{v}/map", json.dumps(doc), encoding=zenoh.Encoding.APPLICATION_JSON)
+            time.sleep(0.1)
+        assert set(peers.docs()) == {"uav2"}          # not our own, not the fused fleet map
+        assert peers.stats()["peers"]["uav2"]["n"] >= 1
+        peers.close()
+        other.close()
+        mine.close()
+    finally:
+        router.close()
+
+
+def test_a_service_without_peer_maps_flies_as_alone():
+    # the not-again rule with no foreign map at all leaves the own map untouched
+    own = [MapObstacle(id=1, ring=_circle(0, 0, 40), closed=False, bound_m=math.inf),
+           MapObstacle(id=-1, ring=np.array([[100.0, 0.0]]), closed=False, bound_m=math.inf)]
+    view = resolve_peers(own, [], 5.0)
+    assert view.obstacles == own and view.no_orbit == frozenset() and view.covered == {}
+    assert EventAction  # (imported for symmetry with test_guidance)
