@@ -18,7 +18,9 @@ Then, in the fleet frame:
    splinegons overlap by at least ``ASSOC_OVERLAP`` of the smaller's area, or
    when the smaller's polyline lies, at its median, within ``ASSOC_GATE_M``
    (the obstacle map's own gate) plus both bounds (capped at
-   ``ASSOC_BOUND_CAP_M``) of the other's boundary. Links are transitive
+   ``ASSOC_BOUND_CAP_M``) of the other's boundary, or when one is open and
+   they come within ``OPEN_TOUCH_M`` of each other (open views of opposite
+   sides of one obstacle do not overlap). Links are transitive
    (union-find), so each group of obstacles becomes exactly one fleet
    obstacle: no duplicates. Obstacles of one vehicle are never linked to
    each other directly (its own map has already merged what it thought was
@@ -80,7 +82,7 @@ from mapping.vertices import fit_splinegon
 
 __all__ = ["FleetFusion", "Contribution", "FusedObstacle", "contribution", "associate",
            "fuse_group", "enu_between", "FLEET_VEHICLE", "ASSOC_OVERLAP", "ASSOC_GATE_M",
-           "ASSOC_BOUND_CAP_M", "GEOMETRY_BOUND_RATIO", "COVER_GATE_M"]
+           "ASSOC_BOUND_CAP_M", "OPEN_TOUCH_M", "GEOMETRY_BOUND_RATIO", "COVER_GATE_M"]
 
 #: the fleet map's ``vehicle`` and the ``<v>`` of its keys
 FLEET_VEHICLE = "fleet"
@@ -92,6 +94,11 @@ ASSOC_GATE_M = 6.0
 #: the bounds added to that gate are capped (m): an open boundary's bound is
 #: half the obstacle's size, which would reach a neighbour
 ASSOC_BOUND_CAP_M = 10.0
+#: an open obstacle whose splinegon comes this close (m) to another vehicle's
+#: is the same one: two open views of opposite sides are crescents that touch
+#: across the unseen middle (measured: 5.9 m apart in a 10-vehicle run), while
+#: distinct obstacles stand 1.5 turn radii (45 m and more) apart
+OPEN_TOUCH_M = 10.0
 #: a closed contributor enters the refit only if its bound is at most this
 #: times the best one (its samples then weigh (best / its)^2 of the best's)
 GEOMETRY_BOUND_RATIO = 3.0
@@ -231,8 +238,11 @@ def _linked(a: Contribution, b: Contribution) -> bool:
     pa, pb = a.polygon, b.polygon
     small, other = (a, b) if pa.area <= pb.area else (b, a)
     gate = ASSOC_GATE_M + min(a.bound_m + b.bound_m, ASSOC_BOUND_CAP_M)
-    if pa.distance(pb) > gate:
+    apart = pa.distance(pb)
+    if apart > gate:
         return False
+    if (not a.closed or not b.closed) and apart <= OPEN_TOUCH_M:
+        return True   # an open view touching another view: two sides of one obstacle
     amin = min(pa.area, pb.area)
     if amin > 0 and pa.intersection(pb).area >= ASSOC_OVERLAP * amin:
         return True
@@ -319,8 +329,11 @@ def fuse_group(members: list[Contribution], max_vertices: int = MAX_VERTICES) ->
             # inverse-variance weight as sample density: spacing ~ (b / b_best)^2
             pts = [c.splinegon.polyline(SAMPLE_SPACING_M * (max(c.bound_m, 1e-6) / max(best, 1e-6)) ** 2)
                    for c in geo]
-            sg = fit_splinegon(np.vstack(pts), max_vertices=max_vertices)
-            refit = True
+            try:
+                sg = fit_splinegon(np.vstack(pts), max_vertices=max_vertices)
+                refit = True
+            except ValueError:   # a degenerate union: the best closed contributor's own
+                sg = min(geo, key=lambda c: c.bound_m).splinegon
         consistent = all(_covered(o, closed) for o in opened)
     else:
         sg = max(opened, key=lambda c: (c.seen_fraction, -c.bound_m)).splinegon

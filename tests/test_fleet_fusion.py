@@ -149,12 +149,12 @@ def test_open_only_contributors_stay_open_until_a_closed_one_joins_them():
     fus.update(opened("uavB", OB, 1, slice(800, 2000)))
     doc = fus.document()
     assert len(doc["obstacles"]) == 1 and not doc["obstacles"][0]["closed"]
-    # two views of opposite sides that do not overlap are two open obstacles ...
+    # two views of opposite sides that do not overlap: one open obstacle too ...
     fus = FleetFusion(origin=O, convert=enu_between)
     fus.update(opened("uavA", OA, 1, slice(0, 800)))
     fus.update(opened("uavB", OB, 1, slice(1000, 1800)))
-    assert len(fus.document()["obstacles"]) == 2
-    # ... until a vehicle closes the boundary: then one closed obstacle
+    assert len(fus.document()["obstacles"]) == 1
+    # ... and once a vehicle closes the boundary, one closed obstacle
     fus.update(vmap("uavC", O, [obstacle(2, observe(t, O, rng), t)]))
     doc = fus.document()
     assert len(doc["obstacles"]) == 1
@@ -225,3 +225,21 @@ def test_fused_geometry_averages_what_the_bound_does_not_claim():
             o = d["obstacles"][0]
             contrib.append(Splinegon.from_vertices(o["vertices"], o["tangents"]).distance(t).mean())
     assert np.mean(fused) < np.mean(contrib)
+
+
+def test_nearby_distinct_open_obstacles_stay_distinct():
+    """Two obstacles 45 m apart (1.5 turn radii, the closest gap tests/worldgen.py
+    makes), each seen open by another vehicle from the side facing the other."""
+    rng = np.random.default_rng(8)
+    left, right = ellipse((0.0, 0.0), 40.0, 40.0), ellipse((125.0, 0.0), 40.0, 40.0)
+    # left's east side (-70..70 deg) by A, right's west side (110..250 deg) by B
+    ia = np.r_[1611:2000, 0:389]
+    ib = np.arange(611, 1389)
+    a = vmap("uavA", OA, [obstacle(1, observe(left, OA, rng, arc=ia), enu_between(left, O, OA)[ia],
+                                   closed=False, bound=20.0)])
+    b = vmap("uavB", OB, [obstacle(1, observe(right, OB, rng, arc=ib), enu_between(right, O, OB)[ib],
+                                   closed=False, bound=20.0)])
+    fus = FleetFusion(origin=O, convert=enu_between)
+    fus.update(a)
+    fus.update(b)
+    assert len(fus.document()["obstacles"]) == 2
