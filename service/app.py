@@ -626,7 +626,8 @@ class Service:
             armed=bool(hb.armed) if hb is not None else False,
             mission_current=None if cur is None else int(cur) - self.mission_first,
             latency_s=self._plan_time, link_ok=bool(self.link is not None and self.link.connected),
-            upload_latency_s=self._evade_upload_time, wind=self.est.wind.wind, airspeed=self.est.wind.airspeed)
+            upload_latency_s=self._evade_upload_time, wind=self.est.wind.wind, airspeed=self.est.wind.airspeed,
+            free=self.est.free.region, free_version=self.est.free.version)
 
     def _guide(self) -> None:
         """One guidance step (at most every GUIDE_PERIOD_S sim s, at once when

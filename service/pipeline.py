@@ -27,6 +27,7 @@ import numpy as np
 from service.geodesy import enu_to_latlon, geodetic_to_enu
 from service.navigation.ekf import EkfConfig, GpsEkf
 from service.navigation.wind import WindEstimator
+from mapping.freespace import FreeSpace
 from service.navigation.samples import (
     AirspeedSample,
     AttitudeSample,
@@ -110,6 +111,8 @@ class Pipeline:
         self._last_scan_t: dict[str, float] = {}
         self.autopilot_position: GlobalPositionSample | None = None
         self.wind = WindEstimator()
+        #: what the laser has swept and found empty (guidance clips unseen sides by it)
+        self.free = FreeSpace()
         self._dispatch = {
             AirspeedSample: self._airspeed,
             ImuSample: self._imu,
@@ -206,6 +209,8 @@ class Pipeline:
             self.counters["scan:pose_too_uncertain"] += 1
             return []
         self._last_scan_t[s.source] = s.t
+        self.free.add_scan((pose.x, pose.y), s.bearings if s.absolute else s.bearings + pose.heading,
+                           s.ranges, s.max_range)
         pts, sigma = self.returns(pose, s)
         keep = sigma <= MAX_RETURN_SIGMA_M
         if not keep.all():

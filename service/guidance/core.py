@@ -39,7 +39,7 @@ from .track import TrackModel, flown_path
 from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
                     RouteMode, UploadAction, replace)
-from .unseen import extrapolated_ring, glimpsed_ring, grown_fitted_ring
+from .unseen import FREE_ERODE_M, clip_to_unswept, extrapolated_ring, glimpsed_ring, grown_fitted_ring
 
 __all__ = ["Guidance", "AUTO_MODES"]
 
@@ -142,6 +142,7 @@ class Guidance:
         self.last_refusal = None
         self._unseen: dict = {}
         self._glimpses: set = set()    # ids seen by one or two rays only (view())
+        self._free_version, self._free_eroded = 0, None
         self.t = 0.0
 
     # -- reading the route ---------------------------------------------------------
@@ -198,6 +199,15 @@ class Guidance:
         if (w, va) != (self.track_model.wind, self.track_model.airspeed):
             self.track_model = replace(self.track_model, wind=w, airspeed=float(va))
 
+    def _free(self, obs: Observation):
+        """The swept free region shrunk by FREE_ERODE_M, once per version."""
+        if obs.free is None:
+            self._free_version, self._free_eroded = 0, None
+        elif obs.free_version != self._free_version or self._free_eroded is None:
+            self._free_version = obs.free_version
+            self._free_eroded = obs.free.buffer(-FREE_ERODE_M, quad_segs=2)
+        return self._free_eroded
+
     def view(self, obs: Observation) -> Observation:
         """``obs`` with each open obstacle's ring replaced by the seen ring plus
         where its unseen side may lie (service.guidance.unseen): guidance plans
@@ -207,6 +217,7 @@ class Guidance:
         self._air(obs)
 
         cap = UNSEEN_CAP_FRACTION * self.cfg.laser_range
+        free = self._free(obs)
         out = []
         cache = {}
         self._glimpses = glimpses = set()
@@ -217,15 +228,17 @@ class Guidance:
             if len(o.ring) < 3:
                 # a glimpse (one or two rays on a narrow end): where it lies
                 # beyond them is told only by where the vehicle looks from
-                out.append(replace(o, ring=glimpsed_ring(o.ring, obs.pose[:2], cap)))
+                out.append(replace(o, ring=clip_to_unswept(glimpsed_ring(o.ring, obs.pose[:2], cap), o.ring, free)))
                 glimpses.add(o.id)
                 continue
-            key = (o.id, o.fitted, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1))
+            key = (o.id, o.fitted, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1),
+                   self._free_version)
             ring = self._unseen.get(key)
             if ring is None:
                 # a fitted splinegon bridges the gap with a curve densified at
                 # 0.5 m: no edge of it is the gap to draw a disc beyond
                 ring = grown_fitted_ring(o.ring, cap) if o.fitted else extrapolated_ring(o.ring, cap)
+                ring = clip_to_unswept(ring, o.ring, free)
             cache[key] = ring
             out.append(replace(o, ring=ring))
         self._unseen = cache

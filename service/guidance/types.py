@@ -56,7 +56,8 @@ class Observation:
     ``upload_latency_s`` the sim seconds an evasion's upload alone has
     recently taken (sent to landed), or None before one has been timed;
     ``wind`` (wx, wy) m/s ENU (where the air moves to) and ``airspeed`` m/s as
-    estimated (service.navigation.wind), or None while unknown.
+    estimated (service.navigation.wind), or None while unknown; ``free``
+    the swept free region the unseen sides are clipped by.
     """
 
     t: float
@@ -71,6 +72,10 @@ class Observation:
     upload_latency_s: float | None = None
     wind: tuple | None = None
     airspeed: float | None = None
+    #: what the laser has swept and found empty (a shapely geometry, ENU m,
+    #: mapping.freespace) and its version, or None
+    free: object = None
+    free_version: int = 0
 
     @property
     def speed(self) -> float:

@@ -15,7 +15,7 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPoint, Point
 
-__all__ = ["extrapolated_ring", "glimpsed_ring", "grown_fitted_ring"]
+__all__ = ["extrapolated_ring", "glimpsed_ring", "grown_fitted_ring", "clip_to_unswept", "FREE_ERODE_M"]
 
 #: trust a circle fitted to the seen arc (it underestimates long shapes seen
 #: end-on: an 80 x 40 m ellipse's tip fits a 25 m circle)
@@ -26,6 +26,12 @@ CORNER_GROWTH = 1.3
 BEYOND = 0.8
 #: the disc is drawn with this many points
 DISC_POINTS = 96
+#: the laser's swept free space is shrunk by this (m) before it clips an
+#: unseen side: the pose's error at the scan, the gap between two rays'
+#: chord and their wedge, the region's simplification
+FREE_ERODE_M = 4.0
+#: a part of the clipped stand-in this near (m) the seen points is the obstacle's
+TOUCH_M = 2.0
 
 
 def _fit_circle(pts: np.ndarray):
@@ -122,3 +128,28 @@ def _hull_ring(disc, pts: np.ndarray) -> np.ndarray:
     """(K, 2) ring of the convex hull of ``disc`` (a shapely polygon) and ``pts`` (N, 2)."""
     hull = shapely.unary_union([disc, MultiPoint(pts)]).convex_hull
     return np.asarray(hull.exterior.coords)[:-1]
+
+
+def clip_to_unswept(ring, seen, free) -> np.ndarray:
+    """(K, 2) ``ring`` (a stand-in for an open boundary and its unseen side,
+    ENU m) less ``free``, what the laser has swept and found empty (a shapely
+    geometry, already shrunk by FREE_ERODE_M; None: nothing known), keeping
+    only what is joined to ``seen`` (N, 2), the returns the obstacle gave:
+    an obstacle is one piece, so a part cut off from its seen side is empty
+    air the laser saw round. ``ring`` unchanged when nothing is cut."""
+    pts = np.asarray(ring, float).reshape(-1, 2)
+    if free is None or len(pts) < 3 or getattr(free, "is_empty", True):
+        return pts
+    poly = shapely.make_valid(shapely.polygons(pts))
+    if not poly.intersects(free):
+        return pts
+    rest = poly.difference(free)
+    parts = [g for g in getattr(rest, "geoms", [rest]) if g.geom_type == "Polygon" and not g.is_empty]
+    if not parts:
+        return pts
+    seen_mp = MultiPoint(np.asarray(seen, float).reshape(-1, 2))
+    keep = [g for g in parts if g.distance(seen_mp) <= TOUCH_M] or parts
+    geom = shapely.unary_union(keep + [seen_mp.convex_hull.buffer(0.5)])
+    if geom.geom_type != "Polygon":
+        geom = geom.convex_hull
+    return np.asarray(geom.exterior.coords)[:-1]
