@@ -31,7 +31,7 @@ COMMANDS = {
 def _contract_args(name: str, p: argparse.ArgumentParser) -> None:
     if name == "demo":
         p.add_argument("--world", help="world TOML file (default: the bundled world)")
-        p.add_argument("--speedup", type=float, default=None, help="sim time / wall time (default 10: on a 2-core machine the service's reaction, in sim s, grows with it)")
+        p.add_argument("--speedup", type=float, default=None, help="sim time / wall time (default 10, shared among a fleet of more than 2: 20/N; on a 2-core machine the service's reaction, in sim s, grows with it)")
         p.add_argument("--out", default="./demo-out", help="output directory")
         p.add_argument("--zenoh-listen", default="tcp/127.0.0.1:7447",
                        help="endpoint of the embedded zenoh router")

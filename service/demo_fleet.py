@@ -43,6 +43,11 @@ log = logging.getLogger(__name__)
 ORBIT_MATCH_M = 100.0
 #: wall s the parent waits for a vehicle's process after its last word
 CHILD_JOIN_S = 60.0
+#: a fleet's default speedup: the one-vehicle demo's, shared among the
+#: vehicles beyond this many (each flies its own stub, service and planner
+#: on the same cores: at 10x a fleet of five on 2 cores found obstacles 26
+#: and 79 sim s before its orbits landed, and an evasion upload took 16 sim s)
+FLEET_FULL_SPEED_VEHICLES = 2
 #: the flags a vehicle's process takes from the parent's
 CHILD_FLAGS = ("world", "speedup", "margin", "standoff", "max_sim_time", "no_live", "tlog", "signing_key",
                "stub_thread", "link_cut", "vehicle")
@@ -130,6 +135,13 @@ def _child_args(args) -> dict:
     return {k: getattr(args, k, None) for k in CHILD_FLAGS}
 
 
+def fleet_speedup(speedup: float, n: int) -> float:
+    """The default speedup (sim s per wall s) of a fleet of ``n``: ``speedup``
+    for up to FLEET_FULL_SPEED_VEHICLES vehicles, shared among more (the
+    service's reaction in sim s grows with the speedup and with the load)."""
+    return float(speedup) * min(1.0, FLEET_FULL_SPEED_VEHICLES / max(int(n), 1))
+
+
 async def run_fleet(args, world) -> dict:
     """Fly every vehicle of a fleet world (or ``--vehicles N`` copies); returns the fleet summary."""
     from service.bus import make_config, open_session
@@ -138,6 +150,8 @@ async def run_fleet(args, world) -> dict:
     n = getattr(args, "vehicles", None)
     fleet = _fleet_of(world, n)
     speedup = demo_speedup(args)
+    if not args.speedup:
+        speedup = fleet_speedup(speedup, len(fleet.vehicle_names))
     demo_signing_key(args)                      # a bad key is said here, before anything starts
     out = make_out_dir(args.out)
     names = fleet.vehicle_names

@@ -281,3 +281,10 @@ def test_a_service_without_peer_maps_flies_as_alone():
     view = resolve_peers(own, [], 5.0)
     assert view.obstacles == own and view.no_orbit == frozenset() and view.covered == {}
     assert EventAction  # (imported for symmetry with test_guidance)
+
+
+def test_a_fleet_shares_the_default_speedup_beyond_two_vehicles():
+    from service.demo_fleet import fleet_speedup
+
+    assert fleet_speedup(10.0, 1) == 10.0 and fleet_speedup(10.0, 2) == 10.0
+    assert fleet_speedup(10.0, 3) == pytest.approx(20.0 / 3) and fleet_speedup(10.0, 5) == 4.0
