@@ -45,7 +45,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -54,6 +53,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from loopback import child_env, free_port, wait_listening  # noqa: E402  (bench/ is on the path)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,16 +68,6 @@ ORIGIN = {"lat": 51.6044, "lon": -1.6375, "alt": 100.0}
 STAGGER_S = 1.0
 #: s after the last start before the window opens
 SETTLE_S = 20.0
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _env():
-    return dict(os.environ, PYTHONPATH=str(ROOT))
 
 
 def world_toml(i: int) -> str:
@@ -205,9 +196,9 @@ def _stop(procs) -> None:
 def run_fleet(n: int, window_s: float = 60.0, log=print) -> dict:
     """One run with ``n`` vehicles; the figures of the module docstring."""
     procs, pairs = [], []
-    zp = _port()
+    zp = free_port()
     ep = f"tcp/127.0.0.1:{zp}"
-    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=ROOT, start_new_session=True)
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env(), cwd=ROOT, start_new_session=True)
     py = [sys.executable, "-m", "service"]
     deadline = time.monotonic() + n * STAGGER_S * 3 + SETTLE_S + window_s + 180.0
     watchdog = threading.Timer(max(1.0, deadline - time.monotonic()), lambda: _stop(procs))
@@ -219,18 +210,18 @@ def run_fleet(n: int, window_s: float = 60.0, log=print) -> dict:
         try:
             router = subprocess.Popen(py + ["router", "--zenoh-listen", ep], **quiet)
             procs.append(router)
-            _wait_port(zp)
+            wait_listening(zp, timeout=60.0)
             fleet = subprocess.Popen(py + ["fleet", "--zenoh-connect", ep], **quiet)
             procs.append(fleet)
             sub = Subscriber(ep)
             for i in range(n):
                 w = tmp / f"w{i}.toml"
                 w.write_text(world_toml(i))
-                mp = _port()
+                mp = free_port()
                 sitl = subprocess.Popen(py + ["sitl", "--world", str(w), "--mavlink", f"tcpin:127.0.0.1:{mp}",
                                               "--speedup", "1", "--lenient"], **quiet)
                 procs.append(sitl)
-                _wait_port(mp)
+                wait_listening(mp, timeout=60.0)
                 (tmp / f"s{i}").mkdir()
                 serve = subprocess.Popen(py + ["serve", "--mavlink", f"tcp:127.0.0.1:{mp}", "--zenoh-connect", ep,
                                                "--vehicle", f"uav{i + 1}", "--state-dir", str(tmp / f"s{i}"),
@@ -347,17 +338,6 @@ def _alive(pid: int) -> bool:
         return st[0] != "Z"
     except OSError:
         return False
-
-
-def _wait_port(port: int, timeout: float = 60.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.1)
-    raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout:.0f} s")
 
 
 def _fmt(v, nd=1):

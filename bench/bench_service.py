@@ -19,36 +19,27 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from loopback import child_env, free_port  # noqa: E402  (bench/ is on the path)
+
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "tests" / "e2e_worlds" / "small_circle_bean.toml"
 
 
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _env():
-    return dict(os.environ, PYTHONPATH=str(ROOT))
-
-
 def _demo(world, speedup, out):
     cmd = [sys.executable, "-m", "service", "demo", "--out", str(out), "--no-live",
-           "--zenoh-listen", f"tcp/127.0.0.1:{_port()}"]
+           "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"]
     if speedup:
         cmd += ["--speedup", str(speedup)]
     if world:
         cmd += ["--world", str(world)]
     t0 = time.monotonic()
-    r = subprocess.run(cmd, capture_output=True, text=True, env=_env(), cwd=ROOT, timeout=900)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=child_env(), cwd=ROOT, timeout=900)
     wall = time.monotonic() - t0
     if r.returncode != 0:
         raise RuntimeError(r.stderr[-500:])
@@ -78,17 +69,17 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def cpu_share_1x(seconds: float, world=None) -> dict:
-    p1 = _port()
+    p1 = free_port()
     sitl = subprocess.Popen([sys.executable, "-m", "service", "sitl", "--world", str(world or SMALL),
                              "--mavlink", f"tcpin:127.0.0.1:{p1}", "--speedup", "1"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=ROOT)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env(), cwd=ROOT)
     serve = None
     try:
         time.sleep(1.0)
         with tempfile.TemporaryDirectory() as d:
             serve = subprocess.Popen([sys.executable, "-m", "service", "serve", "--mavlink", f"tcp:127.0.0.1:{p1}",
-                                      "--zenoh-listen", f"tcp/127.0.0.1:{_port()}", "--state-dir", d, "--start"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=ROOT)
+                                      "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--state-dir", d, "--start"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env(), cwd=ROOT)
             time.sleep(5.0)  # start-up (imports, planner worker) is not the steady state
             c0, t0 = _cpu_seconds(serve.pid), time.monotonic()
             time.sleep(seconds)

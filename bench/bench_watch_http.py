@@ -26,7 +26,6 @@ import json
 import math
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -38,6 +37,8 @@ import numpy as np
 
 from mapping import Splinegon
 from service.bus import Bus, make_config
+
+from loopback import free_port, wait_listening  # bench/ is on the path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -110,25 +111,6 @@ def _publish(ep: str, n: int, stop: threading.Event, counts: list) -> None:
     finally:
         for b in buses:
             b.close()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_listening(port: int, proc, timeout: float = 30.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return
-        except OSError:
-            if proc.poll() is not None:
-                raise RuntimeError(f"process exited ({proc.returncode}) before port {port} listened")
-            time.sleep(0.05)
-    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
 
 
 def _cpu_s(pid: int) -> float:

@@ -140,7 +140,7 @@ def _print(rows, t) -> None:
 
 
 def markdown(results, t, note: str) -> str:
-    lines = [f"# World suite (issue 10)", "", note, "",
+    lines = ["# World suite (issue 10)", "", note, "",
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(c.replace("|", "/") for c in row(r)) + " |" for r in results]
     lines += ["", "| figure | measured | goal | met |", "|---|---|---|---|"]
