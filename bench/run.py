@@ -23,6 +23,11 @@ import traceback
 HERE = pathlib.Path(__file__).resolve().parent
 
 
+#: areas that run only when named: a fleet of 1-20 vehicles at 1x, a fleet
+#: demo, the live map page in Chromium (their own commands print their tables)
+ALONE = frozenset({"fleet", "fleet_demo", "watch_http"})
+
+
 def _load(path: pathlib.Path):
     spec = importlib.util.spec_from_file_location(path.stem, path)
     mod = importlib.util.module_from_spec(spec)
@@ -48,11 +53,18 @@ def main(argv=None) -> int:
     files = sorted(HERE.glob("bench_*.py"))
     if a.areas:
         files = [f for f in files if f.stem.removeprefix("bench_") in a.areas]
+    else:
+        # minutes of both cores each, or a browser: run them by name
+        files = [f for f in files if f.stem.removeprefix("bench_") not in ALONE]
     rows, failed = [], []
     for f in files:
         t0 = time.perf_counter()
         try:
-            rows += _load(f).run(quick=a.quick)
+            mod = _load(f)
+            if not hasattr(mod, "run"):
+                print(f"# {f.name}: a command of its own (python bench/{f.name}), no rows here", file=sys.stderr)
+                continue
+            rows += mod.run(quick=a.quick)
         except Exception:  # one broken area must not hide the others
             failed.append(f.name)
             traceback.print_exc()
