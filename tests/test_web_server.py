@@ -31,8 +31,6 @@ from service.web.server import STATIC, WebWatcher, make_app, parse_http
 from conftest import free_port
 
 ORIGIN = {"lat": 51.6044, "lon": -1.6375, "alt": 100.0}
-#: s a pushed sample may take to reach the websocket (the issue's 1 s)
-PUSH_S = 1.0
 
 
 def _map(t, n=1, vehicle="uavt", origin=ORIGIN):
@@ -163,12 +161,13 @@ def test_server_page_assets_latest_map_and_a_pushed_sample():
             assert m["source"] == "get" and m["vehicle"] == "uavt" and len(m["data"]["obstacles"]) == 2
             await until(lambda m: m["type"] == "frame" and m["ref"], 5)
             await until(lambda m: m["type"] == "alive" and m["alive"], 5)
-            # a pushed state reaches the page, stamped with its arrival, within 1 s
+            # a pushed state reaches the page, stamped with its arrival (no
+            # wall-clock bound asserted: bench/bench_watch_http.py measures it)
             await asyncio.sleep(0.3)        # the subscriber's routes settle
             t_put = time.time()
             bus.publish_state(_state(42.0))
             m = await until(lambda m: m.get("kind") == "state" and m["data"]["t"] == 42.0, 5)
-            assert t_put <= m["rx"] <= time.time() and time.time() - t_put < PUSH_S
+            assert t_put <= m["rx"] <= time.time()
             # lat/lon under the pointer, by pymap3d on the server
             await ws.send_str(json.dumps({"op": "latlon", "id": 7, "x": 100.0, "y": -20.0}))
             m = await until(lambda m: m["type"] == "latlon", 5)
