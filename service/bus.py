@@ -28,7 +28,7 @@ import zenoh
 
 from service.errors import CliError
 
-__all__ = ["Bus", "make_config", "keys", "dumps", "CONNECT_RETRY_MS"]
+__all__ = ["Bus", "make_config", "keys", "dumps", "close_session", "CONNECT_RETRY_MS"]
 
 log = logging.getLogger(__name__)
 
@@ -204,12 +204,18 @@ class Bus:
 
     def close(self) -> None:
         """Undeclare everything and close the session."""
-        for obj in (self._token, self._queryable, *self._pubs.values()):
-            try:
-                obj.undeclare()
-            except zenoh.ZError:  # closing twice is fine
-                pass
+        close_session(self.session, (self._token, self._queryable, *self._pubs.values()))
+
+
+def close_session(session, declared=()) -> None:
+    """Undeclare each of ``declared`` (publishers, subscribers, queryables,
+    tokens), then close ``session``; closing twice is fine."""
+    for obj in declared:
         try:
-            self.session.close()
-        except zenoh.ZError:  # a session closed already
+            obj.undeclare()
+        except zenoh.ZError:
             pass
+    try:
+        session.close()
+    except zenoh.ZError:  # a session closed already
+        pass

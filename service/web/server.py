@@ -34,7 +34,7 @@ from pathlib import Path
 import zenoh
 from aiohttp import WSMsgType, web
 
-from service.bus import make_config, open_session
+from service.bus import close_session, make_config, open_session
 from service.errors import CliError
 from service.watch import DEFAULT_CONNECT
 from service.web.hub import FLEET, KINDS, Client, Hub, Inbox, parse_key
@@ -165,15 +165,7 @@ class WebWatcher:
     def close(self) -> None:
         for t in list(self._tasks):
             t.cancel()
-        for obj in (*self._subs, self._alive):
-            try:
-                obj.undeclare()
-            except zenoh.ZError:  # closing twice is fine
-                pass
-        try:
-            self.session.close()
-        except zenoh.ZError:  # closed already
-            pass
+        close_session(self.session, (*self._subs, self._alive))
 
 
 async def _send_loop(ws, client: Client) -> None:
