@@ -19,8 +19,8 @@ from sitl_stub.endpoints import TCP_SNDBUF, TX_SPACE
 from stub_helpers import mavproxy, mavsdk_gcs, mission_items, running, world
 
 M = mavutil.mavlink
-#: how long the slow client reads nothing (s): long enough that the free-running stub
-#: produces far more telemetry than the link can hold
+#: the least time the slow client reads nothing (s); it goes on reading nothing until the
+#: free-running stub has produced far more telemetry than the link can hold
 PAUSE_S = 3.0
 
 
@@ -29,7 +29,18 @@ def test_a_client_that_stopped_reading_gets_its_ack_after_bounded_telemetry():
     with running(w, speedup=0) as sim:
         m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{sim.ports[0]}", source_system=255)
         try:
-            time.sleep(PAUSE_S)      # reads nothing: the stub's streams pile up for this link
+            rcvbuf = m.port.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+            bound = 2 * (TX_SPACE + 2 * TCP_SNDBUF + rcvbuf)
+            # read nothing until the stub has had more to say than the link can hold: a
+            # fixed pause was not enough on a loaded machine, where the free-running stub
+            # produces less telemetry per second
+            time.sleep(PAUSE_S)
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                (st,) = sim.call(lambda ap: [dict(lk.stats) for lk in sim.links])
+                if st["stream_skips"] > 0 and st["tx_bytes"] + 40 * st["stream_skips"] > 2 * bound:
+                    break
+                time.sleep(0.5)
             m.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
             before = 0
             ack = None
@@ -42,7 +53,6 @@ def test_a_client_that_stopped_reading_gets_its_ack_after_bounded_telemetry():
                     ack = msg
                 else:
                     before += len(msg.get_msgbuf())
-            rcvbuf = m.port.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
             (stats,) = sim.call(lambda ap: [dict(lk.stats) for lk in sim.links])
         finally:
             m.close()
@@ -50,7 +60,6 @@ def test_a_client_that_stopped_reading_gets_its_ack_after_bounded_telemetry():
     # what can sit between the stub and the client: the stub's queue, its kernel send
     # buffer (Linux doubles the value set) and the client's receive buffer; twice that for
     # the kernels' own accounting. Without the bound it was all the pause produced (2 MB).
-    bound = 2 * (TX_SPACE + 2 * TCP_SNDBUF + rcvbuf)
     assert before <= bound, f"the ACK came after {before} bytes of telemetry (bound {bound})"
     # the scenario happened: the stub had more to say than the link could hold
     assert stats["stream_skips"] > 0
