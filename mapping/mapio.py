@@ -18,7 +18,7 @@ import pymap3d
 
 from mapping.splinegon import Splinegon
 
-__all__ = ["SCHEMA", "POLYLINE_SPACING_M", "map_document", "write_map_json", "write_map_geojson",
+__all__ = ["SCHEMA", "POLYLINE_SPACING_M", "map_document", "MapRenderer", "write_map_json", "write_map_geojson",
            "read_map_json", "validate_map_document", "splinegons_from_document", "atomic_write_text"]
 
 SCHEMA = "splinegon.map/1"
@@ -62,14 +62,10 @@ def map_document(obstacles, origin, vehicle: str = "uav1", t: float = 0.0) -> di
         sg = o.splinegon
         if sg is None:
             continue
-        e = sg.segments
         obs.append({
             "id": int(o.id),
             "closed": bool(o.closed),
-            "vertices": [_r(v) for v in sg.vertices],
-            "tangents": _r(sg.tangents, 9),
-            "segments": [{"junction": _r(s.junction), "curvatures": _r(s.curvatures, 9)} for s in e],
-            "polyline": [_r(p) for p in sg.polyline(POLYLINE_SPACING_M)],
+            **_geometry(sg),
             "bound_m": round(float(o.bound_m), 4),
             "n_measurements": int(o.n_measurements),
             "coverage": round(float(o.coverage), 4),
@@ -77,6 +73,79 @@ def map_document(obstacles, origin, vehicle: str = "uav1", t: float = 0.0) -> di
         })
     return {"schema": SCHEMA, "vehicle": str(vehicle), "t": float(t),
             "origin": {"lat": lat, "lon": lon, "alt": alt}, "obstacles": obs}
+
+
+def _json(v) -> str:
+    """Compact JSON of ``v``; NaN and infinities as null (as service.bus.dumps does)."""
+    try:
+        return json.dumps(v, allow_nan=False, separators=(",", ":"))
+    except ValueError:
+        return json.dumps(_finite(v), separators=(",", ":"))
+
+
+def _finite(o):
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
+
+
+def _geometry(sg: Splinegon) -> dict:
+    """The splinegon's part of an obstacle's map JSON (rounded as map_document rounds it)."""
+    return {"vertices": [_r(v) for v in sg.vertices],
+            "tangents": _r(sg.tangents, 9),
+            "segments": [{"junction": _r(s.junction), "curvatures": _r(s.curvatures, 9)} for s in sg.segments],
+            "polyline": [_r(p) for p in sg.polyline(POLYLINE_SPACING_M)]}
+
+
+class MapRenderer:
+    """:func:`map_document` as JSON bytes, each splinegon's geometry rendered once.
+
+    A map that changes on every scan changes one obstacle's splinegon at a
+    time (most scans change none: refits are lazy), yet the whole document is
+    published up to 10 times a second; rounding and encoding every polyline
+    each time was most of the service's map cost. A splinegon is immutable,
+    so its encoded vertices, tangents, segments and polyline are kept per
+    obstacle id until that obstacle's splinegon is replaced. The bytes are
+    those of ``service.bus.dumps(map_document(...))`` with ``extra`` keys
+    (e.g. ``stamp``) appended, in the same key order.
+    """
+
+    def __init__(self):
+        #: obstacle id -> (its splinegon, the encoded geometry members)
+        self._geom: dict = {}
+
+    def _geometry_json(self, oid: int, sg: Splinegon) -> str:
+        hit = self._geom.get(oid)
+        if hit is not None and hit[0] is sg:
+            return hit[1]
+        text = _json(_geometry(sg))[1:-1]      # the members, without the braces
+        self._geom[oid] = (sg, text)
+        return text
+
+    def payload(self, obstacles, origin, vehicle: str = "uav1", t: float = 0.0, extra: dict | None = None) -> bytes:
+        """The map JSON bytes (see :func:`map_document`), ``extra`` keys appended."""
+        lat, lon, alt = (float(v) for v in origin)
+        head = _json({"schema": SCHEMA, "vehicle": str(vehicle), "t": float(t),
+                      "origin": {"lat": lat, "lon": lon, "alt": alt}})
+        parts, live = [], set()
+        for o in obstacles:
+            sg = o.splinegon
+            if sg is None:
+                continue
+            oid = int(o.id)
+            live.add(oid)
+            parts.append(
+                f'{{"id":{oid},"closed":{"true" if o.closed else "false"},{self._geometry_json(oid, sg)},'
+                f'"bound_m":{_json(round(float(o.bound_m), 4))},"n_measurements":{int(o.n_measurements)},'
+                f'"coverage":{_json(round(float(o.coverage), 4))},"center":{_json(_r(o.center))}}}')
+        for oid in [k for k in self._geom if k not in live]:
+            del self._geom[oid]
+        tail = "".join(f",{_json(k)}:{_json(v)}" for k, v in (extra or {}).items())
+        return (head[:-1] + ',"obstacles":[' + ",".join(parts) + "]" + tail + "}").encode()
 
 
 def write_map_json(path, doc: dict) -> None:

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping import ObstacleMap, atomic_write_text, map_document
+from mapping.mapio import MapRenderer
 from service import planner_worker, planning
 from service.bringup import BringupError, get_airborne
 from service.bus import Bus, dumps, make_config
@@ -283,6 +284,8 @@ class Service:
         self._ring_cache: dict = {}
         self._fences_wanted = None
         self._map_dirty = False
+        #: the map's JSON, each splinegon encoded once (mapping.mapio.MapRenderer)
+        self._map_renderer = MapRenderer()
         self._map_pending_rx: float | None = None
         self._last_map_pub = 0.0
         self._persist_dirty = False
@@ -1071,11 +1074,14 @@ class Service:
         now = time.monotonic()
         if not force and (not self._map_dirty or now - self._last_map_pub < MAP_INTERVAL_S):
             return
-        doc = self.map_document()
+        extra = None
         if self._map_pending_rx is not None:
             # wall time the scan that changed the map arrived (for the fleet map's latency figure)
-            doc["stamp"] = {"scan_rx_unix": round(time.time() - (now - self._map_pending_rx), 6)}
-        self.bus.publish_map(doc)
+            extra = {"stamp": {"scan_rx_unix": round(time.time() - (now - self._map_pending_rx), 6)}}
+        # the bytes of dumps(self.map_document() + extra), unchanged splinegons not encoded again
+        origin = self.est.origin or (0.0, 0.0, 0.0)
+        self.bus.publish_map(self._map_renderer.payload(self.est.map.obstacles, tuple(origin), self.cfg.vehicle,
+                                                        self.t, extra))
         self.counts["maps_published"] += 1
         done = time.monotonic()
         if self._map_pending_rx is not None:

@@ -129,3 +129,52 @@ def test_atomic_write_replaces_whole_files_only(tmp_path):
     assert os.listdir(tmp_path) == ["f.txt"]
     with pytest.raises(OSError):
         atomic_write_text(tmp_path / "no-such-dir" / "f.txt", "x")
+
+
+def test_renderer_gives_the_bytes_of_the_document_and_encodes_a_splinegon_once(monkeypatch):
+    """The service publishes its map up to 10 times a second with one splinegon
+    changing at a time: MapRenderer must give exactly dumps(map_document(...))
+    plus the extra keys, re-encode a splinegon only when it was replaced, and
+    forget obstacles that left the map."""
+    import dataclasses
+
+    from mapping import mapio
+    from service.bus import dumps
+
+    shapes = [synth.shape_by_name("bean", center=(150.0, -80.0)), synth.shape_by_name("ellipse", center=(-150.0, 60.0))]
+    om = ObstacleMap()
+    for s in synth.orbit_scans(shapes[:1], seed=3):
+        om.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
+    om.refit()
+    obs = list(om.obstacles)
+    (a,) = obs
+    extra = {"stamp": {"scan_rx_unix": 1766561234.123456}}
+    r = mapio.MapRenderer()
+    calls, real = [], mapio._geometry
+
+    def same(obstacles, extra=None):
+        want = map_document(obstacles, ORIGIN, vehicle="uav7", t=41.5)
+        want.update(extra or {})
+        with monkeypatch.context() as m:
+            m.setattr(mapio, "_geometry", lambda sg: calls.append(sg) or real(sg))
+            got = r.payload(obstacles, ORIGIN, vehicle="uav7", t=41.5, extra=extra)
+        assert got == dumps(want)
+        json.loads(got)
+
+    same(obs, extra)
+    same(obs)
+    assert len(calls) == 1                                   # encoded once for both
+    b = dataclasses.replace(a, n_measurements=a.n_measurements + 7, bound_m=float("inf"), coverage=0.5)
+    same([b])                                                # same splinegon: not encoded again, inf -> null
+    assert len(calls) == 1
+    c = dataclasses.replace(a, id=a.id + 1, splinegon=None)
+    same([b, c])                                             # no splinegon yet: left out
+    other = ObstacleMap()
+    for s in synth.orbit_scans(shapes[1:], seed=4):
+        other.add_scan(s.t, s.sensor_xy, s.points, s.sigma)
+    other.refit()
+    d = dataclasses.replace(other.obstacles[0], id=a.id)    # the obstacle's splinegon replaced
+    same([d])
+    assert len(calls) == 2
+    same([])
+    assert r._geom == {}
