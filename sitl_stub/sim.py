@@ -46,6 +46,12 @@ MAX_BATCH_WALL_S = 0.02
 MAX_LAG_WALL_S = 0.5
 #: truth rows per sim second
 TRUTH_RATE_HZ = 10.0
+#: sim s of one loop of the paced clock: the steps of a loop are run and their
+#: messages written together, as ArduPlane's 50 Hz scheduler (SCHED_LOOP_RATE 50)
+#: sends what its sensors sampled since the last loop; each message keeps its own
+#: sample's timestamp. At 1x, 50 wake-ups and writes a second instead of one per
+#: 100 Hz IMU step (half the stub's and the service's per-burst cost)
+LOOP_S = 0.02
 #: message rates (Hz, sim time) not set by the world file
 RATES = {"heartbeat": 1.0, "sys_status": 1.0, "system_time": 1.0, "mission_current": 1.0,
          "global_position": 10.0, "vfr_hud": 4.0, "home": 0.2, "ext_sys_state": 1.0}
@@ -310,6 +316,7 @@ class Simulator(EndpointHost):
     async def _sim_loop(self):
         hz, per = self._periods()
         dt = 1.0 / hz
+        loop_steps = max(1, int(round(LOOP_S / dt)))
         gps_dt = per["gps"] * dt
         att_noise = math.radians(self.world.sensors.attitude.noise_deg)
         ap = self.ap
@@ -382,7 +389,8 @@ class Simulator(EndpointHost):
             if self.speedup == math.inf:
                 await asyncio.sleep(0)
             else:
-                next_wall = wall0 + (self.t + dt) / self.speedup
+                # the end of the loop the next step falls in (LOOP_S)
+                next_wall = wall0 + ((k // loop_steps + 1) * loop_steps) * dt / self.speedup
                 await asyncio.sleep(max(0.0, next_wall - time.monotonic()))
         self.wall_elapsed = time.monotonic() - wall_start
 
