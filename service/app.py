@@ -107,6 +107,12 @@ RING_SPACING_M = 1.0
 #: DO_JUMP repeats of an orbit's lap (the service re-plans long before)
 ORBIT_REPEATS = 10
 STATE_SCHEMA = "splinegon.state/1"
+#: the telemetry that ends the loop's wait at once (service.link.MavLink
+#: wake_on): a scan, for the scan -> map latency; the rest (the IMU at 100 Hz
+#: in tens of bursts a second) waits for LOOP_WAIT_S or WAKE_BATCH messages
+WAKE_ON = frozenset({"OBSTACLE_DISTANCE", "DISTANCE_SENSOR"})
+#: wall s the loop waits for telemetry before its turn comes anyway
+LOOP_WAIT_S = 0.05
 #: wall s between two looks at the other vehicles' maps (each look parses and
 #: converts only what changed)
 PEER_REFRESH_S = 0.25
@@ -436,7 +442,7 @@ class Service:
         warm = loop.run_in_executor(self._pool, planner_worker.warm_up)
         self.link = MavLink(self.cfg.mavlink, heartbeat_timeout=self.cfg.link_timeout,
                             queue_size=self.cfg.queue_size, on_event=on_link_event, tlog=self.cfg.tlog,
-                            signing_key=self._signing_key)
+                            signing_key=self._signing_key, wake_on=WAKE_ON)
         self._tasks: set = set()
         try:
             await self.link.start()
@@ -512,7 +518,7 @@ class Service:
         link = self.link
         started = False
         while not self.stop_requested:
-            await link.wait_telemetry(0.05)
+            await link.wait_telemetry(LOOP_WAIT_S)
             self._intake(link.drain(DRAIN_BATCH))
             while not self._link_events.empty():
                 kind, info = self._link_events.get_nowait()

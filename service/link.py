@@ -64,6 +64,9 @@ TELEMETRY_TYPES = frozenset({
 
 #: messages stamped with their wall arrival time (``_rx_wall``, monotonic s)
 _STAMPED = frozenset({"OBSTACLE_DISTANCE", "DISTANCE_SENSOR"})
+#: ``MavLink(wake_on=...)``: with a set of types, a queued message of another
+#: type wakes :meth:`MavLink.wait_telemetry` only once this many are waiting
+WAKE_BATCH = 256
 #: how long one ``select`` waits, s wall: bounds the reader's reaction to stop()
 SELECT_TIMEOUT_S = 0.1
 #: a read larger than any burst the kernel buffers between two selects
@@ -197,13 +200,21 @@ class MavLink:
     on_event : callable or None
         ``on_event(kind, info_dict)`` called from the reader thread for
         ``"link_lost"`` and ``"link_back"``; keep it short and thread-safe.
+    wake_on : set of str or None
+        None (default): any queued telemetry ends :meth:`wait_telemetry`. A
+        set of message types: only one of those does (or WAKE_BATCH messages
+        of any type); the rest waits for the caller's timeout. The service
+        wakes on scans only: an autopilot sends its telemetry in tens of
+        small bursts a second (the stub one per 20 ms loop, as ArduPlane's
+        50 Hz scheduler), and a loop turn per burst was most of its idle cost.
     """
 
     def __init__(self, url: str, *, heartbeat_timeout: float = 3.0,
                  queue_size: int = DEFAULT_QUEUE, with_mavsdk: bool = True,
                  on_event: Callable[[str, dict], None] | None = None,
                  source_system: int = SOURCE_SYSTEM, source_component: int = SOURCE_COMPONENT,
-                 tlog: str | None = None, signing_key: bytes | None = None):
+                 tlog: str | None = None, signing_key: bytes | None = None,
+                 wake_on: frozenset | None = None):
         self.url = check_url(url)
         #: signs every outgoing frame (None: nothing is signed)
         self.signer = Signer(signing_key) if signing_key is not None else None
@@ -225,8 +236,12 @@ class MavLink:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._wakeup: asyncio.Event | None = None
+        #: the future wait_telemetry awaits, None when it does not wait
+        self._waiter: asyncio.Future | None = None
         self._wakeup_pending = False
+        self.wake_on = frozenset(wake_on) if wake_on is not None else None
+        #: a wake_on message (or WAKE_BATCH messages) queued since the last drain
+        self._urgent = False
         self.mavsdk = None                 # mavsdk.asyncio.Mavsdk
         self._raw_handle = None
         #: latest autopilot HEARTBEAT (AutopilotInfo), its arrival (monotonic s)
@@ -250,7 +265,6 @@ class MavLink:
         Raises :class:`CliError` if the transport cannot be opened at all.
         """
         self._loop = asyncio.get_running_loop()
-        self._wakeup = asyncio.Event()
         if self.tlog_path:
             # before the transport: a log that cannot be written leaves nothing open
             try:
@@ -331,26 +345,44 @@ class MavLink:
         """Take the queued telemetry messages (oldest first); never blocks."""
         out = []
         q = self._queue
+        self._urgent = False
         n = len(q) if max_items is None else min(max_items, len(q))
         for _ in range(n):
             try:
                 out.append(q.popleft())
             except IndexError:
                 break
+        if max_items is not None and n == max_items and q:
+            self._urgent = True          # more than one batch was waiting: the next wait does not
         return out
 
+    def _ready(self) -> bool:
+        return bool(self._queue) and (self.wake_on is None or self._urgent)
+
+    def _wake(self) -> None:
+        """On the loop: end the wait of :meth:`wait_telemetry`, if one is waiting."""
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
     async def wait_telemetry(self, timeout: float | None = None) -> None:
-        """Wait until telemetry is queued (or ``timeout`` s wall passes)."""
-        if self._queue:
+        """Wait until telemetry is queued (with ``wake_on``: one of those types,
+        or WAKE_BATCH messages) or ``timeout`` s wall passes. One future and
+        one timer per wait (no task: this runs tens of times a second)."""
+        if self._ready():
             return
-        self._wakeup.clear()
         self._wakeup_pending = False
-        if self._queue:
+        if self._ready():
             return
+        loop = self._loop
+        fut = self._waiter = loop.create_future()
+        timer = loop.call_later(timeout, self._wake) if timeout is not None else None
         try:
-            await asyncio.wait_for(self._wakeup.wait(), timeout)
-        except asyncio.TimeoutError:
-            pass
+            await fut
+        finally:
+            self._waiter = None
+            if timer is not None:
+                timer.cancel()
 
     def watch(self, *types: str, maxsize: int = 256) -> asyncio.Queue:
         """A queue that receives every message of ``types`` from now on (the
@@ -595,6 +627,7 @@ class MavLink:
             log.debug("undecodable bytes: %s", exc)
             return
         queued = False
+        wake_on = self.wake_on
         now = time.monotonic()
         tlog = self._tlog
         stamp = int(time.time() * 1e6).to_bytes(8, "big") if tlog is not None else b""
@@ -618,6 +651,8 @@ class MavLink:
                     self.stats.dropped += 1
                 self._queue.append(m)
                 queued = True
+                if wake_on is not None and (mtype in wake_on or len(self._queue) >= WAKE_BATCH):
+                    self._urgent = True
             elif mtype == "HEARTBEAT":
                 self._on_heartbeat(m)
                 self._queue.append(m)  # the decoder keeps its clock and system lock on it
@@ -634,10 +669,10 @@ class MavLink:
             self.stats.signatures_bad = rx.badsig_count
             with self._write_lock:
                 self.signer.follow()
-        if queued and not self._wakeup_pending and self._loop is not None:
+        if queued and not self._wakeup_pending and self._loop is not None and (wake_on is None or self._urgent):
             self._wakeup_pending = True
             try:
-                self._loop.call_soon_threadsafe(self._wakeup.set)
+                self._loop.call_soon_threadsafe(self._wake)
             except RuntimeError:  # loop closed during shutdown
                 pass
 
