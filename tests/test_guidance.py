@@ -201,6 +201,7 @@ def test_no_safe_path_holds_and_escalates_to_home_and_rtl():
     lap = g.mode.lap_s
     assert math.isfinite(lap)
     ev = []
+    t = g.mode.since
     for laps in (1.1, 2.1, 4.1):
         t = g.mode.since + laps * lap if isinstance(g.mode, HoldMode) else t + 1
         a = g.tick(obs(t, obstacles=[failing]))
@@ -241,6 +242,59 @@ def test_a_waypoint_inside_an_obstacle_is_moved_clear_or_dropped():
     huge = obst(2, circle(0.0, 0.0, 900.0), closed=True)
     acts = g2.tick(obs(0.0, pose=(1500.0, 0.0, 0.0), obstacles=[huge]))
     assert "waypoint_dropped" in kinds(acts) and g2.wp_state[0] == "dropped"
+
+
+@pytest.mark.parametrize("coverage, rejoin_after", [(0.95, CFG.orbit_after_close_s), (1.0, CFG.orbit_after_full_s)])
+def test_a_closed_boundary_is_left_early_once_every_bin_is_seen(coverage, rejoin_after):
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    ob = obst(1, circle(300.0, 400.0, 60.0), closed=False)
+    o = obs(10.0, pose=(150.0, 250.0, math.pi / 2), obstacles=[ob])
+    m = uploads(fly(g, o, g.tick(o)))[-1]
+    assert isinstance(g.mode, OrbitMode)
+    closed = replace(obst(1, ob.ring, closed=True, bound=1.5), coverage=coverage)
+    d = m.points[m.loop_from + 1] - m.points[m.loop_from]
+    on_lap = tuple(m.points[m.loop_from]) + (math.atan2(d[1], d[0]),)
+    g.tick(obs(20.0, pose=on_lap, obstacles=[closed]))
+    assert g.mode.closed_at == 20.0
+    g.tick(obs(20.0 + rejoin_after - 0.2, pose=on_lap, obstacles=[closed]))
+    assert isinstance(g.mode, OrbitMode)
+    acts = g.tick(obs(20.0 + rejoin_after + 0.1, pose=on_lap, obstacles=[closed]))
+    assert isinstance(g.mode, RejoinMode) and [r.kind for r in plans(acts)] == ["route"]
+
+
+def test_a_waypoint_inside_an_orbited_obstacle_is_moved_onto_the_lap_and_reached_there():
+    # waypoint 0 stands inside the obstacle found on the way: the lap is the closest
+    # safe approach the flight makes, so it is reached on the lap, not by a detour
+    # back to it after the boundary closed
+    route = np.array([[300.0, 400.0], [600.0, 800.0]])
+    g = Guidance(CFG, route)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    ob = obst(1, circle(300.0, 400.0, 60.0), closed=False)
+    o = obs(10.0, pose=(150.0, 250.0, math.pi / 2), obstacles=[ob])
+    seen = fly(g, o, g.tick(o))          # across the route: evaded first, then orbited
+    o = obs(10.5, pose=(150.0, 255.0, math.pi / 2), obstacles=[ob])
+    seen += fly(g, o, g.tick(o))
+    m = uploads(seen)[-1]
+    assert m.kind == "orbit" and isinstance(g.mode, OrbitMode)
+    moved = [a.event for a in seen if isinstance(a, EventAction) and a.event["kind"] == "waypoint_moved"]
+    assert [e["index"] for e in moved] == [0] and moved[0]["onto"] == "orbit_lap"
+    from shapely.geometry import LinearRing, Point
+
+    lap = LinearRing(m.points[m.loop_from:])
+    q = g.targets[0]
+    assert lap.distance(Point(*q)) < 1e-6                   # on the lap
+    assert lap.distance(Point(300.0, 400.0)) == pytest.approx(math.hypot(q[0] - 300.0, q[1] - 400.0), abs=1e-6)
+    assert g.wp_state[0] == "pending" and g.waypoint_report()[0]["moved"]
+    # the vehicle passes it on the lap: reached, and the next waypoint is next
+    on = obs(30.0, pose=(q[0], q[1], 0.0), obstacles=[ob])
+    assert "waypoint_reached" in kinds(fly(g, on, g.tick(on)))
+    assert g.wp_state[0] == "reached" and g.next_wp == 1
+    # a waypoint clear of the orbited obstacle is not touched
+    g2 = Guidance(CFG, ROUTE)
+    fly(g2, obs(0.0), g2.tick(obs(0.0)))
+    seen2 = fly(g2, o, g2.tick(o))
+    assert "waypoint_moved" not in kinds(seen2) and np.allclose(g2.targets, ROUTE)
 
 
 def test_modes_the_service_did_not_set_stop_steering_until_auto_returns():

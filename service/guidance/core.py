@@ -5,7 +5,8 @@ exists, and stop steering when the autopilot is taken elsewhere.
 Modes and their transitions, all in :class:`Guidance`:
 
 - RouteMode --obstacle found (open, not given up)--> OrbitMode
-- OrbitMode --every target closed, ``orbit_after_close_s`` later--> RejoinMode
+- OrbitMode --every target closed, ``orbit_after_close_s`` later (``orbit_after_full_s``
+  once every bin is seen)--> RejoinMode
 - OrbitMode --``max_laps`` laps, or no lap possible--> RejoinMode (given up, event)
 - RejoinMode --the rejoin uploaded--> RouteMode
 - Route/Rejoin --no safe path--> HoldMode (a checked loiter, or the orbit's lap
@@ -527,7 +528,9 @@ class Guidance:
         if all(have[i].closed for i in targets):
             if mode.closed_at is None:
                 self.mode = mode = replace(mode, closed_at=obs.t, targets=targets)
-            if obs.t - mode.closed_at >= self.cfg.orbit_after_close_s:
+            after = obs.t - mode.closed_at
+            full = all(have[i].coverage >= 1.0 for i in targets)
+            if after >= self.cfg.orbit_after_close_s or (full and after >= self.cfg.orbit_after_full_s):
                 self.orbit_done.update(targets)
                 self.mode = RejoinMode(targets=targets, junction=0)
                 return self._request(obs, "route", "boundary_closed")
@@ -830,6 +833,7 @@ class Guidance:
             else:
                 self.mode = OrbitMode(targets=mission.targets, since=obs.t, lap_s=lap_s)
             self._last_orbit_check = obs.t
+            self._onto_lap(mission, obs, acts)
         elif kind == "route":
             if isinstance(mode, RejoinMode):
                 acts.append(EventAction({"kind": "rejoin_route", "obstacle_ids": list(mode.targets)}))
@@ -914,6 +918,36 @@ class Guidance:
                 return _walk(path, 0, 0.0, dist)
         vx, vy = obs.velocity
         return (x + vx * lead, y + vy * lead, h)
+
+    def _onto_lap(self, mission: MissionPlan, obs: Observation, acts: list) -> None:
+        """Move each pending waypoint that lies within the planning margin of a
+        target of the orbit being flown to the lap's nearest point (ENU m). The
+        lap is the closest safe approach the flight makes to it anyway: it is
+        reached there, not by a detour back after the boundary closed (seed 4
+        flew a 30 s loop back to a waypoint moved after its obstacle's lap)."""
+        pts = np.asarray(mission.points, float)
+        if mission.loop_from is None or not 1 <= mission.loop_from < len(pts) - 1:
+            return
+        have = {o.id: o for o in obs.obstacles if len(o.ring) >= 3}
+        need = self.cfg.margin + self.cfg.tracking_allowance
+        zones = [ring_polygon(have[i].ring).buffer(need + have[i].bound(), quad_segs=8)
+                 for i in mission.targets if i in have]
+        if not zones:
+            return
+        lap = LinearRing(pts[mission.loop_from:])
+        for i, s in enumerate(self.wp_state):
+            p = Point(*self.route[i])
+            if s != "pending" or not any(z.contains(p) for z in zones):
+                continue
+            q = lap.interpolate(lap.project(p))
+            q = np.array([q.x, q.y])
+            old = self.wp_moved[i]
+            self.targets[i] = q
+            self.wp_moved[i] = q
+            if old is None or float(np.hypot(*(q - old))) > MOVE_REPORT_M:
+                acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
+                                         "by_m": round(float(p.distance(Point(*q))), 1), "onto": "orbit_lap"},
+                                        f"splinegon: waypoint {i} moved onto the orbit", MAV_SEVERITY_NOTICE))
 
     def _place_waypoints(self, obstacles, acts: list) -> None:
         """Move each pending waypoint that lies within the planning margin of an

@@ -106,8 +106,11 @@ class GuidanceConfig:
     #: the plan starts where the vehicle will be after this (or the measured latency)
     plan_lead_s: float = 1.5
     plan_lead_max_s: float = 15.0
-    #: sim s the vehicle orbits on after the boundary closed
+    #: sim s the vehicle orbits on after the boundary closed (the mapper closes at 90 %
+    #: of its angular bins seen; the lap goes on to see the rest) ...
     orbit_after_close_s: float = 15.0
+    #: ... or this long after it closed once every bin of every target is seen
+    orbit_after_full_s: float = 5.0
     #: laps round one obstacle before closing it is given up
     max_laps: float = 3.0
     #: sim s between checks of the flown path against the growing map
