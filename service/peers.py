@@ -67,6 +67,8 @@ class PeerMaps:
         self.vehicle = vehicle
         self._lock = threading.Lock()
         self._latest: dict[str, bytes] = {}
+        #: name -> (payload, its parsed document or None): a payload is parsed once
+        self._parsed: dict[str, tuple] = {}
         self._version = 0
         #: per peer: samples received, the wall time (time.monotonic) of the first and the last
         self.received: dict[str, dict] = {}
@@ -105,18 +107,28 @@ class PeerMaps:
         return self._version
 
     def docs(self) -> dict[str, dict]:
-        """The newest parsed map document per peer vehicle (bad ones counted and left out)."""
+        """The newest parsed map document per peer vehicle (bad ones counted and left out).
+        A peer's payload is parsed once: an unchanged one gives the same document
+        object as at the last call (callers read it, never change it)."""
         with self._lock:
             raw = dict(self._latest)
-        out = {}
+        out, parsed = {}, {}
         for name, payload in raw.items():
-            try:
-                doc = json.loads(payload)
-            except ValueError:
-                self.bad += 1
-                continue
-            if isinstance(doc, dict) and doc.get("schema") == MAP_SCHEMA:
+            hit = self._parsed.get(name)
+            if hit is not None and hit[0] is payload:
+                doc = hit[1]           # unchanged since the last look: not parsed again
+            else:
+                try:
+                    doc = json.loads(payload)
+                except ValueError:
+                    self.bad += 1
+                    doc = None
+                if not (isinstance(doc, dict) and doc.get("schema") == MAP_SCHEMA):
+                    doc = None
+            parsed[name] = (payload, doc)
+            if doc is not None:
                 out[name] = doc
+        self._parsed = parsed
         return out
 
     def stats(self) -> dict:

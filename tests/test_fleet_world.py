@@ -288,3 +288,36 @@ def test_a_fleet_shares_the_default_speedup_beyond_two_vehicles():
 
     assert fleet_speedup(10.0, 1) == 10.0 and fleet_speedup(10.0, 2) == 10.0
     assert fleet_speedup(10.0, 3) == pytest.approx(20.0 / 3) and fleet_speedup(10.0, 5) == 4.0
+
+
+class _Sample:
+    def __init__(self, key, payload):
+        self.key_expr, self.payload = key, type("P", (), {"to_bytes": lambda s, b=payload: b})()
+
+
+def test_peer_maps_parse_a_payload_once():
+    """docs() runs 4 times a second over every peer (19 at 20 vehicles): a
+    payload unchanged since the last look is not parsed again (the same
+    document comes back), a new one is, a bad one is counted once and left out."""
+    from service.peers import PeerMaps
+
+    class _Session:
+        def declare_subscriber(self, key, cb):
+            self.cb = cb
+            return None
+
+        def get(self, *a, **k):
+            pass
+
+    ses = _Session()
+    pm = PeerMaps(ses, "uav1")
+    doc = {"schema": "splinegon.map/1", "vehicle": "uav2", "t": 1.0, "obstacles": []}
+    ses.cb(_Sample("splinegon/uav2/map", json.dumps(doc).encode()))
+    ses.cb(_Sample("splinegon/uav1/map", json.dumps(doc).encode()))        # our own: ignored
+    a = pm.docs()
+    assert set(a) == {"uav2"} and a["uav2"] == doc
+    assert pm.docs()["uav2"] is a["uav2"]                                   # not parsed again
+    ses.cb(_Sample("splinegon/uav2/map", json.dumps({**doc, "t": 2.0}).encode()))
+    assert pm.docs()["uav2"]["t"] == 2.0
+    ses.cb(_Sample("splinegon/uav3/map", b"{not json"))
+    assert set(pm.docs()) == {"uav2"} and set(pm.docs()) == {"uav2"} and pm.bad == 1
