@@ -69,23 +69,41 @@ def _bbox(ring: np.ndarray, pad: float) -> tuple:
     return (lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad)
 
 
+class _Shape:
+    """An obstacle's ring (M, 2), its box and (built when first asked) its polygon:
+    one per obstacle per :func:`resolve_peers` call, not one per pair tested."""
+
+    __slots__ = ("ring", "box", "bound", "_poly")
+
+    def __init__(self, o):
+        self.ring = np.asarray(o.ring, float).reshape(-1, 2)
+        self.box = _bbox(self.ring, 0.0) if len(self.ring) else None
+        self.bound = float(o.bound_m) if math.isfinite(float(o.bound_m)) else 0.0
+        self._poly = None
+
+    def poly(self):
+        if self._poly is None:
+            self._poly = shapely.Polygon(self.ring).buffer(0)
+        return self._poly
+
+
+def _on(a: _Shape, b: _Shape, tol_m: float, fraction: float) -> bool:
+    if a.box is None or len(b.ring) < 3:
+        return False
+    tol = float(tol_m) + b.bound
+    ax0, ay0, ax1, ay1 = a.box
+    bx0, by0, bx1, by1 = b.box
+    if ax1 < bx0 - tol or bx1 + tol < ax0 or ay1 < by0 - tol or by1 + tol < ay0:
+        return False
+    d = shapely.distance(shapely.points(a.ring), b.poly())
+    return bool(np.mean(d <= tol) >= fraction)
+
+
 def overlaps(a, b, tol_m: float = OVERLAP_TOL_M, fraction: float = OVERLAP_FRACTION) -> bool:
     """True when obstacle ``a`` lies on obstacle ``b``: at least ``fraction`` of
     ``a.ring`` within ``tol_m`` + ``b``'s finite bound (m) of ``b``'s polygon
     (inside counts as 0). Both rings ENU m in one frame."""
-    ra = np.asarray(a.ring, float).reshape(-1, 2)
-    rb = np.asarray(b.ring, float).reshape(-1, 2)
-    if len(ra) == 0 or len(rb) < 3:
-        return False
-    bb = float(b.bound_m) if math.isfinite(float(b.bound_m)) else 0.0
-    tol = float(tol_m) + bb
-    ax0, ay0, ax1, ay1 = _bbox(ra, 0.0)
-    bx0, by0, bx1, by1 = _bbox(rb, tol)
-    if ax1 < bx0 or bx1 < ax0 or ay1 < by0 or by1 < ay0:
-        return False
-    poly = shapely.Polygon(rb).buffer(0)
-    d = shapely.distance(shapely.points(ra), poly)
-    return bool(np.mean(d <= tol) >= fraction)
+    return _on(_Shape(a), _Shape(b), tol_m, fraction)
 
 
 def resolve_peers(own, foreign, accept_bound_m: float, tol_m: float = OVERLAP_TOL_M) -> PeerView:
@@ -96,6 +114,16 @@ def resolve_peers(own, foreign, accept_bound_m: float, tol_m: float = OVERLAP_TO
     through untouched and never cover or get covered."""
     own = list(own)
     foreign = list(foreign)
+    shapes: dict = {}
+
+    def over(a, b) -> bool:
+        # every foreign obstacle is tested against every closed one: the boxes
+        # and polygons are made once (34 ms a refresh at 19 peers when per pair)
+        for o in (a, b):
+            if id(o) not in shapes:
+                shapes[id(o)] = _Shape(o)
+        return _on(shapes[id(a)], shapes[id(b)], tol_m, OVERLAP_FRACTION)
+
     accept = float(accept_bound_m)
     trusted = [f for f in foreign if f.closed and math.isfinite(float(f.bound_m)) and float(f.bound_m) <= accept]
     out = []
@@ -105,7 +133,7 @@ def resolve_peers(own, foreign, accept_bound_m: float, tol_m: float = OVERLAP_TO
         if o.id < 0 or o.closed:
             out.append(o)
             continue
-        f = next((f for f in trusted if overlaps(o, f, tol_m)), None)
+        f = next((f for f in trusted if over(o, f)), None)
         if f is None:
             out.append(o)
             continue
@@ -119,11 +147,11 @@ def resolve_peers(own, foreign, accept_bound_m: float, tol_m: float = OVERLAP_TO
     for f in foreign:
         if f.id in used:
             continue
-        if any(o.closed and overlaps(f, o, tol_m) for o in mine):
+        if any(o.closed and over(f, o) for o in mine):
             dropped.add(f.id)          # ours is closed: our own bound stands
             continue
-        if not f.closed and (any(overlaps(f, o, tol_m) for o in mine)
-                             or any(overlaps(f, g, tol_m) for g in closed_foreign)):
+        if not f.closed and (any(over(f, o) for o in mine)
+                             or any(over(f, g) for g in closed_foreign)):
             dropped.add(f.id)          # an open duplicate of what is mapped here or closed elsewhere
             continue
         out.append(f)
