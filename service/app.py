@@ -623,9 +623,12 @@ class Service:
         """What guidance is told now (service.guidance.Observation)."""
         pose = self._pose()
         vel = (0.0, 0.0)
-        if pose is not None:
-            st = self.est.state()
-            vel = (float(st.get("vx") or 0.0), float(st.get("vy") or 0.0))
+        if pose is not None and self.est.origin is not None:
+            # the velocity of est.state(), without the rest of it (its lat/lon
+            # through pymap3d and the EKF's status: 0.3 ms a tick for two floats)
+            p = self.est.ekf.pose()
+            if p is not None:
+                vel = (float(p.vx or 0.0), float(p.vy or 0.0))
         hb = self.link.heartbeat if self.link is not None else None
         cur = self.link.mission_current if self.link is not None else None
         return Observation(
