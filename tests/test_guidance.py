@@ -244,8 +244,19 @@ def test_a_waypoint_inside_an_obstacle_is_moved_clear_or_dropped():
     assert "waypoint_dropped" in kinds(acts) and g2.wp_state[0] == "dropped"
 
 
+def _headings(g, at, centre):
+    """(toward, aside): a heading at ``at`` for the next waypoint, and one square to it
+    that points away from ``centre`` (rad ENU)."""
+    to = g.targets[g.next_wp] - np.asarray(at)
+    toward = math.atan2(to[1], to[0])
+    aside = [toward + math.pi / 2, toward - math.pi / 2]
+    out = np.asarray(at) - np.asarray(centre)
+    aside.sort(key=lambda h: -(math.cos(h) * out[0] + math.sin(h) * out[1]))
+    return toward, aside[0]
+
+
 @pytest.mark.parametrize("coverage, rejoin_after", [(0.95, CFG.orbit_after_close_s), (1.0, CFG.orbit_after_full_s)])
-def test_a_closed_boundary_is_left_early_once_every_bin_is_seen(coverage, rejoin_after):
+def test_a_closed_boundary_is_left_early_once_every_bin_is_seen_heading_for_the_next_waypoint(coverage, rejoin_after):
     g = Guidance(CFG, ROUTE)
     fly(g, obs(0.0), g.tick(obs(0.0)))
     ob = obst(1, circle(300.0, 400.0, 60.0), closed=False)
@@ -253,13 +264,35 @@ def test_a_closed_boundary_is_left_early_once_every_bin_is_seen(coverage, rejoin
     m = uploads(fly(g, o, g.tick(o)))[-1]
     assert isinstance(g.mode, OrbitMode)
     closed = replace(obst(1, ob.ring, closed=True, bound=1.5), coverage=coverage)
-    d = m.points[m.loop_from + 1] - m.points[m.loop_from]
-    on_lap = tuple(m.points[m.loop_from]) + (math.atan2(d[1], d[0]),)
-    g.tick(obs(20.0, pose=on_lap, obstacles=[closed]))
+    at = m.points[m.loop_from]
+    toward, aside = _headings(g, at, (300.0, 400.0))
+    g.tick(obs(20.0, pose=(*at, toward), obstacles=[closed]))
     assert g.mode.closed_at == 20.0
-    g.tick(obs(20.0 + rejoin_after - 0.2, pose=on_lap, obstacles=[closed]))
+    g.tick(obs(20.0 + rejoin_after - 0.2, pose=(*at, toward), obstacles=[closed]))
     assert isinstance(g.mode, OrbitMode)
-    acts = g.tick(obs(20.0 + rejoin_after + 0.1, pose=on_lap, obstacles=[closed]))
+    # heading away from the next waypoint: the lap goes on ...
+    g.tick(obs(20.0 + rejoin_after + 0.1, pose=(*at, aside), obstacles=[closed]))
+    assert isinstance(g.mode, OrbitMode)
+    # ... until it heads for it
+    acts = g.tick(obs(20.0 + rejoin_after + 0.2, pose=(*at, toward), obstacles=[closed]))
+    assert isinstance(g.mode, RejoinMode) and [r.kind for r in plans(acts)] == ["route"]
+
+
+def test_a_closed_boundary_is_left_a_lap_later_whatever_the_heading():
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    ob = obst(1, circle(300.0, 400.0, 60.0), closed=False)
+    o = obs(10.0, pose=(150.0, 250.0, math.pi / 2), obstacles=[ob])
+    m = uploads(fly(g, o, g.tick(o)))[-1]
+    closed = obst(1, ob.ring, closed=True, bound=1.5)
+    at = m.points[m.loop_from]
+    _toward, aside = _headings(g, at, (300.0, 400.0))
+    g.tick(obs(20.0, pose=(*at, aside), obstacles=[closed]))
+    lap = g.mode.lap_s
+    assert math.isfinite(lap)
+    g.tick(obs(20.0 + CFG.orbit_after_close_s + lap - 0.2, pose=(*at, aside), obstacles=[closed]))
+    assert isinstance(g.mode, OrbitMode)
+    acts = g.tick(obs(20.0 + CFG.orbit_after_close_s + lap + 0.1, pose=(*at, aside), obstacles=[closed]))
     assert isinstance(g.mode, RejoinMode) and [r.kind for r in plans(acts)] == ["route"]
 
 
@@ -286,10 +319,27 @@ def test_a_waypoint_inside_an_orbited_obstacle_is_moved_onto_the_lap_and_reached
     assert lap.distance(Point(*q)) < 1e-6                   # on the lap
     assert lap.distance(Point(300.0, 400.0)) == pytest.approx(math.hypot(q[0] - 300.0, q[1] - 400.0), abs=1e-6)
     assert g.wp_state[0] == "pending" and g.waypoint_report()[0]["moved"]
-    # the vehicle passes it on the lap: reached, and the next waypoint is next
-    on = obs(30.0, pose=(q[0], q[1], 0.0), obstacles=[ob])
-    assert "waypoint_reached" in kinds(fly(g, on, g.tick(on)))
+    # closed, every bin seen, the waypoint still ahead on the lap: the lap goes on
+    closed = obst(1, ob.ring, closed=True, bound=1.5)
+    far = m.points[m.loop_from + 1]
+    far = far if np.hypot(*(far - q)) > 2 * CFG.reach_radius else m.points[m.loop_from]
+    g.tick(obs(20.0, pose=(far[0], far[1], 0.0), obstacles=[closed]))
+    g.tick(obs(20.0 + CFG.orbit_after_close_s + 1.0, pose=(far[0], far[1], 0.0), obstacles=[closed]))
+    assert isinstance(g.mode, OrbitMode)
+    # the vehicle passes it on the lap (along the lap): reached, then the rejoin
+    lap_pts = np.asarray(m.points[m.loop_from:], float)
+    k = int(np.argmin(np.hypot(*(lap_pts - q).T)))
+    d = lap_pts[(k + 1) % len(lap_pts)] - lap_pts[k]
+    on = obs(20.0 + CFG.orbit_after_close_s + 2.0, pose=(q[0], q[1], math.atan2(d[1], d[0])), obstacles=[closed])
+    seen = fly(g, on, g.tick(on))
+    assert "waypoint_reached" in kinds(seen)
     assert g.wp_state[0] == "reached" and g.next_wp == 1
+    # on along the lap to where it heads for waypoint 1: the rejoin
+    tangents = [(lap_pts[(j + 1) % len(lap_pts)] - lap_pts[j], lap_pts[j]) for j in range(len(lap_pts))]
+    d, at = max(tangents, key=lambda ta: float(np.dot(ta[0] / np.linalg.norm(ta[0]), g.targets[1] - ta[1])
+                                            / np.linalg.norm(g.targets[1] - ta[1])))
+    on = obs(20.0 + CFG.orbit_after_close_s + 3.0, pose=(at[0], at[1], math.atan2(d[1], d[0])), obstacles=[closed])
+    assert "rejoin_route" in kinds(fly(g, on, g.tick(on)))
     # a waypoint clear of the orbited obstacle is not touched
     g2 = Guidance(CFG, ROUTE)
     fly(g2, obs(0.0), g2.tick(obs(0.0)))

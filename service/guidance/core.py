@@ -6,7 +6,7 @@ Modes and their transitions, all in :class:`Guidance`:
 
 - RouteMode --obstacle found (open, not given up)--> OrbitMode
 - OrbitMode --every target closed, ``orbit_after_close_s`` later (``orbit_after_full_s``
-  once every bin is seen)--> RejoinMode
+  once every bin is seen), heading for the next waypoint (a lap later at most)--> RejoinMode
 - OrbitMode --``max_laps`` laps, or no lap possible--> RejoinMode (given up, event)
 - RejoinMode --the rejoin uploaded--> RouteMode
 - Route/Rejoin --no safe path--> HoldMode (a checked loiter, or the orbit's lap
@@ -143,6 +143,7 @@ class Guidance:
         self.last_refusal = None
         self._unseen: dict = {}
         self._glimpses: set = set()    # ids seen by one or two rays only (view())
+        self._on_lap: set = set()      # waypoints moved onto the orbit's lap (_onto_lap)
         self._free_version, self._free_eroded = 0, None
         self.t = 0.0
 
@@ -530,7 +531,12 @@ class Guidance:
                 self.mode = mode = replace(mode, closed_at=obs.t, targets=targets)
             after = obs.t - mode.closed_at
             full = all(have[i].coverage >= 1.0 for i in targets)
-            if after >= self.cfg.orbit_after_close_s or (full and after >= self.cfg.orbit_after_full_s):
+            # a waypoint on the lap ahead is flown to on the lap (up to a lap more), not
+            # by a loop back to it after the rejoin
+            late = after >= self.cfg.orbit_after_close_s + mode.lap_s
+            on_lap = self.next_wp in self._on_lap and self.wp_state[self.next_wp] == "pending"
+            ready = after >= self.cfg.orbit_after_close_s or (full and after >= self.cfg.orbit_after_full_s)
+            if late or (ready and not on_lap and self._heading_to_next(obs)):
                 self.orbit_done.update(targets)
                 self.mode = RejoinMode(targets=targets, junction=0)
                 return self._request(obs, "route", "boundary_closed")
@@ -549,6 +555,17 @@ class Guidance:
         if self._path_check_due(obs) and not self._path_clear(obs):
             acts += self._request(obs, "orbit", "map_changed", targets=targets)
         return acts
+
+    def _heading_to_next(self, obs: Observation) -> bool:
+        """Whether the vehicle heads within ``rejoin_heading_deg`` of the next
+        pending waypoint (home when none is left)."""
+        i = self.next_wp
+        to = self.targets[i] if i < len(self.route) else self.home
+        dx, dy = float(to[0]) - float(obs.pose[0]), float(to[1]) - float(obs.pose[1])
+        if math.hypot(dx, dy) < self.cfg.reach_radius:
+            return True
+        off = math.atan2(dy, dx) - float(obs.pose[2])
+        return math.cos(off) >= math.cos(math.radians(self.cfg.rejoin_heading_deg))
 
     def _orbit_stale(self, obs: Observation, targets) -> str | None:
         """Why the lap being flown no longer fits what is mapped of its targets."""
@@ -935,6 +952,7 @@ class Guidance:
         if not zones:
             return
         lap = LinearRing(pts[mission.loop_from:])
+        self._on_lap = set()
         for i, s in enumerate(self.wp_state):
             p = Point(*self.route[i])
             if s != "pending" or not any(z.contains(p) for z in zones):
@@ -944,6 +962,7 @@ class Guidance:
             old = self.wp_moved[i]
             self.targets[i] = q
             self.wp_moved[i] = q
+            self._on_lap.add(i)
             if old is None or float(np.hypot(*(q - old))) > MOVE_REPORT_M:
                 acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
                                          "by_m": round(float(p.distance(Point(*q))), 1), "onto": "orbit_lap"},
@@ -954,6 +973,7 @@ class Guidance:
         obstacle to the nearest point clear of all of them, or drop it."""
         need = self.cfg.margin + self.cfg.tracking_allowance
         polys = [(o, ring_polygon(o.ring).buffer(need + o.bound(), quad_segs=8)) for o in obstacles]
+        self._on_lap = set()
 
         for i, s in enumerate(self.wp_state):
             if s != "pending":
