@@ -1,11 +1,17 @@
-"""The other vehicles' maps: a zenoh subscriber to ``splinegon/*/map`` and their obstacles in our frame.
+"""The other vehicles' maps: zenoh subscribers to ``splinegon/<v>/map`` and their obstacles in our frame.
 
-:class:`PeerMaps` is the thin shell: its zenoh callback (on zenoh's thread)
-only keeps the newest payload per vehicle, under a lock; nothing is parsed
-there and nothing ever waits for a peer. A ``get`` at start asks for the
-maps already published (their queryables answer late joiners), answered
-through the same callback. The service's loop reads :meth:`PeerMaps.docs`
-when it wants them.
+:class:`PeerMaps` is the thin shell. A peer is a vehicle whose liveliness
+token ``splinegon/<v>/alive`` is up (every service declares one): when it
+appears, the service's loop (at its next :meth:`PeerMaps.docs`) subscribes
+to that vehicle's ``splinegon/<v>/map`` and asks its queryable for the
+latest. Not one subscriber on ``splinegon/*/map``: that also matches the
+fused fleet map, which every service would otherwise receive (the whole
+fleet's obstacles, on every vehicle's update) only to drop it. The map
+callback (on zenoh's thread) only keeps the newest payload per vehicle,
+under a lock; nothing is parsed there and nothing ever waits for a peer. A
+``get`` of ``splinegon/*/map`` at start asks for the maps already published
+(their queryables answer late joiners), answered through the same callback.
+The service's loop reads :meth:`PeerMaps.docs` when it wants them.
 
 :func:`foreign_obstacles` is pure: map documents (each in ENU metres about
 its own origin) -> :class:`~service.guidance.types.MapObstacle` objects in
@@ -36,8 +42,10 @@ __all__ = ["PeerMaps", "ForeignIds", "foreign_obstacles", "MAP_KEYS", "FLEET_VEH
 
 log = logging.getLogger(__name__)
 
-#: every vehicle's map
+#: every vehicle's map (the start-up ``get``)
 MAP_KEYS = "splinegon/*/map"
+#: every vehicle's liveliness token: a peer is subscribed to when its token appears
+ALIVE_KEYS = "splinegon/*/alive"
 #: the ``<v>`` of the fused fleet map, never a peer
 FLEET_VEHICLE = "fleet"
 MAP_SCHEMA = "splinegon.map/1"
@@ -47,9 +55,9 @@ GET_TIMEOUT_S = 5.0
 SAME_ORIGIN_DEG = 1e-10
 
 
-def _vehicle_of(key: str) -> str | None:
+def _vehicle_of(key: str, leaf: str = "map") -> str | None:
     parts = str(key).split("/")
-    return parts[1] if len(parts) == 3 and parts[0] == "splinegon" and parts[2] == "map" else None
+    return parts[1] if len(parts) == 3 and parts[0] == "splinegon" and parts[2] == leaf else None
 
 
 class PeerMaps:
@@ -73,12 +81,47 @@ class PeerMaps:
         #: per peer: samples received, the wall time (time.monotonic) of the first and the last
         self.received: dict[str, dict] = {}
         self.bad = 0
-        self._sub = session.declare_subscriber(MAP_KEYS, self._on_sample)
+        # one subscriber per peer, ``splinegon/<v>/map``, declared when the
+        # peer's liveliness token appears, not one on ``splinegon/*/map``: that
+        # key also matches the fused fleet map (``splinegon/fleet/map``), the
+        # whole fleet's obstacles, which the fuser republishes on every
+        # vehicle's update (556 kB at 20 vehicles, tens a second): every
+        # service received every one of them only to throw it away
+        self._session = session
+        self._subs: dict = {}
+        self._wanted: set = set()
+        self._alive = session.liveliness().declare_subscriber(ALIVE_KEYS, self._on_alive, history=True)
         try:
             # late joiner: the peers' queryables answer with their latest map
             session.get(MAP_KEYS, self._on_sample, timeout=GET_TIMEOUT_S)
         except Exception as exc:  # noqa: BLE001 - a failed get only means: wait for the next put
             log.debug("peer map get failed: %s", exc)
+
+    def _on_alive(self, sample) -> None:
+        # zenoh's thread: note the peer; its subscriber is declared on the
+        # service's thread (docs), never inside a zenoh callback
+        try:
+            name = _vehicle_of(str(sample.key_expr), "alive")
+        except Exception:  # noqa: BLE001 - never raised into zenoh
+            return
+        if name is None or name == self.vehicle or name == FLEET_VEHICLE:
+            return
+        with self._lock:
+            if name not in self._subs and name not in self._wanted:
+                self._wanted.add(name)
+                self._version += 1          # the service looks (docs) and subscribes
+
+    def _subscribe_wanted(self) -> None:
+        with self._lock:
+            names, self._wanted = self._wanted, set()
+        for name in sorted(names):
+            key = f"splinegon/{name}/map"
+            try:
+                self._subs[name] = self._session.declare_subscriber(key, self._on_sample)
+                # its latest map now (its queryable), not at its next change
+                self._session.get(key, self._on_sample, timeout=GET_TIMEOUT_S)
+            except Exception as exc:  # noqa: BLE001 - a closing session: no peer, nothing waits
+                log.debug("peer %s: subscription failed: %s", name, exc)
 
     def _on_sample(self, sample) -> None:
         # zenoh's thread: store and return (a reply to get() comes as a Reply)
@@ -110,6 +153,8 @@ class PeerMaps:
         """The newest parsed map document per peer vehicle (bad ones counted and left out).
         A peer's payload is parsed once: an unchanged one gives the same document
         object as at the last call (callers read it, never change it)."""
+        if self._wanted:
+            self._subscribe_wanted()
         with self._lock:
             raw = dict(self._latest)
         out, parsed = {}, {}
@@ -137,10 +182,12 @@ class PeerMaps:
             return {"peers": {k: {"n": v["n"]} for k, v in sorted(self.received.items())}, "bad": self.bad}
 
     def close(self) -> None:
-        try:
-            self._sub.undeclare()
-        except Exception:  # noqa: BLE001 - closing a closed session is fine
-            pass
+        for sub in [self._alive, *self._subs.values()]:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - closing a closed session is fine
+                pass
+        self._subs.clear()
 
 
 class ForeignIds:

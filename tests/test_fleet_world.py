@@ -256,6 +256,8 @@ def test_peer_maps_never_wait_and_keep_only_the_others():
     try:
         mine = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
         other = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        # a peer is a vehicle whose service's liveliness token is up (service.bus.Bus declares it)
+        tokens = [other.liveliness().declare_token(f"splinegon/{v}/alive") for v in ("uav2", "fleet")]
         t0 = time.monotonic()
         peers = PeerMaps(mine, "uav1")
         assert time.monotonic() - t0 < 1.0 and peers.docs() == {}     # nobody there: no wait
@@ -267,7 +269,10 @@ def test_peer_maps_never_wait_and_keep_only_the_others():
             time.sleep(0.1)
         assert set(peers.docs()) == {"uav2"}          # not our own, not the fused fleet map
         assert peers.stats()["peers"]["uav2"]["n"] >= 1
+        assert set(peers._subs) == {"uav2"}           # the fleet map is not even received
         peers.close()
+        for tok in tokens:
+            tok.undeclare()
         other.close()
         mine.close()
     finally:
@@ -302,15 +307,17 @@ def test_peer_maps_parse_a_payload_once():
     from service.peers import PeerMaps
 
     class _Session:
-        def declare_subscriber(self, key, cb):
-            self.cb = cb
+        def declare_subscriber(self, key, cb, **kw):
             return None
+
+        def liveliness(self):
+            return self
 
         def get(self, *a, **k):
             pass
 
-    ses = _Session()
-    pm = PeerMaps(ses, "uav1")
+    pm = PeerMaps(_Session(), "uav1")
+    ses = type("S", (), {"cb": staticmethod(pm._on_sample)})
     doc = {"schema": "splinegon.map/1", "vehicle": "uav2", "t": 1.0, "obstacles": []}
     ses.cb(_Sample("splinegon/uav2/map", json.dumps(doc).encode()))
     ses.cb(_Sample("splinegon/uav1/map", json.dumps(doc).encode()))        # our own: ignored
