@@ -518,7 +518,12 @@ class Service:
         link = self.link
         started = False
         while not self.stop_requested:
-            await link.wait_telemetry(LOOP_WAIT_S)
+            wait = LOOP_WAIT_S
+            if self._map_dirty:
+                # a changed map waiting out MAP_INTERVAL_S goes out when that ends,
+                # not at the next scan or LOOP_WAIT_S
+                wait = min(wait, max(0.0, self._last_map_pub + MAP_INTERVAL_S - time.monotonic()))
+            await link.wait_telemetry(wait)
             self._intake(link.drain(DRAIN_BATCH))
             while not self._link_events.empty():
                 kind, info = self._link_events.get_nowait()
