@@ -608,20 +608,3 @@ def test_an_evasion_starts_where_the_vehicle_will_be_when_its_upload_lands(uploa
     (m,) = uploads(g.tick(o))
     ahead = float(np.hypot(*(np.asarray(m.points[0]) - (0.0, 250.0))))
     assert ahead == pytest.approx(18.0 * lead_s, abs=3.0)
-
-
-def test_a_lap_is_replanned_for_the_lasers_reach_only_when_the_boundary_grew_beyond_it():
-    # a lap whose target has parts beyond the laser from the start (a joint lap's
-    # hull leaves the facing sides far): planning it again gives the same lap, so
-    # only a boundary that grew farther from it re-plans it
-    g = Guidance(CFG, ROUTE)
-    lap = circle(0.0, 0.0, 150.0, n=72)
-    m = MissionPlan(points=np.vstack([[[150.0, -1.0]], lap]), loop_from=1, kind="orbit", reason="test",
-                    targets=(1,), meta={"lap_m": 2 * math.pi * 150.0})
-    small = obst(1, circle(0.0, 0.0, 10.0))
-    o = obs(0.0, pose=(0.0, -150.0, 0.0), obstacles=[small])
-    g.uploaded(m, True, o)
-    assert isinstance(g.mode, OrbitMode) and g._lap_far[1] > CFG.laser_range
-    assert g._orbit_stale(o, [small]) is None
-    grown = obst(1, circle(25.0, 0.0, 10.0))           # seen to reach 25 m farther from part of the lap
-    assert g._orbit_stale(obs(1.0, pose=(0.0, -150.0, 0.0), obstacles=[grown]), [grown]) == "orbit_reach"

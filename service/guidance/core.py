@@ -50,9 +50,6 @@ HOME_REACHED_RADII = 2.0
 AUTO_MODES = frozenset({"AUTO", "MISSION", "AUTO.MISSION", "AUTO_MISSION"})
 #: a waypoint moved by less than this (m) since its last move is not reported again
 MOVE_REPORT_M = 5.0
-#: a target's farthest point from the lap must grow by this past what it was
-#: when the lap was uploaded before the lap is re-planned for the laser's reach (m)
-REACH_GROWTH_M = 10.0
 #: a moved waypoint stands this many turn radii clear of the planning margin
 #: (at least 1 m): 1 m clear, the route to it and on had to hug the margin
 #: on both sides (world seed 0: 50 s of no safe path, then skipped)
@@ -147,7 +144,6 @@ class Guidance:
         self._unseen: dict = {}
         self._glimpses: set = set()    # ids seen by one or two rays only (view())
         self._on_lap: set = set()      # waypoints moved onto the orbit's lap (_onto_lap)
-        self._lap_far: dict = {}       # target id -> its farthest point from the lap when uploaded (m)
         self._free_version, self._free_eroded = 0, None
         self.t = 0.0
 
@@ -577,7 +573,10 @@ class Guidance:
             return "orbit_missing"
         if self.flown.loop_from is None:
             return "orbit_missing"
-        lap_line = _lap_line(self.flown)
+        lap = np.asarray(self.flown.points[self.flown.loop_from - 1:], float) if self.flown.loop_from else \
+            np.asarray(self.flown.points, float)
+
+        lap_line = LinearRing(lap) if len(lap) >= 3 else None
         lo, _hi = self.cfg.orbit_standoffs()
         for o in targets:
             if lap_line is None:
@@ -586,13 +585,8 @@ class Guidance:
             if d < lo - 0.5 * self.cfg.tracking_allowance:
                 return "orbit_grew"        # the boundary reaches towards the lap
             far = float(lap_line.hausdorff_distance(MultiPoint(o.ring))) if len(o.ring) else 0.0
-            # part of it is now beyond the laser from the lap, farther than when the
-            # lap was planned: a joint lap round two obstacles' hull has their facing
-            # sides beyond the laser from the start, and a new lap is the same lap
-            # (seed 14: re-planned every 2.5 s for 160 s)
-            if (not self.flown.meta.get("unseen") and far > self.cfg.laser_range
-                    and far > self._lap_far.get(o.id, 0.0) + REACH_GROWTH_M):
-                return "orbit_reach"
+            if not self.flown.meta.get("unseen") and far > self.cfg.laser_range:
+                return "orbit_reach"       # part of it is now beyond the laser from the lap
         return None
 
     # -- hold -----------------------------------------------------------------------------
@@ -857,10 +851,6 @@ class Guidance:
                 self.mode = OrbitMode(targets=mission.targets, since=obs.t, lap_s=lap_s)
             self._last_orbit_check = obs.t
             self._onto_lap(mission, obs, acts)
-            lap_line = _lap_line(mission)
-            self._lap_far = {} if lap_line is None else {
-                o.id: float(lap_line.hausdorff_distance(MultiPoint(o.ring)))
-                for o in obs.obstacles if o.id in mission.targets and len(o.ring)}
         elif kind == "route":
             if isinstance(mode, RejoinMode):
                 acts.append(EventAction({"kind": "rejoin_route", "obstacle_ids": list(mode.targets)}))
@@ -1019,13 +1009,6 @@ class Guidance:
                 acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
                                          "by_m": round(float(best[0]), 1)},
                                         f"splinegon: waypoint {i} moved", MAV_SEVERITY_NOTICE))
-
-
-def _lap_line(mission: MissionPlan):
-    """The looping lap of an orbit mission as a ring (ENU m; None when it has none)."""
-    pts = np.asarray(mission.points, float)
-    lap = pts[mission.loop_from - 1:] if mission.loop_from else pts
-    return LinearRing(lap) if len(lap) >= 3 else None
 
 
 def _nearest_on(path: np.ndarray, p) -> tuple[int, float, float]:
