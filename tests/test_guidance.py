@@ -156,6 +156,8 @@ def test_two_obstacles_too_close_for_a_lap_round_one_are_orbited_together():
     o = obs(0.0, pose=(150.0, 250.0, math.pi / 2), obstacles=[a, b])
     seen = fly(g, o, g.tick(o))
     assert "orbit_joint" in kinds(seen)
+    # in the one job: no failed lap round one alone first, a worker round trip lost
+    assert [r.kind for r in plans(seen)] == ["orbit"] and "no_safe_path" not in kinds(seen)
     (m,) = uploads(seen)
     assert m.kind == "orbit" and set(m.targets) == {1, 2}
     assert gate(m.flown(), [a, b], CFG.margin).ok

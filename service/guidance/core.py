@@ -37,7 +37,7 @@ from service.planning.avoid import NoSafePath
 from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
 from .solve import escape_loiters, plan_hold
 from .track import TrackModel, flown_path
-from .types import (CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
+from .types import (JOINT_MAX, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
                     Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
                     RouteMode, UploadAction, replace)
 from .unseen import FREE_ERODE_M, clip_to_unswept, extrapolated_ring, glimpsed_ring, grown_fitted_ring
@@ -65,9 +65,6 @@ EVADE_LATENCY_FACTOR = 2.0
 UNSEEN_CAP_FRACTION = 0.5
 #: orbit plans with no safe entry tried (from a hold loiter between) before giving up
 ORBIT_TRIES = 3
-#: at most this many obstacles orbited together (their hull): the suite's
-#: worlds have up to 5, and a cluster of 5 with 3 in one lap left 4 open
-JOINT_MAX = 5
 #: a hold's reason while it waits to try an orbit's entry again
 ORBIT_RETRY = "orbit retry: "
 #: a plan's start this close (m) to the flown path was projected along it
@@ -701,6 +698,9 @@ class Guidance:
                     acts.append(EventAction({"kind": "waypoint_dropped", "index": idx[k],
                                              "why": "within the margin of an obstacle"}))
         mission = self._bridged(result.mission, obs)
+        if req.kind == "orbit" and len(mission.targets) > len(req.targets):
+            # the job found a neighbour in the way and planned the lap round both
+            acts.append(EventAction({"kind": "orbit_joint", "obstacle_ids": list(mission.targets)}))
         if mission.meta.get("unseen") and req.kind == "orbit":
             acts.append(EventAction({"kind": "inlet_unseen", "obstacle_ids": list(req.targets)},
                                     "splinegon: part of the boundary is beyond the laser", MAV_SEVERITY_WARNING))

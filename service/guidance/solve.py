@@ -24,7 +24,7 @@ from service.planning.mission import sample_route
 from service.planning.route import Route
 
 from .gate import ring_polygon
-from .types import Loiter, MissionPlan, PlanRequest, PlanResult
+from .types import JOINT_MAX, Loiter, MissionPlan, PlanRequest, PlanResult, replace
 
 __all__ = ["solve", "grown_rings", "loiter_clear", "end_loiter", "hold_loiter", "best_loiter",
            "escape_loiters", "HOLD_RADIUS_FACTOR"]
@@ -70,12 +70,29 @@ def solve(req: PlanRequest) -> PlanResult:
         if req.kind in ("route", "home"):
             return _route(req)
         if req.kind == "orbit":
-            return _orbit(req)
+            return _orbit_joined(req)
         if req.kind == "hold":
             return plan_hold(req)
         raise ValueError(f"unknown plan kind {req.kind!r}")
     except NoSafePath as exc:
         return PlanResult(req.id, req.kind, error=exc.reason, details=_details(exc))
+
+
+def _orbit_joined(req: PlanRequest) -> PlanResult:
+    """:func:`_orbit`; where a neighbour stands in the way of the lap, the lap
+    round both (their hull), in this job, up to JOINT_MAX targets. The core
+    asked for the joint lap only after the first job failed: a worker round
+    trip later (seed 14: 3 sim s between an obstacle found beside the lap and
+    the joint job, flown into the gap between the two)."""
+    targets = tuple(req.targets)
+    while True:
+        try:
+            return _orbit(replace(req, targets=targets) if targets != tuple(req.targets) else req)
+        except NoSafePath as exc:
+            nb = exc.details.get("neighbour_id")
+            if nb is None or int(nb) in targets or len(targets) >= JOINT_MAX:
+                raise
+            targets = targets + (int(nb),)
 
 
 def _start_margin(start, rings, margin: float, floor: float) -> float:

@@ -20,6 +20,10 @@ __all__ = [
 ]
 
 
+#: at most this many obstacles orbited together (their hull): the suite's
+#: worlds have up to 5, and a cluster of 5 with 3 in one lap left 4 open
+JOINT_MAX = 5
+
 @dataclass(frozen=True, eq=False)
 class MapObstacle:
     """One mapped obstacle as guidance sees it: ``ring`` (N, 2) ENU m, closed ring
