@@ -113,11 +113,12 @@ class GuidanceConfig:
     #: sim s the vehicle orbits on after the boundary closed (the mapper closes at 90 %
     #: of its angular bins seen; the lap goes on to see the rest) ...
     orbit_after_close_s: float = 15.0
-    #: ... or this long after it closed once every bin of every target is seen;
+    #: ... or this long after it closed once every bin of every target is seen
+    #: (5 s left bounds of 0.5 m over 0.76 m errors in one suite run: seed 2);
     #: then the lap is left where the vehicle heads within this of the next
     #: waypoint (deg), at the latest a lap later (a rejoin that starts heading
     #: away from it flies a loop back)
-    orbit_after_full_s: float = 5.0
+    orbit_after_full_s: float = 10.0
     rejoin_heading_deg: float = 60.0
     #: laps round one obstacle before closing it is given up
     max_laps: float = 3.0
