@@ -18,7 +18,7 @@ import pymap3d
 
 from mapping.splinegon import Splinegon
 
-__all__ = ["SCHEMA", "POLYLINE_SPACING_M", "map_document", "MapRenderer", "write_map_json", "write_map_geojson",
+__all__ = ["SCHEMA", "POLYLINE_SPACING_M", "map_document", "MapRenderer", "finite_json", "write_map_json", "write_map_geojson",
            "read_map_json", "validate_map_document", "splinegons_from_document", "atomic_write_text"]
 
 SCHEMA = "splinegon.map/1"
@@ -80,16 +80,17 @@ def _json(v) -> str:
     try:
         return json.dumps(v, allow_nan=False, separators=(",", ":"))
     except ValueError:
-        return json.dumps(_finite(v), separators=(",", ":"))
+        return json.dumps(finite_json(v), separators=(",", ":"))
 
 
-def _finite(o):
+def finite_json(o):
+    """``o`` (JSON-able) with NaN and infinities replaced by None: JSON has neither."""
     if isinstance(o, float):
         return o if math.isfinite(o) else None
     if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
+        return {k: finite_json(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
+        return [finite_json(v) for v in o]
     return o
 
 

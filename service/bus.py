@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import threading
 from pathlib import Path
 
 import zenoh
 
+from mapping.mapio import finite_json
 from service.errors import CliError
 
 __all__ = ["Bus", "make_config", "keys", "dumps", "close_session", "CONNECT_RETRY_MS"]
@@ -58,23 +58,12 @@ def _jsonable(o):
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
-def _finite(o):
-    """Replace NaN and infinities by None: JSON has neither."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    return o
-
-
 def dumps(doc) -> bytes:
     """JSON bytes of ``doc`` (numpy arrays and scalars allowed; NaN -> null)."""
     try:
         return json.dumps(doc, default=_jsonable, allow_nan=False, separators=(",", ":")).encode()
     except ValueError:
-        return json.dumps(_finite(json.loads(json.dumps(doc, default=_jsonable))),
+        return json.dumps(finite_json(json.loads(json.dumps(doc, default=_jsonable))),
                           separators=(",", ":")).encode()
 
 
