@@ -958,15 +958,8 @@ class Guidance:
             if s != "pending" or not any(z.contains(p) for z in zones):
                 continue
             q = lap.interpolate(lap.project(p))
-            q = np.array([q.x, q.y])
-            old = self.wp_moved[i]
-            self.targets[i] = q
-            self.wp_moved[i] = q
+            self._move_waypoint(i, np.array([q.x, q.y]), p.distance(q), acts, onto="orbit_lap")
             self._on_lap.add(i)
-            if old is None or float(np.hypot(*(q - old))) > MOVE_REPORT_M:
-                acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
-                                         "by_m": round(float(p.distance(Point(*q))), 1), "onto": "orbit_lap"},
-                                        f"splinegon: waypoint {i} moved onto the orbit", MAV_SEVERITY_NOTICE))
 
     def _place_waypoints(self, obstacles, acts: list) -> None:
         """Move each pending waypoint that lies within the planning margin of an
@@ -1001,14 +994,19 @@ class Guidance:
                                          "why": "inside an obstacle, no safe point near"},
                                         f"splinegon: waypoint {i} dropped", MAV_SEVERITY_WARNING))
                 continue
-            q = np.array([best[1].x, best[1].y])
-            old = self.wp_moved[i]
-            self.targets[i] = q
-            self.wp_moved[i] = q
-            if old is None or float(np.hypot(*(q - old))) > MOVE_REPORT_M:
-                acts.append(EventAction({"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])],
-                                         "by_m": round(float(best[0]), 1)},
-                                        f"splinegon: waypoint {i} moved", MAV_SEVERITY_NOTICE))
+            self._move_waypoint(i, np.array([best[1].x, best[1].y]), best[0], acts)
+
+    def _move_waypoint(self, i: int, q: np.ndarray, by_m: float, acts: list, onto: str | None = None) -> None:
+        """Fly to ``q`` (ENU m) for waypoint ``i``; reported when it moved more than MOVE_REPORT_M."""
+        old = self.wp_moved[i]
+        self.targets[i] = q
+        self.wp_moved[i] = q
+        if old is None or float(np.hypot(*(q - old))) > MOVE_REPORT_M:
+            ev = {"kind": "waypoint_moved", "index": i, "to": [float(q[0]), float(q[1])], "by_m": round(float(by_m), 1)}
+            if onto:
+                ev["onto"] = onto
+            acts.append(EventAction(ev, f"splinegon: waypoint {i} moved" + (" onto the orbit" if onto else ""),
+                                    MAV_SEVERITY_NOTICE))
 
 
 def _nearest_on(path: np.ndarray, p) -> tuple[int, float, float]:
