@@ -49,7 +49,7 @@ from service.conventions import (MAV_CMD_NAV_WAYPOINT, MAV_SEVERITY_INFO, MAV_SE
 from service.errors import CliError
 from service.geodesy import enu_to_latlon, latlon_to_enu
 from service.guidance import (CommandAction, EventAction, Guidance, GuidanceConfig, MapObstacle, Observation,
-                              PlanAction, PlanResult, UploadAction)
+                              OrbitMode, PlanAction, PlanResult, UploadAction)
 from service.link import MavLink, check_url
 from service.missions import AUTOPILOT_ERRORS, MissionClient, from_mavsdk, items_equal, mode_name, route_from_items, to_mavsdk
 from service.guidance.peers import is_foreign, resolve_peers
@@ -309,6 +309,8 @@ class Service:
         self._peer_view = None
         #: own id -> (vehicle, its id, its bound) of the closed foreign obstacle standing in for it
         self.closed_elsewhere: dict = {}
+        #: the ``orbiting`` claim in the last map published
+        self._claim_published: tuple = ()
 
     # -- what the demo and the state report read -------------------------------------
 
@@ -320,6 +322,19 @@ class Service:
     def orbit_id(self):
         targets = getattr(self.guidance.mode, "targets", None) if self.guidance is not None else None
         return int(targets[0]) if targets else None
+
+    @property
+    def orbiting(self) -> tuple:
+        """The own obstacle ids being circumnavigated now, or whose lap is being
+        planned (the map's ``orbiting`` claim: other vehicles leave them alone
+        meanwhile)."""
+        g = self.guidance
+        if g is None:
+            return ()
+        ids = set(g.mode.targets) if isinstance(g.mode, OrbitMode) else set()
+        if g.pending is not None and g.pending.kind == "orbit":
+            ids.update(g.pending.targets)
+        return tuple(sorted(int(i) for i in ids if 0 <= int(i) and not is_foreign(i)))
 
     @property
     def next_wp(self) -> int:
@@ -925,18 +940,24 @@ class Service:
                                               self._foreign_cache)
             self._peer_key = None
         if not self._foreign:
+            if self.guidance is not None:
+                self.guidance.orbit_held = {}
             return own
         mine = [o.bound_m for o in own if o.closed and o.id >= 0 and math.isfinite(o.bound_m)]
         typical = float(np.median(mine)) if mine else self.cfg.peer_typical_bound_m
         accept = self.cfg.peer_bound_factor * typical
-        key = (round(accept, 2), self._peer_seen,
+        circling = self.orbiting
+        key = (round(accept, 2), self._peer_seen, circling,
                tuple((o.id, o.closed, id(o.ring), len(o.ring), o.ring[:1].tobytes()) for o in own))
         if key != self._peer_key:
-            self._peer_key, self._peer_view = key, resolve_peers(own, self._foreign, accept)
+            self._peer_key = key
+            self._peer_view = resolve_peers(own, self._foreign, accept, vehicle=self.cfg.vehicle,
+                                            orbiting=frozenset(circling))
             self._note_covered(self._peer_view)
         view = self._peer_view
         if self.guidance is not None:
             self.guidance.orbit_done.update(view.no_orbit)
+            self.guidance.orbit_held = dict(view.held)
         return list(view.obstacles)
 
     def _note_covered(self, view) -> None:
@@ -1086,12 +1107,14 @@ class Service:
 
     def _publish_map(self, force: bool = False) -> None:
         now = time.monotonic()
-        if not force and (not self._map_dirty or now - self._last_map_pub < MAP_INTERVAL_S):
+        if not force and (not (self._map_dirty or self.orbiting != self._claim_published)
+                          or now - self._last_map_pub < MAP_INTERVAL_S):
             return
-        extra = None
+        circling = self.orbiting
+        extra = {"orbiting": list(circling)}
         if self._map_pending_rx is not None:
             # wall time the scan that changed the map arrived (for the fleet map's latency figure)
-            extra = {"stamp": {"scan_rx_unix": round(time.time() - (now - self._map_pending_rx), 6)}}
+            extra["stamp"] = {"scan_rx_unix": round(time.time() - (now - self._map_pending_rx), 6)}
         # the bytes of dumps(self.map_document() + extra), unchanged splinegons not encoded again
         origin = self.est.origin or (0.0, 0.0, 0.0)
         self.bus.publish_map(self._map_renderer.payload(self.est.map.obstacles, tuple(origin), self.cfg.vehicle,
@@ -1102,6 +1125,7 @@ class Service:
             self.latencies.append(done - self._map_pending_rx)
             self._map_pending_rx = None
         self._map_dirty = False
+        self._claim_published = circling
         self._last_map_pub = done
 
     def _publish_periodic(self) -> None:

@@ -11,7 +11,9 @@ callback (on zenoh's thread) only keeps the newest payload per vehicle,
 under a lock; nothing is parsed there and nothing ever waits for a peer. A
 ``get`` of ``splinegon/*/map`` at start asks for the maps already published
 (their queryables answer late joiners), answered through the same callback.
-The service's loop reads :meth:`PeerMaps.docs` when it wants them.
+The service's loop reads :meth:`PeerMaps.docs` when it wants them. A peer
+whose token goes keeps its obstacles there but loses its ``orbiting`` claim
+(no vehicle is circling what a stopped one claimed).
 
 :func:`foreign_obstacles` is pure: map documents (each in ENU metres about
 its own origin) -> :class:`~service.guidance.types.MapObstacle` objects in
@@ -33,6 +35,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from service.geodesy import enu_between
 from service.guidance import MapObstacle
@@ -90,6 +93,8 @@ class PeerMaps:
         self._session = session
         self._subs: dict = {}
         self._wanted: set = set()
+        #: peers whose liveliness token is gone
+        self._gone: set = set()
         self._alive = session.liveliness().declare_subscriber(ALIVE_KEYS, self._on_alive, history=True)
         try:
             # late joiner: the peers' queryables answer with their latest map
@@ -102,12 +107,20 @@ class PeerMaps:
         # service's thread (docs), never inside a zenoh callback
         try:
             name = _vehicle_of(str(sample.key_expr), "alive")
+            gone = sample.kind == zenoh.SampleKind.DELETE
         except Exception:  # noqa: BLE001 - never raised into zenoh
             return
         if name is None or name == self.vehicle or name == FLEET_VEHICLE:
             return
         with self._lock:
-            if name not in self._subs and name not in self._wanted:
+            # a vehicle whose token went (it stopped, or lost the network):
+            # its obstacles stand, its claim to be circling one does not
+            if gone:
+                self._gone.add(name)
+            else:
+                self._gone.discard(name)
+            self._version += 1
+            if not gone and name not in self._subs and name not in self._wanted:
                 self._wanted.add(name)
                 self._version += 1          # the service looks (docs) and subscribes
 
@@ -157,6 +170,7 @@ class PeerMaps:
             self._subscribe_wanted()
         with self._lock:
             raw = dict(self._latest)
+            gone = set(self._gone)
         out, parsed = {}, {}
         for name, payload in raw.items():
             hit = self._parsed.get(name)
@@ -172,7 +186,7 @@ class PeerMaps:
                     doc = None
             parsed[name] = (payload, doc)
             if doc is not None:
-                out[name] = doc
+                out[name] = {**doc, "orbiting": []} if name in gone and doc.get("orbiting") else doc
         self._parsed = parsed
         return out
 
@@ -215,6 +229,18 @@ def _origin(doc) -> tuple[float, float, float]:
     return float(o["lat"]), float(o["lon"]), float(o.get("alt", 0.0))
 
 
+def _claims(doc) -> frozenset:
+    """The own ids a map document says its vehicle is circumnavigating now
+    (its ``orbiting`` list; anything malformed there is no claim)."""
+    out = set()
+    for v in doc.get("orbiting") or ():
+        try:
+            out.add(int(v))
+        except (TypeError, ValueError):
+            continue
+    return frozenset(out)
+
+
 def foreign_obstacles(docs: dict, origin, ids: ForeignIds, cache: dict | None = None) -> list:
     """Other vehicles' map documents -> MapObstacle objects in ENU m about ``origin``.
 
@@ -236,7 +262,9 @@ def foreign_obstacles(docs: dict, origin, ids: ForeignIds, cache: dict | None = 
     list of MapObstacle
         ``ring`` (N, 2) ENU m about ``origin``; ``bound_m`` the other
         vehicle's claim (m, inf when it gave none); ``closed``, ``coverage``
-        as it published them; ``fitted`` True (a polyline is a splinegon).
+        as it published them; ``fitted`` True (a polyline is a splinegon);
+        ``claimed_by`` the vehicle's name when its document lists the
+        obstacle's id under ``orbiting`` (it is circling it now).
     """
     out = []
     fresh = {}
@@ -247,6 +275,7 @@ def foreign_obstacles(docs: dict, origin, ids: ForeignIds, cache: dict | None = 
         except (KeyError, TypeError, ValueError):
             continue
         same = all(abs(a - b) <= SAME_ORIGIN_DEG for a, b in zip(theirs[:2], origin[:2]))
+        claims = _claims(doc)
         for ob in doc.get("obstacles") or ():
             try:
                 poly = np.asarray(ob.get("polyline") or (), float).reshape(-1, 2)
@@ -266,7 +295,7 @@ def foreign_obstacles(docs: dict, origin, ids: ForeignIds, cache: dict | None = 
             cov = ob.get("coverage")
             out.append(MapObstacle(id=ids(name, oid), ring=ring, closed=closed, bound_m=bound,
                                    coverage=float(cov) if isinstance(cov, (int, float)) else (1.0 if closed else 0.0),
-                                   fitted=True))
+                                   fitted=True, claimed_by=name if oid in claims else ""))
     if cache is not None:
         cache.clear()
         cache.update(fresh)

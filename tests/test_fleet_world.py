@@ -189,6 +189,7 @@ def _guided(foreign, accept=5.0):
                       coverage=0.4)           # the near side only: open
     view = resolve_peers([own], foreign, accept)
     g.orbit_done.update(view.no_orbit)
+    g.orbit_held = dict(view.held)
     acts = g.tick(_obs(10.0, (150.0, 250.0, math.pi / 2), view.obstacles))
     return g, acts, view
 
@@ -328,3 +329,107 @@ def test_peer_maps_parse_a_payload_once():
     assert pm.docs()["uav2"]["t"] == 2.0
     ses.cb(_Sample("splinegon/uav3/map", b"{not json"))
     assert set(pm.docs()) == {"uav2"} and set(pm.docs()) == {"uav2"} and pm.bad == 1
+
+
+# -- a lap another vehicle is flying: the claim --------------------------------------
+
+def _claimed(name="uav1", closed=False):
+    return MapObstacle(id=FOREIGN_ID_BASE + 4, ring=_circle(300.5, 399.0, 60.5)[:200], closed=closed,
+                       bound_m=1.5 if closed else math.inf, coverage=0.6, fitted=True, claimed_by=name)
+
+
+def test_a_map_says_which_obstacles_its_vehicle_circles():
+    # the ``orbiting`` ids of a document mark those obstacles claimed by its vehicle;
+    # junk there is no claim, and a document without the key claims nothing
+    doc = _doc("uav2", (51.6, -1.6, 100.0), [(3, _circle(0, 0, 30), False, None), (4, _circle(200, 0, 30), False, None)])
+    out = foreign_obstacles({"uav2": {**doc, "orbiting": [3, "x", None]}, "uav3": _doc("uav3", (51.6, -1.6, 100.0),
+                            [(3, _circle(0, 300, 30), False, None)])}, (51.6, -1.6, 100.0), ForeignIds())
+    assert [o.claimed_by for o in out] == ["uav2", "", ""]
+
+
+def test_an_obstacle_another_vehicle_is_circling_is_left_to_it_until_the_claim_goes():
+    """Why: two vehicles that found one obstacle each flew a lap round it (the
+    fleet-of-three e2e, 1 run in 3: uav3 started the lap uav1 was flying)."""
+    g, acts, view = _guided([_claimed()])
+    # our open track is on the obstacle uav1 circles: held, not orbited, still avoided
+    assert view.held == {1: "uav1"} and 1 not in view.no_orbit and _orbits(acts) == []
+    assert 1 in {ob.id for ob in view.obstacles}
+    # the claim goes (uav1 gave up, or stopped) and it is not closed: ours to map
+    g.orbit_held = {}
+    assert [r.targets for r in _orbits(g.tick(_obs(11.0, (152.0, 260.0, math.pi / 2), view.obstacles)))] == [(1,)]
+    # a closed one covers it instead (the not-again rule), claimed or not
+    closed = resolve_peers(view.obstacles[:1], [_claimed(closed=True)], math.inf)
+    assert closed.held == {} and closed.covered == {1: FOREIGN_ID_BASE + 4}
+
+
+def test_two_vehicles_on_one_lap_the_smaller_name_keeps_it():
+    own = MapObstacle(id=1, ring=_circle(300.0, 400.0, 60.0, 90)[:40], closed=False, bound_m=math.inf, coverage=0.4)
+    # uav1 circles it and sees uav3's claim: uav1 keeps the lap
+    assert resolve_peers([own], [_claimed("uav3")], 5.0, vehicle="uav1", orbiting={1}).held == {}
+    # uav3 circles it and sees uav1's: uav3 yields; not circling it, it is held either way
+    assert resolve_peers([own], [_claimed("uav1")], 5.0, vehicle="uav3", orbiting={1}).held == {1: "uav1"}
+    assert resolve_peers([own], [_claimed("uav3")], 5.0, vehicle="uav1").held == {1: "uav3"}
+    # the one that yields leaves its lap for the route, and may take it again later
+    g = Guidance(CFG, ROUTE)
+    o = _obs(0.0, (0.0, 0.0, math.pi / 2), [])
+    _fly(g, o, g.tick(o))
+    near = _obs(10.0, (150.0, 250.0, math.pi / 2), [own])
+    _fly(g, near, g.tick(near))
+    assert g.mode.name == "orbit" and g.mode.targets == (1,)
+    g.orbit_held = {1: "uav1"}
+    acts = _fly(g, near, g.tick(_obs(11.0, (152.0, 260.0, math.pi / 2), [own])))
+    ev = [a.event for a in acts if isinstance(a, EventAction) and a.event["kind"] == "orbit_yielded"]
+    assert ev == [{"kind": "orbit_yielded", "obstacle_ids": [1], "to": "uav1"}]
+    assert g.mode.name in ("rejoin", "route") and 1 not in g.orbit_done
+
+
+def test_a_peer_that_goes_loses_its_claim_not_its_obstacles():
+    import zenoh
+
+    from conftest import free_port
+    from service.bus import make_config, open_session
+    from service.peers import PeerMaps
+
+    port = free_port()
+    router = open_session(make_config(listen=[f"tcp/127.0.0.1:{port}"], mode="router"))
+    try:
+        mine = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        other = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        token = other.liveliness().declare_token("splinegon/uav2/alive")
+        peers = PeerMaps(mine, "uav1")
+        doc = {**_doc("uav2", (51.6, -1.6, 100.0), [(1, _circle(0, 0, 10), False, None)]), "orbiting": [1]}
+        deadline = time.monotonic() + 10.0
+        while "uav2" not in peers.docs() and time.monotonic() < deadline:
+            other.put("splinegon/uav2/map", json.dumps(doc), encoding=zenoh.Encoding.APPLICATION_JSON)
+            time.sleep(0.1)
+        assert peers.docs()["uav2"]["orbiting"] == [1]
+        token.undeclare()
+        deadline = time.monotonic() + 10.0
+        while peers.docs()["uav2"]["orbiting"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        got = peers.docs()["uav2"]
+        assert got["orbiting"] == [] and len(got["obstacles"]) == 1
+        peers.close()
+        other.close()
+        mine.close()
+    finally:
+        router.close()
+
+
+def test_a_lap_planned_while_another_vehicle_closed_it_is_not_flown():
+    """Why: the fleet e2e (uav3) found an obstacle 0.26 s before uav1's closed
+    map covered it; the lap asked for in between was flown 4 s later anyway."""
+    g = Guidance(CFG, ROUTE)
+    o = _obs(0.0, (0.0, 0.0, math.pi / 2), [])
+    _fly(g, o, g.tick(o))
+    own = MapObstacle(id=1, ring=_circle(300.0, 400.0, 60.0, 90)[:40], closed=False, bound_m=math.inf, coverage=0.4)
+    near = _obs(10.0, (150.0, 250.0, math.pi / 2), [own])
+    (req,) = _orbits(g.tick(near))
+    # the cover lands while the job runs
+    view = resolve_peers([own], [_claimed(closed=True)], 5.0)
+    g.orbit_done.update(view.no_orbit)
+    later = _obs(10.5, (152.0, 259.0, math.pi / 2), view.obstacles)
+    acts = _fly(g, later, g.planned(solve(req), later))
+    assert [a.event["kind"] for a in acts if isinstance(a, EventAction)][:1] == ["orbit_dropped"]
+    ups = [a.mission for a in acts if isinstance(a, UploadAction)]
+    assert ups and all(m.kind != "orbit" for m in ups) and g.mode.name == "route"

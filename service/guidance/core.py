@@ -31,7 +31,7 @@ import numpy as np
 from shapely.geometry import LinearRing, MultiPoint, Point
 from shapely.ops import unary_union
 
-from service.conventions import MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING
+from service.conventions import MAV_SEVERITY_INFO, MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING
 from service.planning.avoid import NoSafePath
 
 from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
@@ -101,7 +101,8 @@ class Guidance:
     of home (the map origin). Public state the shell reports: ``mode``,
     ``next_wp``, ``wp_state`` (per waypoint "pending", "reached" or
     "dropped"), ``wp_moved`` (the position a waypoint was moved to, or None),
-    ``route_complete``, ``orbit_done`` (ids circled or given up), ``flown``
+    ``route_complete``, ``orbit_done`` (ids circled or given up),
+    ``orbit_held`` (ids another vehicle circles now), ``flown``
     (the last uploaded mission), ``counts``.
     """
 
@@ -123,6 +124,9 @@ class Guidance:
         #: a mission handed out and not yet confirmed (no new plan meanwhile)
         self.uploading: MissionPlan | None = None
         self.orbit_done: set = set()
+        #: own open ids another vehicle circles now (id -> its name; the shell
+        #: sets it from service.guidance.peers.PeerView.held): not orbited meanwhile
+        self.orbit_held: dict = {}
         self.counts = {"plans": 0, "refused": 0, "no_safe_path": 0, "orbits": 0, "holds": 0,
                        "escalations": 0}
         self._seq = 0
@@ -505,7 +509,8 @@ class Guidance:
     def _orbit_candidate(self, obs: Observation):
         best = None
         for o in obs.obstacles:
-            if o.closed or o.id in self.orbit_done or o.id in self._glimpses or len(o.ring) < 3:
+            if (o.closed or o.id in self.orbit_done or o.id in self.orbit_held or o.id in self._glimpses
+                    or len(o.ring) < 3):
                 continue      # a glimpse is evaded, not yet orbited: nothing to go round
             d = float(np.min(np.hypot(o.ring[:, 0] - obs.pose[0], o.ring[:, 1] - obs.pose[1])))
             if best is None or d < best[0]:
@@ -523,6 +528,9 @@ class Guidance:
             self.mode = RouteMode()
             return self._request(obs, "route", "orbit_target_merged")
         acts = []
+        held = [i for i in targets if i in self.orbit_held]
+        if held and not all(have[i].closed for i in targets):
+            return self._yield_orbit(obs, targets, held)
         if all(have[i].closed for i in targets):
             if mode.closed_at is None:
                 self.mode = mode = replace(mode, closed_at=obs.t, targets=targets)
@@ -552,6 +560,17 @@ class Guidance:
         if self._path_check_due(obs) and not self._path_clear(obs):
             acts += self._request(obs, "orbit", "map_changed", targets=targets)
         return acts
+
+    def _yield_orbit(self, obs: Observation, targets: tuple, held: list) -> list:
+        """Leave (or never start) the lap round ``targets``: another vehicle
+        circles ``held`` of them (service.guidance.peers: the smaller name keeps
+        a lap two started). Not orbit_done: a claim that goes frees them."""
+        who = self.orbit_held[held[0]]
+        acts = [EventAction({"kind": "orbit_yielded", "obstacle_ids": list(targets), "to": who},
+                            f"splinegon: obstacle {held[0]} left to {who}", MAV_SEVERITY_INFO)]
+        if isinstance(self.mode, OrbitMode):
+            self.mode = RejoinMode(targets=tuple(targets), junction=0)
+        return acts + self._request(obs, "route", "orbit_yielded")
 
     def _heading_to_next(self, obs: Observation) -> bool:
         """Whether the vehicle heads within ``rejoin_heading_deg`` of the next
@@ -688,6 +707,16 @@ class Guidance:
         self.pending = None
         self.t = obs.t
         acts: list = []
+        if req.kind == "orbit" and not isinstance(self.mode, OrbitMode):
+            held = [i for i in req.targets if i in self.orbit_held]
+            if held:
+                return self._yield_orbit(obs, tuple(req.targets), held)
+            closed = {o.id for o in obs.obstacles if o.closed}
+            if all(i in self.orbit_done or i in closed for i in req.targets):
+                # closed meanwhile (another vehicle's map came in while the lap
+                # was planned: the fleet e2e flew the lap 4 s after the cover)
+                return [EventAction({"kind": "orbit_dropped", "obstacle_ids": list(req.targets)})] + \
+                    self._request(obs, "route", "orbit_not_needed")
         if not result.ok:
             return self._failed(req, result, obs)
         if result.dropped and req.kind == "route":

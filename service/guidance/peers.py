@@ -20,6 +20,14 @@ sees, in ENU metres about this vehicle's map origin:
 
 Guidance is told never to orbit a foreign obstacle, nor an own track a
 foreign closed one covers (``PeerView.no_orbit``).
+
+Another vehicle circling an obstacle says so (its map's ``orbiting`` ids:
+``MapObstacle.claimed_by``). An own open track on an obstacle claimed that
+way is not orbited while the claim stands (``PeerView.held``): it is avoided
+as open, and covered when the other closes it; a claim that goes (the other
+gave up, or stopped) frees it. Two vehicles that started the same lap within
+a map's latency of each other: the one with the smaller name keeps it, the
+other yields.
 """
 
 from __future__ import annotations
@@ -55,13 +63,16 @@ class PeerView:
     ``obstacles``: own ones (some marked closed with a foreign ring) then the
     foreign ones kept; ``covered``: own id -> the foreign id whose closed ring
     stands in for it; ``no_orbit``: ids guidance must not circumnavigate;
-    ``dropped``: foreign ids left out as duplicates.
+    ``dropped``: foreign ids left out as duplicates; ``held``: own open ids
+    not to be circumnavigated while another vehicle is (own id -> that
+    vehicle's name).
     """
 
     obstacles: list
     covered: dict = field(default_factory=dict)
     no_orbit: frozenset = frozenset()
     dropped: frozenset = frozenset()
+    held: dict = field(default_factory=dict)
 
 
 def _bbox(ring: np.ndarray, pad: float) -> tuple:
@@ -106,12 +117,14 @@ def overlaps(a, b, tol_m: float = OVERLAP_TOL_M, fraction: float = OVERLAP_FRACT
     return _on(_Shape(a), _Shape(b), tol_m, fraction)
 
 
-def resolve_peers(own, foreign, accept_bound_m: float, tol_m: float = OVERLAP_TOL_M) -> PeerView:
+def resolve_peers(own, foreign, accept_bound_m: float, tol_m: float = OVERLAP_TOL_M, vehicle: str = "",
+                  orbiting=frozenset()) -> PeerView:
     """Own and foreign :class:`MapObstacle` lists (ENU m, this vehicle's frame)
     -> the :class:`PeerView` guidance plans against (the rules in the module
     docstring). ``accept_bound_m``: the largest foreign closed bound (m) taken
-    instead of mapping the obstacle again. Glimpses (negative ids) pass
-    through untouched and never cover or get covered."""
+    instead of mapping the obstacle again; ``vehicle``: this vehicle's name
+    and ``orbiting`` the own ids it circles now (for the claims). Glimpses
+    (negative ids) pass through untouched and never cover or get covered."""
     own = list(own)
     foreign = list(foreign)
     shapes: dict = {}
@@ -156,4 +169,17 @@ def resolve_peers(own, foreign, accept_bound_m: float, tol_m: float = OVERLAP_TO
             continue
         out.append(f)
     no_orbit = frozenset(covered) | frozenset(f.id for f in foreign)
-    return PeerView(out, covered, no_orbit, frozenset(dropped))
+    held: dict = {}
+    claims = [f for f in foreign if f.claimed_by and not f.closed]
+    if claims:
+        mine_ids = frozenset(int(i) for i in orbiting)
+        for o in own:
+            if o.id < 0 or o.closed or o.id in covered:
+                continue
+            for f in claims:
+                if o.id in mine_ids and str(vehicle) < f.claimed_by:
+                    continue       # both started it: the smaller name keeps the lap
+                if over(o, f) or over(f, o):
+                    held[o.id] = f.claimed_by
+                    break
+    return PeerView(out, covered, no_orbit, frozenset(dropped), held)

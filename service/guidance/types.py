@@ -39,6 +39,9 @@ class MapObstacle:
     bound_m: float
     coverage: float = 0.0
     fitted: bool = False
+    #: a foreign obstacle its vehicle is circumnavigating now: that vehicle's
+    #: name ("" for none, and for every own obstacle)
+    claimed_by: str = ""
 
     def bound(self) -> float:
         """Clearance (m) the bound adds: a closed boundary's bound; an open one's
