@@ -20,6 +20,7 @@ import asyncio
 import json
 import logging
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -99,6 +100,14 @@ def load_demo_world(path):
         return load_world(path or default_world_path())
     except WorldError as exc:
         raise CliError(str(exc)) from None
+
+
+#: the stub's niceness above the service's. The aircraft and its autopilot are
+#: other hardware in flight; here they share the cores: when the cores are
+#: short, the simulated world runs slower (its clock slips, the speedup
+#: achieved drops and is reported) rather than the service and its planner
+#: falling behind the aircraft
+STUB_NICE = int(os.environ.get("SPLINEGON_STUB_NICE", "5"))
 
 
 class StubProcess:
@@ -185,6 +194,11 @@ def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval
     from sitl_stub.sim import Simulator
 
     sys.setswitchinterval(GIL_SWITCH_S)
+    if STUB_NICE:
+        try:
+            os.nice(STUB_NICE)
+        except OSError:
+            pass
     try:
         world = load_demo_world(world_path)
         if fleet is not None:
