@@ -102,11 +102,14 @@ def load_demo_world(path):
         raise CliError(str(exc)) from None
 
 
-#: the stub's niceness above the service's. The aircraft and its autopilot are
-#: other hardware in flight; here they share the cores: when the cores are
-#: short, the simulated world runs slower (its clock slips, the speedup
-#: achieved drops and is reported) rather than the service and its planner
-#: falling behind the aircraft
+#: a fleet's stubs' niceness above their services'. The aircraft and their
+#: autopilots are other hardware in flight; here they share the cores with
+#: every vehicle's service: when the cores are short, the simulated world
+#: runs slower (the speedup achieved says so) rather than the services and
+#: their planners falling behind their aircraft (tests/test_demo_stub.py has
+#: the figures). One vehicle's three processes fit the two cores: its stub is
+#: not niced (a world-suite run with it niced, 35/40 worlds passing, was
+#: within the spread of runs without, 35-38/40: no evidence either way)
 STUB_NICE = int(os.environ.get("SPLINEGON_STUB_NICE", "5"))
 
 
@@ -194,7 +197,7 @@ def _stub_child(world_path, speedup, endpoints, truth_path, link_cut, conn, tval
     from sitl_stub.sim import Simulator
 
     sys.setswitchinterval(GIL_SWITCH_S)
-    if STUB_NICE:
+    if STUB_NICE and fleet is not None:
         try:
             os.nice(STUB_NICE)
         except OSError:

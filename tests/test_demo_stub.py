@@ -1,4 +1,4 @@
-"""The demo's stub process yields the cores to the service (service.demo.StubProcess).
+"""A fleet demo's stub processes yield the cores to the services (service.demo.StubProcess).
 
 Why: in the fleet-of-three demo on 2 cores, three stubs, three services and
 their planners share the cores; with the stubs at the services' priority a
@@ -16,12 +16,16 @@ import os
 import time
 
 from service.demo import STUB_NICE, StubProcess
-from sitl_stub.world import default_world_path
+from pathlib import Path
+
+HERE = Path(__file__).parent
 
 
 def test_the_stub_runs_niced_below_the_service(tmp_path):
     assert STUB_NICE > 0
-    sim = StubProcess(str(default_world_path()), 1.0, ["tcpin:127.0.0.1:0"], str(tmp_path / "truth.csv")).start()
+    # a fleet's vehicle (its fleet argument: copies None, its name), as service.demo_fleet starts it
+    world = str(HERE / "e2e_worlds" / "fleet3.toml")
+    sim = StubProcess(world, 1.0, ["tcpin:127.0.0.1:0"], str(tmp_path / "truth.csv"), fleet=(None, "uav2")).start()
     try:
         mine = os.getpriority(os.PRIO_PROCESS, 0)
         deadline = time.monotonic() + 10.0
@@ -29,5 +33,16 @@ def test_the_stub_runs_niced_below_the_service(tmp_path):
             time.sleep(0.05)
         assert os.getpriority(os.PRIO_PROCESS, sim._proc.pid) == min(19, mine + STUB_NICE)
         assert sim.is_running() and sim.ports
+    finally:
+        sim.stop()
+
+
+def test_one_vehicle_s_stub_is_not_niced(tmp_path):
+    from sitl_stub.world import default_world_path
+
+    sim = StubProcess(str(default_world_path()), 1.0, ["tcpin:127.0.0.1:0"], str(tmp_path / "truth.csv")).start()
+    try:
+        time.sleep(0.3)
+        assert os.getpriority(os.PRIO_PROCESS, sim._proc.pid) == os.getpriority(os.PRIO_PROCESS, 0)
     finally:
         sim.stop()
