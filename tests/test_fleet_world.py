@@ -243,41 +243,49 @@ def test_an_own_closed_obstacle_wins_and_open_duplicates_are_left_out():
     assert [o.id for o in view.obstacles] == [2] and view.dropped == {theirs_closed.id, theirs_open.id}
 
 
-# -- a peer that never comes --------------------------------------------------------
-
-def test_peer_maps_never_wait_and_keep_only_the_others():
-    import zenoh
-
+@pytest.fixture
+def two_sessions():
+    """A router on loopback and two client sessions of it: (ours, the other vehicle's)."""
     from conftest import free_port
     from service.bus import make_config, open_session
-    from service.peers import PeerMaps
 
     port = free_port()
     router = open_session(make_config(listen=[f"tcp/127.0.0.1:{port}"], mode="router"))
+    sessions = []
     try:
-        mine = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
-        other = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
-        # a peer is a vehicle whose service's liveliness token is up (service.bus.Bus declares it)
-        tokens = [other.liveliness().declare_token(f"splinegon/{v}/alive") for v in ("uav2", "fleet")]
-        t0 = time.monotonic()
-        peers = PeerMaps(mine, "uav1")
-        assert time.monotonic() - t0 < 1.0 and peers.docs() == {}     # nobody there: no wait
-        doc = _doc("uav2", (51.6, -1.6, 100.0), [(1, _circle(0, 0, 10), True, 1.0)])
-        deadline = time.monotonic() + 10.0
-        while "uav2" not in peers.docs() and time.monotonic() < deadline:
-            for v in ("uav1", "uav2", "fleet"):
-                other.put(f"splinegon/{v}/map", json.dumps(doc), encoding=zenoh.Encoding.APPLICATION_JSON)
-            time.sleep(0.1)
-        assert set(peers.docs()) == {"uav2"}          # not our own, not the fused fleet map
-        assert peers.stats()["peers"]["uav2"]["n"] >= 1
-        assert set(peers._subs) == {"uav2"}           # the fleet map is not even received
-        peers.close()
-        for tok in tokens:
-            tok.undeclare()
-        other.close()
-        mine.close()
+        sessions = [open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"])) for _ in range(2)]
+        yield tuple(sessions)
     finally:
+        for ses in sessions:
+            ses.close()
         router.close()
+
+
+# -- a peer that never comes --------------------------------------------------------
+
+def test_peer_maps_never_wait_and_keep_only_the_others(two_sessions):
+    import zenoh
+
+    from service.peers import PeerMaps
+
+    mine, other = two_sessions
+    # a peer is a vehicle whose service's liveliness token is up (service.bus.Bus declares it)
+    tokens = [other.liveliness().declare_token(f"splinegon/{v}/alive") for v in ("uav2", "fleet")]
+    t0 = time.monotonic()
+    peers = PeerMaps(mine, "uav1")
+    assert time.monotonic() - t0 < 1.0 and peers.docs() == {}     # nobody there: no wait
+    doc = _doc("uav2", (51.6, -1.6, 100.0), [(1, _circle(0, 0, 10), True, 1.0)])
+    deadline = time.monotonic() + 10.0
+    while "uav2" not in peers.docs() and time.monotonic() < deadline:
+        for v in ("uav1", "uav2", "fleet"):
+            other.put(f"splinegon/{v}/map", json.dumps(doc), encoding=zenoh.Encoding.APPLICATION_JSON)
+        time.sleep(0.1)
+    assert set(peers.docs()) == {"uav2"}          # not our own, not the fused fleet map
+    assert peers.stats()["peers"]["uav2"]["n"] >= 1
+    assert set(peers._subs) == {"uav2"}           # the fleet map is not even received
+    peers.close()
+    for tok in tokens:
+        tok.undeclare()
 
 
 def test_a_service_without_peer_maps_flies_as_alone():
@@ -383,37 +391,27 @@ def test_two_vehicles_on_one_lap_the_smaller_name_keeps_it():
     assert g.mode.name in ("rejoin", "route") and 1 not in g.orbit_done
 
 
-def test_a_peer_that_goes_loses_its_claim_not_its_obstacles():
+def test_a_peer_that_goes_loses_its_claim_not_its_obstacles(two_sessions):
     import zenoh
 
-    from conftest import free_port
-    from service.bus import make_config, open_session
     from service.peers import PeerMaps
 
-    port = free_port()
-    router = open_session(make_config(listen=[f"tcp/127.0.0.1:{port}"], mode="router"))
-    try:
-        mine = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
-        other = open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
-        token = other.liveliness().declare_token("splinegon/uav2/alive")
-        peers = PeerMaps(mine, "uav1")
-        doc = {**_doc("uav2", (51.6, -1.6, 100.0), [(1, _circle(0, 0, 10), False, None)]), "orbiting": [1]}
-        deadline = time.monotonic() + 10.0
-        while "uav2" not in peers.docs() and time.monotonic() < deadline:
-            other.put("splinegon/uav2/map", json.dumps(doc), encoding=zenoh.Encoding.APPLICATION_JSON)
-            time.sleep(0.1)
-        assert peers.docs()["uav2"]["orbiting"] == [1]
-        token.undeclare()
-        deadline = time.monotonic() + 10.0
-        while peers.docs()["uav2"]["orbiting"] and time.monotonic() < deadline:
-            time.sleep(0.05)
-        got = peers.docs()["uav2"]
-        assert got["orbiting"] == [] and len(got["obstacles"]) == 1
-        peers.close()
-        other.close()
-        mine.close()
-    finally:
-        router.close()
+    mine, other = two_sessions
+    token = other.liveliness().declare_token("splinegon/uav2/alive")
+    peers = PeerMaps(mine, "uav1")
+    doc = {**_doc("uav2", (51.6, -1.6, 100.0), [(1, _circle(0, 0, 10), False, None)]), "orbiting": [1]}
+    deadline = time.monotonic() + 10.0
+    while "uav2" not in peers.docs() and time.monotonic() < deadline:
+        other.put("splinegon/uav2/map", json.dumps(doc), encoding=zenoh.Encoding.APPLICATION_JSON)
+        time.sleep(0.1)
+    assert peers.docs()["uav2"]["orbiting"] == [1]
+    token.undeclare()
+    deadline = time.monotonic() + 10.0
+    while peers.docs()["uav2"]["orbiting"] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    got = peers.docs()["uav2"]
+    assert got["orbiting"] == [] and len(got["obstacles"]) == 1
+    peers.close()
 
 
 def test_a_lap_planned_while_another_vehicle_closed_it_is_not_flown():
