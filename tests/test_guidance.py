@@ -610,3 +610,19 @@ def test_an_evasion_starts_where_the_vehicle_will_be_when_its_upload_lands(uploa
     (m,) = uploads(g.tick(o))
     ahead = float(np.hypot(*(np.asarray(m.points[0]) - (0.0, 250.0))))
     assert ahead == pytest.approx(18.0 * lead_s, abs=3.0)
+
+
+def test_no_evasion_says_what_was_weighed():
+    """Why: two suite worlds went inside the margin after evade_failed and
+    refused evasions, and the log did not say how close the best escape had
+    come against flying on. The obstacle here is 2.4 m off and the vehicle
+    flies 1.5 s on before any escape lands: every escape starts inside."""
+    g = Guidance(CFG, ROUTE)
+    o = obs(0.0)
+    fly(g, o, g.tick(o))
+    o = obs(10.0, pose=(0.0, 60.0, math.pi / 2), obstacles=[obst(1, circle(30.0, 90.0, 40.0), closed=True, bound=0.0)])
+    acts = g.tick(o)
+    (ev,) = [a.event for a in acts if isinstance(a, EventAction) and a.event["kind"] == "evade_failed"]
+    assert uploads(acts) == []
+    assert ev["conflict_in_m"] == 0.0 and ev["escape_m"] < 0.0 and ev["flown_m"] < 0.0
+    assert ev["escape_m"] <= ev["flown_m"] + 1.0           # no better than flying on by the gain: not flown

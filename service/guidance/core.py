@@ -412,14 +412,18 @@ class Guidance:
             return [ev, EventAction({"kind": "evade_best_effort", "clearance_m": round(score, 1),
                                      "flown_clearance_m": round(now, 1)},
                                     "splinegon: evading inside the margin", MAV_SEVERITY_WARNING), UploadAction(cand)]
+        # what was weighed, for the log: the best escape's and the flown path's
+        # signed clearance over the judged stretch (m)
+        weighed = ({} if best is None else {"escape_m": round(float(best[1]), 1), "flown_m": round(float(best[2]), 1)})
         if held is None:
-            return [EventAction({"kind": "evade_failed", "conflict_in_m": round(ahead, 1)},
+            return [EventAction({"kind": "evade_failed", "conflict_in_m": round(ahead, 1), **weighed},
                                 "splinegon: no evasion loiter", MAV_SEVERITY_WARNING)]
         verdict = self.check(held, obs)
         self.counts["refused"] += 1
         self.last_refusal = (held, obs)
         return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
-                                 **verdict.as_event()}, "splinegon: unsafe plan refused", MAV_SEVERITY_WARNING)]
+                                 **verdict.as_event(), **weighed}, "splinegon: unsafe plan refused",
+                                MAV_SEVERITY_WARNING)]
 
     def _evade_lead(self, obs: Observation) -> float:
         """sim s ahead of the vehicle an evasion loiter starts: where it will be
