@@ -193,8 +193,10 @@ def _stop(procs) -> None:
             pass
 
 
-def run_fleet(n: int, window_s: float = 60.0, log=print) -> dict:
-    """One run with ``n`` vehicles; the figures of the module docstring."""
+def run_fleet(n: int, window_s: float = 60.0, log=print, stub_nice: int = 0) -> dict:
+    """One run with ``n`` vehicles; the figures of the module docstring.
+    ``stub_nice``: each ``splinegon sitl`` runs this much nicer than the rest
+    (the demo's fleet default, service.demo.STUB_NICE, is 5; 0 here unless asked)."""
     procs, pairs = [], []
     zp = free_port()
     ep = f"tcp/127.0.0.1:{zp}"
@@ -218,8 +220,9 @@ def run_fleet(n: int, window_s: float = 60.0, log=print) -> dict:
                 w = tmp / f"w{i}.toml"
                 w.write_text(world_toml(i))
                 mp = free_port()
+                niced = {"preexec_fn": (lambda k=stub_nice: os.nice(k))} if stub_nice else {}
                 sitl = subprocess.Popen(py + ["sitl", "--world", str(w), "--mavlink", f"tcpin:127.0.0.1:{mp}",
-                                              "--speedup", "1", "--lenient"], **quiet)
+                                              "--speedup", "1", "--lenient"], **quiet, **niced)
                 procs.append(sitl)
                 wait_listening(mp, timeout=60.0)
                 (tmp / f"s{i}").mkdir()
@@ -270,7 +273,7 @@ def run_fleet(n: int, window_s: float = 60.0, log=print) -> dict:
     maps_in = sum(len([s for s in v if u0 <= s <= u1]) for v in stamps.values())
     fl = [f for f in fleet_maps if u0 <= f[0] <= u1]
     return {
-        "n": n, "window_s": wall,
+        "n": n, "window_s": wall, "stub_nice": stub_nice,
         "cpu_per_vehicle_pct": 100 * float(np.mean(per)) if per else None,
         "cpu_per_vehicle_max_pct": 100 * float(np.max(per)) if per else None,
         "cpu_fleet_pct": 100 * (c1[fleet.pid] - c0[fleet.pid]) / wall,
@@ -345,14 +348,14 @@ def _fmt(v, nd=1):
 
 
 def table(results) -> str:
-    head = ("| N | CPU/vehicle % (max) | fuser % | router % | machine busy % | real-time factor min (mean) | "
+    head = ("| N | stub nice | CPU/vehicle % (max) | fuser % | router % | machine busy % | real-time factor min (mean) | "
             "dropped / bad frames | vehicle maps | fleet maps | fleet obstacles (seen by 2+, closed, duplicates) | "
             "scan -> vehicle map p50 / p99 ms | "
             "scan -> fleet map p50 / p99 / max ms | n (missed) |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in results:
         lines.append(
-            f"| {r['n']} | {_fmt(r['cpu_per_vehicle_pct'])} ({_fmt(r['cpu_per_vehicle_max_pct'])}) | "
+            f"| {r['n']} | {r.get('stub_nice', 0)} | {_fmt(r['cpu_per_vehicle_pct'])} ({_fmt(r['cpu_per_vehicle_max_pct'])}) | "
             f"{_fmt(r['cpu_fleet_pct'])} | {_fmt(r['cpu_router_pct'])} | {_fmt(r['machine_busy_pct'])} | "
             f"{_fmt(r['rtf_min'], 2)} ({_fmt(r['rtf_mean'], 2)}) | {r['dropped']} / {r['bad_frames']} | "
             f"{r['vehicle_maps']} | {r['fleet_maps']} | {r['fleet_obstacles']} ({r['shared']}, {r['closed']}, "
@@ -385,11 +388,14 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, nargs="+", default=[1, 5, 10, 20], help="fleet sizes to run")
     ap.add_argument("--window", type=float, default=60.0, help="measurement window, s wall")
     ap.add_argument("--json", metavar="FILE", help="also write the raw results here")
+    ap.add_argument("--stub-nice", type=int, default=0,
+                    help="run each sitl this much nicer (the demo's fleets use 5): whether the services keep up "
+                         "when the simulated aircraft yield the cores")
     a = ap.parse_args(argv)
     results = []
     for n in a.n:
         t0 = time.monotonic()
-        r = run_fleet(n, a.window, log=lambda *x: print(*x, file=sys.stderr, flush=True))
+        r = run_fleet(n, a.window, log=lambda *x: print(*x, file=sys.stderr, flush=True), stub_nice=a.stub_nice)
         print(f"  n={n}: done in {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
         results.append(r)
         if a.json:
