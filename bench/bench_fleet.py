@@ -224,7 +224,8 @@ def run_fleet(n: int, window_s: float = 60.0, log=print, stub_nice: int = 0) -> 
                 sitl = subprocess.Popen(py + ["sitl", "--world", str(w), "--mavlink", f"tcpin:127.0.0.1:{mp}",
                                               "--speedup", "1", "--lenient"], **quiet, **niced)
                 procs.append(sitl)
-                wait_listening(mp, timeout=60.0)
+                # a niced sitl starts slowly beside tens of busy services
+                wait_listening(mp, timeout=60.0 if not stub_nice else 240.0)
                 (tmp / f"s{i}").mkdir()
                 serve = subprocess.Popen(py + ["serve", "--mavlink", f"tcp:127.0.0.1:{mp}", "--zenoh-connect", ep,
                                                "--vehicle", f"uav{i + 1}", "--state-dir", str(tmp / f"s{i}"),
