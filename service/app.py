@@ -111,6 +111,8 @@ STATE_SCHEMA = "splinegon.state/1"
 #: wake_on): a scan, for the scan -> map latency; the rest (the IMU at 100 Hz
 #: in tens of bursts a second) waits for LOOP_WAIT_S or WAKE_BATCH messages
 WAKE_ON = frozenset({"OBSTACLE_DISTANCE", "DISTANCE_SENSOR"})
+#: wall s the service waits, when it stops, for its tasks to take their cancellation
+TASK_CLOSE_S = 5.0
 #: wall s the loop waits for telemetry before its turn comes anyway
 LOOP_WAIT_S = 0.05
 #: wall s between two looks at the other vehicles' maps (each look parses and
@@ -120,6 +122,21 @@ PEER_REFRESH_S = 0.25
 
 #: how long the service waits at exit for a plan already running in the worker
 POOL_CLOSE_S = 20.0
+
+
+async def _cancel_all(tasks, timeout_s: float = TASK_CLOSE_S) -> None:
+    """Cancel ``tasks`` and wait for them, at most ``timeout_s`` wall s all
+    told: a done route ends the process even when a task does not take its
+    cancellation (a fleet e2e in CI: a vehicle's service, its route complete,
+    sat for 10 minutes with its link still open after leaving its loop)."""
+    tasks = [t for t in tasks if not t.done()]
+    for task in tasks:
+        task.cancel()
+    if not tasks:
+        return
+    _done, stuck = await asyncio.wait(tasks, timeout=timeout_s)
+    for task in stuck:
+        log.warning("task %s did not stop within %.0f s of its cancellation", task.get_coro(), timeout_s)
 
 
 async def _close_pool(pool) -> None:
@@ -492,12 +509,7 @@ class Service:
             try:
                 await self._loop()
             finally:
-                for task in [fencer, *self._tasks]:
-                    task.cancel()
-                    try:
-                        await task
-                    except (asyncio.CancelledError, Exception):  # noqa: BLE001 - shutting down
-                        pass
+                await _cancel_all([fencer, *self._tasks])
             self._persist(force=True)
         finally:
             if self.link is not None:

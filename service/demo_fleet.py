@@ -43,6 +43,8 @@ log = logging.getLogger(__name__)
 ORBIT_MATCH_M = 100.0
 #: wall s the parent waits for a vehicle's process after its last word
 CHILD_JOIN_S = 60.0
+#: wall s a vehicle's process has to exit after writing its summary
+SUMMARY_EXIT_S = 15.0
 #: a fleet's default speedup: the one-vehicle demo's, shared among the
 #: vehicles beyond this many (each flies its own stub, service and planner
 #: on the same cores: at 10x a fleet of five on 2 cores found obstacles 26
@@ -175,8 +177,10 @@ async def run_fleet(args, world) -> dict:
             p.start()
             procs[name] = p
         print(f"fleet demo: {len(names)} vehicles ({', '.join(names)}) on {args.zenoh_listen}", flush=True)
+        written: dict = {}
         while any(p.is_alive() for p in procs.values()):
             await asyncio.sleep(0.5)
+            _end_the_finished(procs, out, wall0, written)
         wall = time.monotonic() - wall0
         received = watcher.report(wall0)
     finally:
@@ -200,6 +204,24 @@ async def run_fleet(args, world) -> dict:
     atomic_write_text(out / "summary.json", json.dumps(json.loads(dumps(summary)), indent=2) + "\n")
     _print_fleet(summary)
     return summary
+
+
+def _end_the_finished(procs: dict, out: Path, since: float, written: dict) -> None:
+    """Terminate a vehicle's process that wrote its summary (this run's: at or
+    after wall ``since``, time.monotonic) SUMMARY_EXIT_S ago and is still there:
+    its outputs are written, and a process that does not exit (seen once in
+    CI: a task that did not take its cancellation) must not hold the fleet."""
+    now = time.monotonic()
+    for name, p in procs.items():
+        f = out / name / "summary.json"
+        if not p.is_alive() or not f.is_file():
+            continue
+        if f.stat().st_mtime < time.time() - (now - since):
+            continue                      # an older run's
+        first = written.setdefault(name, now)
+        if now - first >= SUMMARY_EXIT_S:
+            log.warning("%s wrote its summary %.0f s ago and has not exited: terminated", name, now - first)
+            p.terminate()
 
 
 def _vehicle_main(spec) -> None:  # pragma: no cover - child process
