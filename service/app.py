@@ -1119,10 +1119,10 @@ class Service:
 
     def _publish_map(self, force: bool = False) -> None:
         now = time.monotonic()
-        if not force and (not (self._map_dirty or self.orbiting != self._claim_published)
+        circling = self.orbiting
+        if not force and (not (self._map_dirty or circling != self._claim_published)
                           or now - self._last_map_pub < MAP_INTERVAL_S):
             return
-        circling = self.orbiting
         extra = {"orbiting": list(circling)}
         if self._map_pending_rx is not None:
             # wall time the scan that changed the map arrived (for the fleet map's latency figure)

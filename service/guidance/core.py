@@ -532,10 +532,11 @@ class Guidance:
             self.mode = RouteMode()
             return self._request(obs, "route", "orbit_target_merged")
         acts = []
+        closed = all(have[i].closed for i in targets)
         held = [i for i in targets if i in self.orbit_held]
-        if held and not all(have[i].closed for i in targets):
+        if held and not closed:
             return self._yield_orbit(obs, targets, held)
-        if all(have[i].closed for i in targets):
+        if closed:
             if mode.closed_at is None:
                 self.mode = mode = replace(mode, closed_at=obs.t, targets=targets)
             after = obs.t - mode.closed_at
