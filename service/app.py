@@ -899,7 +899,7 @@ class Service:
             return
         view = self.guidance.view(obs)
         lo = mission.loiter
-        row = {"t0": round(obs0.t, 2), "t": round(obs.t, 2), "kind": mission.kind, "reason": mission.reason,
+        row = {"vehicle": self.cfg.vehicle, "t0": round(obs0.t, 2), "t": round(obs.t, 2), "kind": mission.kind, "reason": mission.reason,
                "pose0": [round(float(v), 2) for v in obs0.pose[:3]], "pose": [round(float(v), 2) for v in obs.pose[:3]],
                "points": np.round(np.asarray(mission.points, float), 1).tolist(), "loop_from": mission.loop_from,
                "loiter": None if lo is None else {"center": [float(v) for v in lo.center], "radius": float(lo.radius),
@@ -908,8 +908,9 @@ class Service:
                "obstacles": [{"id": o.id, "closed": o.closed, "bound_m": round(o.bound_m, 2),
                               "ring": np.round(o.ring[:: max(1, len(o.ring) // 80)], 1).tolist()}
                              for o in view.obstacles]}
-        with open(path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(row) + "\n")
+        # one unbuffered write of the whole line: a fleet's services share the file
+        with open(path, "ab", buffering=0) as f:
+            f.write((json.dumps(row) + "\n").encode())
 
     async def _command(self, name: str) -> None:
         try:

@@ -13,6 +13,7 @@ keeps the margin from every true obstacle; every vehicle writes its outputs.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -21,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from conftest import free_port
+from service.app import TRACE_ENV
 
 pytestmark = pytest.mark.e2e
 
@@ -38,10 +40,12 @@ def test_a_fleet_of_three_maps_the_world_once_and_keeps_the_margin(tmp_path):
 
     port = free_port()
     out = tmp_path / "fleet"
+    trace = tmp_path / "missions.jsonl"
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "service", "demo", "--world", str(WORLD), "--out", str(out),
                              "--no-live", "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--max-sim-time", "900"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, TRACE_ENV: str(trace)})
     seen: dict = {}
     session = None
     try:
@@ -85,6 +89,16 @@ def test_a_fleet_of_three_maps_the_world_once_and_keeps_the_margin(tmp_path):
     assert f["obstacles_circumnavigated_twice"] == 0 and f["duplicate_obstacles"] == 0
     # every vehicle's true track, from every true obstacle
     for name, r in s["per_vehicle"].items():
+        if not all(c >= s["margin_m"] for c in r["clearance_by_obstacle_m"]):
+            # what the vehicle was doing, for reading a CI failure afterwards
+            v = json.loads((out / name / "summary.json").read_text())
+            print(f"{name} events: {json.dumps(v['events'])[-6000:]}")
+            print(f"{name} orbits: {json.dumps(v['orbits'])}")
+            for line in trace.read_text().splitlines() if trace.is_file() else ():
+                row = json.loads(line)
+                if row["vehicle"] == name:
+                    print(f"{name} mission: " + json.dumps({k: row[k] for k in ("t0", "t", "kind", "reason", "pose0",
+                                                                                "pose", "points", "loiter")}))
         assert all(c >= s["margin_m"] for c in r["clearance_by_obstacle_m"]), (name, r["clearance_by_obstacle_m"])
     # each obstacle was closed by someone; the first vehicle's obstacle, met by
     # the third after it was closed, stood in for the third's own track
