@@ -45,11 +45,14 @@ ORBIT_MATCH_M = 100.0
 CHILD_JOIN_S = 60.0
 #: wall s a vehicle's process has to exit after writing its summary
 SUMMARY_EXIT_S = 15.0
-#: a fleet's default speedup: the one-vehicle demo's, shared among the
-#: vehicles beyond this many (each flies its own stub, service and planner
-#: on the same cores: at 10x a fleet of five on 2 cores found obstacles 26
-#: and 79 sim s before its orbits landed, and an evasion upload took 16 sim s)
-FLEET_FULL_SPEED_VEHICLES = 2
+#: a fleet's default speedup: the one-vehicle demo's times
+#: min(1, FLEET_SPEED_SHARE / vehicles). Each vehicle flies its own stub,
+#: service and planner on the same cores: at 10x a fleet of five on 2 cores
+#: found obstacles 26 and 79 sim s before its orbits landed, and an evasion
+#: upload took 16 sim s; a fleet of three at 6.7x (a share of 2) beside two
+#: busy processes flew 3 of 10 runs short of the margin, or left an obstacle
+#: open, with plans up to 66 sim s late; at 4x (this share) 6 of 6 passed
+FLEET_SPEED_SHARE = 1.2
 #: the flags a vehicle's process takes from the parent's
 CHILD_FLAGS = ("world", "speedup", "margin", "standoff", "max_sim_time", "no_live", "tlog", "signing_key",
                "stub_thread", "link_cut", "vehicle")
@@ -139,9 +142,9 @@ def _child_args(args) -> dict:
 
 def fleet_speedup(speedup: float, n: int) -> float:
     """The default speedup (sim s per wall s) of a fleet of ``n``: ``speedup``
-    for up to FLEET_FULL_SPEED_VEHICLES vehicles, shared among more (the
-    service's reaction in sim s grows with the speedup and with the load)."""
-    return float(speedup) * min(1.0, FLEET_FULL_SPEED_VEHICLES / max(int(n), 1))
+    times min(1, FLEET_SPEED_SHARE / n) (the service's reaction in sim s
+    grows with the speedup and with the load, and the load with ``n``)."""
+    return float(speedup) * min(1.0, FLEET_SPEED_SHARE / max(int(n), 1))
 
 
 async def run_fleet(args, world) -> dict:

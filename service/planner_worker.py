@@ -16,10 +16,22 @@ import time
 
 from service.guidance import solve
 
-__all__ = ["init", "warm_up", "solve_job", "PLANNER_NICE"]
+__all__ = ["init", "warm_up", "solve_job", "PLANNER_NICE", "planner_nice"]
 
-#: the planner worker's nice increment (it yields the CPU to the loop)
+#: the planner worker's nice increment (it yields the CPU to the loop);
+#: the environment variable PLANNER_NICE_ENV overrides it
 PLANNER_NICE = 10
+PLANNER_NICE_ENV = "SPLINEGON_PLANNER_NICE"
+
+
+def planner_nice() -> int:
+    """The planner worker's nice increment: PLANNER_NICE, or the integer in
+    $SPLINEGON_PLANNER_NICE (0 to 19)."""
+    raw = os.environ.get(PLANNER_NICE_ENV, "").strip()
+    try:
+        return min(19, max(0, int(raw))) if raw else PLANNER_NICE
+    except ValueError:
+        return PLANNER_NICE
 
 
 def init(parent_pid: int) -> None:
@@ -30,7 +42,7 @@ def init(parent_pid: int) -> None:
         # else on the machine (a SITL autopilot): a plan that lands a little
         # later costs less than a mission transfer slowed five times (seen at
         # 10x on 2 cores: evasion uploads at 0.2 s wall beside a busy planner)
-        os.nice(PLANNER_NICE)
+        os.nice(planner_nice())
     except (OSError, AttributeError):
         pass
     try:

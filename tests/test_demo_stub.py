@@ -46,3 +46,13 @@ def test_one_vehicle_s_stub_is_not_niced(tmp_path):
         assert os.getpriority(os.PRIO_PROCESS, sim._proc.pid) == os.getpriority(os.PRIO_PROCESS, 0)
     finally:
         sim.stop()
+
+
+def test_the_planner_workers_nice_comes_from_the_environment_within_0_to_19(monkeypatch):
+    from service.planner_worker import PLANNER_NICE, PLANNER_NICE_ENV, planner_nice
+
+    monkeypatch.delenv(PLANNER_NICE_ENV, raising=False)
+    assert planner_nice() == PLANNER_NICE == 10
+    for raw, want in (("3", 3), ("0", 0), ("40", 19), ("-5", 0), ("fast", PLANNER_NICE), ("", PLANNER_NICE)):
+        monkeypatch.setenv(PLANNER_NICE_ENV, raw)
+        assert planner_nice() == want, raw

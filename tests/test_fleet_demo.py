@@ -28,7 +28,7 @@ pytestmark = pytest.mark.e2e
 
 HERE = Path(__file__).parent
 WORLD = HERE / "e2e_worlds" / "fleet3.toml"
-#: wall s for the whole fleet (about 30 s on 2 cores when nothing else runs)
+#: wall s for the whole fleet (about 50 s at its default 4x on 2 cores when nothing else runs)
 FLEET_WALL_S = 180.0
 OUTPUTS = ("map.json", "map.geojson", "map.png", "mission.plan", "trajectory.csv", "truth.csv", "summary.json")
 

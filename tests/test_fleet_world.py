@@ -297,11 +297,11 @@ def test_a_service_without_peer_maps_flies_as_alone():
     assert EventAction  # (imported for symmetry with test_guidance)
 
 
-def test_a_fleet_shares_the_default_speedup_beyond_two_vehicles():
+def test_a_fleet_shares_the_default_speedup():
     from service.demo_fleet import fleet_speedup
 
-    assert fleet_speedup(10.0, 1) == 10.0 and fleet_speedup(10.0, 2) == 10.0
-    assert fleet_speedup(10.0, 3) == pytest.approx(20.0 / 3) and fleet_speedup(10.0, 5) == 4.0
+    assert fleet_speedup(10.0, 1) == 10.0 and fleet_speedup(10.0, 2) == pytest.approx(6.0)
+    assert fleet_speedup(10.0, 3) == pytest.approx(4.0) and fleet_speedup(10.0, 5) == pytest.approx(2.4)
 
 
 class _Sample:
