@@ -53,6 +53,8 @@ SAMPLE_M = 0.5
 HOME_M = 100.0
 #: the demo's log in its output folder (written by bench/bench_worlds.py and the tests)
 LOG_NAME = "demo.log"
+#: the service's mission trace (service.app.TRACE_ENV) in a flight's output
+TRACE_NAME = "missions.jsonl"
 GIVE_UP = re.compile(r"give.?up|return.?home|returning.?home|rtl|go.?home", re.I)
 EXCEPTION = re.compile(r"Traceback|Exception|\berror\b", re.I)
 PY_ERROR = re.compile(r"Traceback|Exception|[A-Z][A-Za-z]*Error\b")
@@ -465,7 +467,8 @@ def sim_cap_s(world_path) -> float:
 
 def run_demo(world_path, out_dir, speedup: float | None = None, max_sim_s: float | None = None,
              wall_timeout_s: float | None = None) -> dict:
-    """Run ``splinegon demo --world W --out DIR`` in a child process, its output in DIR/demo.log.
+    """Run ``splinegon demo --world W --out DIR`` in a child process, its output
+    in DIR/demo.log and its uploaded missions in DIR/missions.jsonl.
 
     The router listens on a free loopback port. Returns {returncode, wall_s,
     timed_out, max_sim_s}; a flight that overruns ``wall_timeout_s`` is
@@ -493,7 +496,12 @@ def run_demo(world_path, out_dir, speedup: float | None = None, max_sim_s: float
            "--no-live", "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--max-sim-time", str(cap)]
     if speedup is not None:
         cmd += ["--speedup", str(sp)]
+    from service.app import TRACE_ENV
+
     env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # every mission the service uploaded, for reading a failed flight afterwards
+    env[TRACE_ENV] = str(out / TRACE_NAME)
+    (out / TRACE_NAME).unlink(missing_ok=True)
     t0 = time.monotonic()
     timed_out = False
     with open(out / LOG_NAME, "w") as log:
