@@ -3,8 +3,10 @@ poses: no MAVLink, no subprocess, no sleeps. Planning runs inline (solve)."""
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -476,6 +478,52 @@ def test_a_best_effort_escape_is_not_swapped_for_a_marginally_better_one():
     g.flown = MissionPlan(points=np.zeros((1, 2)), kind="hold", reason="evade",
                           meta={"best_effort": True, "score": score + 20.0})
     assert g._escape_gain(score - 5.0) == ESCAPE_GAIN_M
+
+
+def test_an_escape_is_not_swapped_for_one_turning_the_same_way_unless_much_better():
+    from service.guidance.core import ESCAPE_GAIN_M, ESCAPE_SWITCH_GAIN_M
+    from service.guidance.types import Loiter
+
+    g, _obstacles = _into_the_wall()
+    left = Loiter(center=np.array([-60.0, 230.0]), radius=34.0, clockwise=False)
+    right = Loiter(center=np.array([60.0, 230.0]), radius=34.0, clockwise=True)
+    # flying a left escape that has turned out much worse than it scored
+    g.flown = MissionPlan(points=np.zeros((1, 2)), loiter=left, kind="hold", reason="evade",
+                          meta={"best_effort": True, "score": 30.0})
+    like = MissionPlan(points=np.ones((1, 2)), loiter=left, kind="hold", reason="evade")
+    other = MissionPlan(points=np.ones((1, 2)), loiter=right, kind="hold", reason="evade")
+    assert g._escape_gain(5.0, like) == ESCAPE_SWITCH_GAIN_M      # another left turn, from further on
+    assert g._escape_gain(5.0, other) == ESCAPE_GAIN_M            # a turn the other way
+    # flying a route: any escape that gains a little is worth it
+    g.flown = MissionPlan(points=np.zeros((2, 2)), kind="route", reason="start")
+    assert g._escape_gain(5.0, like) == ESCAPE_GAIN_M
+
+
+def test_seed_14s_left_escape_is_kept_while_the_sliver_ahead_is_seen():
+    """Seed 14 of the suite (the service's mission trace): orbiting one
+    obstacle, a sliver is found 107 m ahead and a least-bad left escape is
+    flown. A second later more of the sliver is mapped, that escape scores
+    15 m and a like left circle drawn from further on 18 m. Before, it was
+    swapped (and so every second for 8 s: the vehicle never began its turn
+    and flew into the sliver, true clearance -3.6 m); now it is kept."""
+    from service.guidance.types import Loiter
+
+    doc = json.loads((Path(__file__).parent / "data" / "seed14_escape.json").read_text())
+    cfg = GuidanceConfig(turn_radius=doc["turn_radius_m"], margin=20.0, standoff=50.0,
+                         laser_range=doc["laser_range_m"])
+    g = Guidance(cfg, np.array([[0.0, 2000.0]]))
+    f = doc["flown"]
+    lo = f["loiter"]
+    g.flown = MissionPlan(points=np.asarray(f["points"], float), kind="hold", reason="evade", meta=dict(f["meta"]),
+                          loiter=Loiter(center=np.asarray(lo["center"], float), radius=lo["radius"],
+                                        clockwise=lo["clockwise"]))
+    nxt = doc["next"]
+    obstacles = [obst(o["id"], np.asarray(o["ring"], float), closed=o["closed"], bound=o["bound_m"])
+                 for o in nxt["obstacles"]]
+    o = g.view(obs(nxt["t"], pose=tuple(nxt["pose"]), obstacles=obstacles, speed=18.1))
+    acts = g._evade(o)
+    assert "evade" in kinds(acts)                 # the conflict ahead is still seen...
+    assert uploads(acts) == [], kinds(acts)       # ... and the escape flown is kept
 
 
 def test_an_evasion_turns_away_from_a_neighbour_not_into_the_gap():

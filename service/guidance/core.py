@@ -403,7 +403,7 @@ class Guidance:
             return [ev, UploadAction(best[0])]
         # nothing keeps the margin: the escape whose first lap stays farthest
         # out (or goes least deep), if that beats flying on
-        if best is not None and best[1] > best[2] + self._escape_gain(best[2]):
+        if best is not None and best[1] > best[2] + self._escape_gain(best[2], best[0]):
             cand, score, now, _ok = best
             cand = replace(cand, meta={**cand.meta, "best_effort": True, "score": score})
             self.pending = None
@@ -499,16 +499,24 @@ class Guidance:
         sc, _i, c = scored[0]
         return c, sc, now, False
 
-    def _escape_gain(self, now: float) -> float:
-        """m a best-effort escape must beat the flown path by: ESCAPE_GAIN_M,
-        or ESCAPE_SWITCH_GAIN_M while one is flown and holds about the score it
-        was chosen with (each upload costs seconds of flying on and the new
-        circle starts from further ahead: churn between near-equal escapes
-        flew seed 11 of the suite straight into an obstacle)."""
+    def _escape_gain(self, now: float, cand: MissionPlan | None = None) -> float:
+        """m a best-effort escape ``cand`` must beat the flown path by:
+        ESCAPE_GAIN_M, or ESCAPE_SWITCH_GAIN_M while an evasion is flown that
+        holds about the score it was chosen with, or that turns the same way
+        as ``cand``. Each upload costs seconds of flying on, and the new circle
+        starts from further ahead: churn between near-equal escapes flew seed
+        11 of the suite straight into an obstacle, and seed 14 swapped its
+        left turn every second for a like one a few m better, each drawn from
+        further on, for 8 s, until it flew straight into a sliver that the
+        first would have cleared."""
         flown = self.flown
-        settled = (flown is not None and flown.meta.get("best_effort")
+        if flown is None or flown.reason != "evade":
+            return ESCAPE_GAIN_M
+        settled = (flown.meta.get("best_effort")
                    and now >= float(flown.meta.get("score", -math.inf)) - ESCAPE_SWITCH_GAIN_M)
-        return ESCAPE_SWITCH_GAIN_M if settled else ESCAPE_GAIN_M
+        alike = (cand is not None and cand.loiter is not None and flown.loiter is not None
+                 and cand.loiter.clockwise == flown.loiter.clockwise)
+        return ESCAPE_SWITCH_GAIN_M if settled or alike else ESCAPE_GAIN_M
 
     def _orbit_candidate(self, obs: Observation):
         best = None
