@@ -49,9 +49,10 @@ SUMMARY_EXIT_S = 15.0
 #: min(1, FLEET_SPEED_SHARE / vehicles). Each vehicle flies its own stub,
 #: service and planner on the same cores: at 10x a fleet of five on 2 cores
 #: found obstacles 26 and 79 sim s before its orbits landed, and an evasion
-#: upload took 16 sim s; a fleet of three at 6.7x (a share of 2) beside two
-#: busy processes flew 3 of 10 runs short of the margin, or left an obstacle
-#: open, with plans up to 66 sim s late; at 4x (this share) 6 of 6 passed
+#: upload took 16 sim s; a fleet of three at 6.7x (a share of 2) beside other
+#: busy processes failed 2 of 10 runs (once at 12.6 m of an obstacle, once an
+#: obstacle left open), its plans up to 66 sim s late; at 4x (this share)
+#: beside two busy processes 6 of 6 passed
 FLEET_SPEED_SHARE = 1.2
 #: the flags a vehicle's process takes from the parent's
 CHILD_FLAGS = ("world", "speedup", "margin", "standoff", "max_sim_time", "no_live", "tlog", "signing_key",
