@@ -899,7 +899,8 @@ class Service:
             return
         view = self.guidance.view(obs)
         lo = mission.loiter
-        row = {"vehicle": self.cfg.vehicle, "t0": round(obs0.t, 2), "t": round(obs.t, 2), "kind": mission.kind, "reason": mission.reason,
+        row = {"vehicle": self.cfg.vehicle, "t0": round(obs0.t, 2), "t": round(obs.t, 2), "kind": mission.kind,
+               "reason": mission.reason,
                "pose0": [round(float(v), 2) for v in obs0.pose[:3]], "pose": [round(float(v), 2) for v in obs.pose[:3]],
                "points": np.round(np.asarray(mission.points, float), 1).tolist(), "loop_from": mission.loop_from,
                "loiter": None if lo is None else {"center": [float(v) for v in lo.center], "radius": float(lo.radius),

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from service.errors import CliError
+from service.planner_worker import env_nice
 
 __all__ = ["main", "extend_parser", "run_demo", "score", "fly", "write_outputs", "connect_endpoint", "load_demo_world",
            "read_truth", "to_world_enu", "with_link_cut", "demo_speedup", "demo_signing_key", "make_out_dir",
@@ -110,7 +111,7 @@ def load_demo_world(path):
 #: the figures). One vehicle's three processes fit the two cores: its stub is
 #: not niced (a world-suite run with it niced, 35/40 worlds passing, was
 #: within the spread of runs without, 35-38/40: no evidence either way)
-STUB_NICE = int(os.environ.get("SPLINEGON_STUB_NICE", "5"))
+STUB_NICE = env_nice("SPLINEGON_STUB_NICE", 5)
 
 
 class StubProcess:

@@ -16,7 +16,7 @@ import time
 
 from service.guidance import solve
 
-__all__ = ["init", "warm_up", "solve_job", "PLANNER_NICE", "planner_nice"]
+__all__ = ["init", "warm_up", "solve_job", "PLANNER_NICE", "planner_nice", "env_nice"]
 
 #: the planner worker's nice increment (it yields the CPU to the loop);
 #: the environment variable PLANNER_NICE_ENV overrides it
@@ -24,14 +24,19 @@ PLANNER_NICE = 10
 PLANNER_NICE_ENV = "SPLINEGON_PLANNER_NICE"
 
 
-def planner_nice() -> int:
-    """The planner worker's nice increment: PLANNER_NICE, or the integer in
-    $SPLINEGON_PLANNER_NICE (0 to 19)."""
-    raw = os.environ.get(PLANNER_NICE_ENV, "").strip()
+def env_nice(var: str, default: int) -> int:
+    """A nice increment from the environment variable ``var`` (an integer,
+    held to 0..19), else ``default``: a malformed value is ignored, not fatal."""
+    raw = os.environ.get(var, "").strip()
     try:
-        return min(19, max(0, int(raw))) if raw else PLANNER_NICE
+        return min(19, max(0, int(raw))) if raw else int(default)
     except ValueError:
-        return PLANNER_NICE
+        return int(default)
+
+
+def planner_nice() -> int:
+    """The planner worker's nice increment: PLANNER_NICE, or $SPLINEGON_PLANNER_NICE."""
+    return env_nice(PLANNER_NICE_ENV, PLANNER_NICE)
 
 
 def init(parent_pid: int) -> None:
