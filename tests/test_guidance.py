@@ -523,7 +523,10 @@ def test_seed_14s_left_escape_is_kept_while_the_sliver_ahead_is_seen():
     o = g.view(obs(nxt["t"], pose=tuple(nxt["pose"]), obstacles=obstacles, speed=18.1))
     acts = g._evade(o)
     assert "evade" in kinds(acts)                 # the conflict ahead is still seen...
-    assert uploads(acts) == [], kinds(acts)       # ... and the escape flown is kept
+    # ... and the escape flown is kept, unless one that keeps the margin is found
+    assert "evade_best_effort" not in kinds(acts), kinds(acts)
+    for m in uploads(acts):
+        assert not m.meta.get("best_effort") and g.check(m, o).ok
 
 
 def test_an_evasion_turns_away_from_a_neighbour_not_into_the_gap():
@@ -663,12 +666,13 @@ def test_an_evasion_starts_where_the_vehicle_will_be_when_its_upload_lands(uploa
 def test_no_evasion_says_what_was_weighed():
     """Why: two suite worlds went inside the margin after evade_failed and
     refused evasions, and the log did not say how close the best escape had
-    come against flying on. The obstacle here is 2.4 m off and the vehicle
-    flies 1.5 s on before any escape lands: every escape starts inside."""
+    come against flying on. The obstacle here is 0.3 m off, ahead and to the
+    right: every escape goes inside, and none is better than flying on by
+    the gain."""
     g = Guidance(CFG, ROUTE)
     o = obs(0.0)
     fly(g, o, g.tick(o))
-    o = obs(10.0, pose=(0.0, 60.0, math.pi / 2), obstacles=[obst(1, circle(30.0, 90.0, 40.0), closed=True, bound=0.0)])
+    o = obs(10.0, pose=(0.0, 60.0, math.pi / 2), obstacles=[obst(1, circle(35.0, 80.0, 40.0), closed=True, bound=0.0)])
     acts = g.tick(o)
     (ev,) = [a.event for a in acts if isinstance(a, EventAction) and a.event["kind"] == "evade_failed"]
     assert uploads(acts) == []

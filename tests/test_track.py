@@ -71,3 +71,43 @@ def test_the_padding_keeps_the_autopilot_s_current_item_in_the_mission():
     assert len(_padded(items, current=2, old_count=0)) == 8      # what it may pass during the upload
     assert len(_padded(items, current=None, old_count=7)) == 8
     assert len(_padded(items, current=None, old_count=70)) == len(items) + 6
+
+
+def test_a_hold_circle_off_its_start_is_entered_at_the_circle():
+    """A hold (or an evasion) is its planned start, where the vehicle will be
+    when the upload lands, and a loiter. Sent to the start of a circle two
+    radii off, the autopilot flew on to it before turning back (seed 14 of
+    the suite: 35 m straight on towards a sliver). Its loiter is the current
+    item, and the gate predicts the turn from the vehicle's pose. A circle
+    tangent at the start is flown from the start while that is ahead
+    (ArduPlane's loiter capture on the tangent line first veers out), from
+    the circle once it is behind (an upload that landed late)."""
+    from service.guidance.types import Loiter
+
+    g = Guidance(GuidanceConfig(turn_radius=R, margin=20.0), route=[[0.0, 1000.0]])
+    pose = (0.0, 0.0, math.pi / 2)
+    behind_left = Loiter(center=(-1.5 * R, -R), radius=R, clockwise=False)
+    hold = MissionPlan(points=np.array([[0.0, 60.0]]), loiter=behind_left, kind="hold", reason="evade")
+    assert g.entry_row(hold, pose) == 1
+    at_loiter = flown_path(pose, 22.0, hold, 1, MODEL)
+    via_start = flown_path(pose, 22.0, hold, 0, MODEL)
+    assert at_loiter[:, 1].max() < via_start[:, 1].max() - 20.0      # turns back sooner
+    tangent = MissionPlan(points=np.array([[0.0, 60.0]]), loiter=Loiter(center=(-R, 60.0), radius=R, clockwise=False),
+                          kind="hold", reason="evade")
+    assert g.entry_row(tangent, pose) == 0
+    assert g.entry_row(tangent, (0.0, 80.0, math.pi / 2)) == 1     # landed late: not back to the start
+    # a route's waypoints are still flown from the first one not passed
+    route = MissionPlan(points=np.array([[0.0, 40.0], [0.0, 400.0]]), loiter=behind_left)
+    assert g.entry_row(route, pose) == 0
+
+
+def test_a_prediction_cut_to_a_length_is_the_start_of_the_whole_one():
+    from service.guidance.types import Loiter
+
+    mission = MissionPlan(points=np.array([[0.0, 40.0]]), kind="hold", reason="evade",
+                          loiter=Loiter(center=(-2 * R, 40.0), radius=2 * R, clockwise=False))
+    whole = flown_path((0.0, 0.0, math.pi / 2), 22.0, mission, 0, MODEL)
+    cut = flown_path((0.0, 0.0, math.pi / 2), 22.0, mission, 0, MODEL, length=300.0)
+    seg = np.hypot(*np.diff(cut, axis=0).T).sum()
+    assert 290.0 <= seg <= 310.0 and len(cut) < len(whole)
+    assert np.allclose(cut, whole[:len(cut)])

@@ -67,6 +67,8 @@ UNSEEN_CAP_FRACTION = 0.5
 ORBIT_TRIES = 3
 #: a hold's reason while it waits to try an orbit's entry again
 ORBIT_RETRY = "orbit retry: "
+#: m: a loiter this close to a hold's start passes through it (tangent there)
+LOITER_ON_START_M = 1.0
 #: a plan's start this close (m) to the flown path was projected along it
 BRIDGE_TOL_M = 2.0
 #: the guard reacts to a path within the margin plus this (m): before the gate would refuse it
@@ -478,17 +480,20 @@ class Guidance:
         judged = speed * lead + 2 * math.pi * EVADE_RADIUS_FACTOR * self.cfg.turn_radius
         polys = clearance_polygons(obs.obstacles, ESCAPE_SIMPLIFY_M)
         now = signed_clearance(remaining, obs.obstacles, judged, polygons=polys)
-        here = np.asarray(obs.pose[:2], float)
         scored = []
         for i, c in enumerate(cands):
-            # a circle tangent to the heading is flown as drawn: scored on its
-            # drawing; the autopilot's predicted track (a few ms each, 20 of
-            # them held the loop for 1.5 sim s at 10x) only for the hold loiter
-            # and for the gate below
-            path = (np.vstack([here[None, :], c.flown()]) if "straight_m" in c.meta
-                    else flown_path(obs.pose, obs.speed, c, self.entry_row(c, obs.pose), self.track_model))
+            # each on the autopilot's predicted track, as the flown path is,
+            # for the stretch judged only (the whole prediction, 20 of them,
+            # held the loop for 1.5 sim s at 10x). Scored on their drawings,
+            # tangent circles tighter than the vehicle turns downwind looked
+            # 9-12 m better than the flown one, the same circle drawn a second
+            # earlier: seed 14 swapped its left turn four times in 2.6 s, flying
+            # straight on to each new start, then swung 35 m wide of the
+            # circle it kept into the sliver it had turned from
             lap = (speed * lead + float(c.meta.get("straight_m", 0.0))
                    + 2 * math.pi * (c.loiter.radius if c.loiter is not None else self.cfg.turn_radius))
+            path = flown_path(obs.pose, obs.speed, c, self.entry_row(c, obs.pose), self.track_model,
+                              length=max(judged, lap))
             scored.append((signed_clearance(path, obs.obstacles, max(judged, lap), step=ESCAPE_STEP_M,
                                             polygons=polys), -i, c))
         scored.sort(key=lambda t: t[:2], reverse=True)
@@ -798,9 +803,23 @@ class Guidance:
         """The waypoint row of ``mission`` to fly to first from ``pose``: the
         first one the vehicle has not passed yet (its finish line, the normal
         to the leg into it), counting from the planned start. A plan that
-        lands late so sends the vehicle neither back nor across."""
+        lands late so sends the vehicle neither back nor across.
+
+        A circle drawn from its planned start alone (a hold, an evasion) is
+        entered at the circle when the circle does not pass through the start
+        (a hold two radii off: sent to the start, the autopilot flew on to it
+        before turning back, 35 m towards a sliver in seed 14 of the suite),
+        or when the vehicle is past the start (landed late: it turned back to
+        it). A circle tangent at a start still ahead is flown from the start:
+        ArduPlane's loiter capture, entered on the tangent line, first veers
+        out."""
         pts = np.asarray(mission.points, float)
         p = np.asarray(pose[:2], float)
+        if len(pts) == 1 and mission.loiter is not None and mission.loop_from is None:
+            lo = mission.loiter
+            off = abs(float(np.hypot(*(pts[0] - np.asarray(lo.center, float)))) - float(lo.radius))
+            ahead = (len(pose) < 3 or float((pts[0] - p) @ np.array([math.cos(pose[2]), math.sin(pose[2])])) > 0.0)
+            return 0 if off <= LOITER_ON_START_M and ahead else 1
         j = 0
         near = ON_PATH_RADII * self.cfg.turn_radius
         while j < len(pts) - 1:

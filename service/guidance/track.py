@@ -178,13 +178,15 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float)
     return np.asarray(out, float)
 
 
-def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackModel) -> np.ndarray:
+def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackModel,
+               length: float | None = None) -> np.ndarray:
     """What the autopilot flies of ``mission`` from ``pose`` with waypoint row
     ``row`` current (K, 2; ``row`` = the number of waypoints: on the end
     loiter): the predicted track, then the chords from the first target it
     has not passed; an end loiter by :func:`predict_loiter` for one lap past
     the model's horizon (its drawing tracked as waypoints swung the
-    prediction 30 m outside a circle tighter than the L1 distance)."""
+    prediction 30 m outside a circle tighter than the L1 distance), or, given
+    ``length`` m, only until that much is predicted in all."""
     n = len(mission.points)
     row = max(0, int(row))
     if mission.loiter is None or mission.loop_from is not None:
@@ -204,5 +206,8 @@ def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackM
             va, wx, wy = model.air(speed)
             psi = air_heading(math.atan2(d[1], d[0]), va, wx, wy)
         at = (float(head[-1][0]), float(head[-1][1]), psi)
-    length = max(model.horizon_min_m, model.horizon_radii * model.turn_radius) + 2 * math.pi * mission.loiter.radius
+    if length is None:
+        length = max(model.horizon_min_m, model.horizon_radii * model.turn_radius) + 2 * math.pi * mission.loiter.radius
+    else:
+        length = max(0.0, float(length) - model.step * (len(head) - 1))
     return np.vstack([head, predict_loiter(at, speed, mission.loiter, model, length)[1:]])
