@@ -791,6 +791,10 @@ class Service:
                     await self.client.upload(items)
                 finally:
                     self._transfer_done()
+                # the old mission's index means nothing now; the set-current
+                # confirmation below is the new one's (reset after it, the
+                # guidance guessed the item for up to 1 sim s)
+                self.link.mission_current = None
                 wall2, sim2 = time.monotonic(), self.t
                 self.timings["transfer"].append((wall2 - wall1, sim2 - sim1))
                 # to the first waypoint still ahead (the upload took wall time)
@@ -825,7 +829,6 @@ class Service:
             self.counts["uploads"] += 1
             self.counts["replans"] += 1
             self._trace(mission, obs0, obs)
-            self.link.mission_current = None  # the old mission's index means nothing now
             self.last_items = items
             self.last_points = np.asarray(mission.points, float)
             self.mission_first = first

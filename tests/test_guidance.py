@@ -649,6 +649,32 @@ def test_on_the_end_loiter_the_guard_follows_the_circle_not_the_last_waypoint():
     assert np.all(np.abs(r - 34.0) < 6.0), r
 
 
+def test_a_hold_entered_at_its_circle_is_judged_on_the_circle_before_the_autopilot_says_so():
+    """Right after an upload no MISSION_CURRENT has come yet (up to 1 sim s):
+    a hold sent with its loiter current, its start behind the vehicle, is
+    judged as the loiter it is flown as. Judged as a flight back to the
+    start, seed 5 of the suite read it 26 m inside the margin, swapped it for
+    a turn into the gap it was leaving, and went 32.8 m into a kidney."""
+    g = Guidance(CFG, ROUTE)
+    pose = (0.0, 220.0, math.pi / 2)
+    lo = Loiter((-60.0, 150.0), 40.0, False)            # off the start, behind to the left
+    hold = MissionPlan(points=np.array([[0.0, 200.0]]), loiter=lo, kind="hold", reason="evade")
+    assert g.entry_row(hold, pose) == 1
+    g.flown = hold
+    # an obstacle beyond the start, to the right: back to the start is a
+    # right turn towards it, the loiter a left turn away
+    ob = obst(1, circle(100.0, 215.0, 30.0), closed=True, bound=0.0)
+    o = obs(10.0, pose=pose, obstacles=[ob])
+    assert o.mission_current is None
+    assert g._current_row(o) == 1
+    assert "evade" not in kinds(g.tick(o))
+    # what the autopilot reports still wins: flown back to its start, the
+    # same hold is evaded
+    g2 = Guidance(CFG, ROUTE)
+    g2.flown = hold
+    assert "evade" in kinds(g2.tick(replace(o, mission_current=0)))
+
+
 @pytest.mark.parametrize("upload_s, lead_s", [(None, 1.5), (0.5, 1.5), (2.5, 3.0), (9.0, 4.0)])
 def test_an_evasion_starts_where_the_vehicle_will_be_when_its_upload_lands(upload_s, lead_s):
     # PX4 at 5x took 2.1-3.7 sim s to take an evasion drawn 1.5 s ahead, and the

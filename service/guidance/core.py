@@ -952,14 +952,19 @@ class Guidance:
 
     def _current_row(self, obs: Observation) -> int:
         """The flown mission's waypoint row the autopilot steers to: what it
-        reports, else the one after the nearest leg."""
+        reports, else the one after the nearest leg; for a start point and a
+        loiter, the row :meth:`entry_row` sent it to (until the autopilot's
+        next MISSION_CURRENT, up to 1 sim s after an upload, row 0 was
+        assumed for a hold entered at its circle: the hold, predicted back to
+        its start, looked 26 m worse than it was flown, and seed 5 of the suite
+        swapped it for a turn into the gap it was leaving, -32.8 m)."""
         n = len(self.flown.points)
         mc = obs.mission_current
         if mc is not None and 0 <= int(mc) < n + (self.flown.loiter is not None):
             return int(mc)
         path = np.asarray(self.flown.points, float)
         if len(path) < 2:
-            return 0
+            return self.entry_row(self.flown, obs.pose)
         k, _s, _d = _nearest_on(path, obs.pose[:2])
         return min(k + 1, n - 1)
 
