@@ -935,7 +935,8 @@ class Service:
             if key is not None:
                 cache[key] = ring
             out.append(MapObstacle(id=int(o.id), ring=ring, closed=bool(o.closed), bound_m=float(o.bound_m),
-                                   coverage=float(o.coverage), fitted=o.splinegon is not None))
+                                   coverage=float(o.coverage), fitted=o.splinegon is not None,
+                                   seen=None if o.closed else o.samples))
         # glimpses (a ray or two, not mapped yet): negative ids, open, no ring of their own
         for k, pts in enumerate(self.est.map.glimpses):
             out.append(MapObstacle(id=-(k + 1), ring=np.asarray(pts, float).reshape(-1, 2), closed=False,

@@ -4,6 +4,7 @@ behind the seen part, away from the vehicle, whichever way the seen part bends."
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 from shapely.geometry import Point, Polygon
@@ -64,3 +65,29 @@ def test_a_fitted_open_ring_is_grown_round_its_own_circle_not_beside_some_edge()
         region = Polygon(viewed.ring)
         assert region.contains(Point(0.0, 0.0).buffer(grown - 0.5))
         assert Point(0.0, 0.0).buffer(grown + 0.5).contains(region)
+
+
+def test_a_fitted_guess_in_swept_air_is_cut_back_to_the_returns():
+    """A needle seen from its west side: the returns lie on a line, and the
+    map's splinegon across the gap bulged 40 m west, into air the laser had
+    swept, towards the vehicle. Clipped against the splinegon's own hull it
+    stayed (seed 14 of the suite: the route beside the needle read as 9 m
+    inside it, and no escape was flown). Kept is what touches the returns."""
+    cfg = GuidanceConfig(turn_radius=40.0, margin=20.0, standoff=50.0, laser_range=2 * CAP)
+    g = Guidance(cfg, np.array([[0.0, 800.0]]))
+    y = np.linspace(-50.0, 50.0, 41)
+    face = np.column_stack([np.zeros_like(y), y])                      # the returns, x = 0
+    t = np.linspace(-math.pi / 2, math.pi / 2, 200)
+    bulge = np.column_stack([-40.0 * np.cos(t), 50.0 * np.sin(t)])     # the guess, west of the face
+    fitted = np.vstack([face[::-1], bulge[1:-1]])
+    free = Polygon([(-200.0, -150.0), (-1.0, -150.0), (-1.0, 150.0), (-200.0, 150.0)])   # swept, west
+    ob = MapObstacle(id=1, ring=fitted, closed=False, bound_m=50.0, coverage=0.3, fitted=True, seen=face)
+    o = Observation(t=0.0, pose=(-120.0, 0.0, math.pi / 2), velocity=(0.0, 18.0), obstacles=(ob,),
+                    autopilot_mode="AUTO", free=free, free_version=1)
+    (viewed,) = g.view(o).obstacles
+    region = Polygon(viewed.ring)
+    assert not region.contains(Point(-20.0, 0.0))                     # the guess in swept air is gone
+    assert region.buffer(1.0).contains(Point(0.0, 0.0))                 # the returns stay
+    # without the returns the splinegon's hull came back whole
+    (old,) = g.view(replace(o, obstacles=(replace(ob, seen=None),), free_version=2)).obstacles
+    assert Polygon(old.ring).contains(Point(-20.0, 0.0))

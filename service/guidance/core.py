@@ -243,7 +243,13 @@ class Guidance:
                 # a fitted splinegon bridges the gap with a curve densified at
                 # 0.5 m: no edge of it is the gap to draw a disc beyond
                 ring = grown_fitted_ring(o.ring, cap) if o.fitted else extrapolated_ring(o.ring, cap)
-                ring = clip_to_unswept(ring, o.ring, free)
+                # what is kept must touch the returns, not the fit's guess: a
+                # needle's splinegon, seen from one side, bulged 40 m into the
+                # swept air towards the vehicle, and clipped against its own
+                # hull it stayed (seed 14: the route beside it read as 9 m
+                # inside, and no escape was flown)
+                seen = o.ring if o.seen is None or len(o.seen) < 1 else o.seen
+                ring = clip_to_unswept(ring, seen, free)
             cache[key] = ring
             out.append(replace(o, ring=ring))
         self._unseen = cache

@@ -39,6 +39,10 @@ class MapObstacle:
     bound_m: float
     coverage: float = 0.0
     fitted: bool = False
+    #: an open one's returns as the map holds them (its bin means, (K, 2) ENU
+    #: m): a fitted ring's guess across the gap is no return, and the swept
+    #: free region may cut it away; None: ``ring`` is what was touched
+    seen: np.ndarray | None = None
     #: a foreign obstacle its vehicle is circumnavigating now: that vehicle's
     #: name ("" for none, and for every own obstacle)
     claimed_by: str = ""
