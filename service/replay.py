@@ -457,8 +457,8 @@ def _print_summary(report: dict, out_dir, file=None) -> None:
 def main(args) -> int:
     """Entry point for ``splinegon replay`` (args: tlog, out, origin)."""
     origin = parse_origin(getattr(args, "origin", None))
-    progress = None
     bar = None
+    progress = None
     if sys.stderr.isatty():
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TaskProgressColumn, TimeRemainingColumn
@@ -468,9 +468,10 @@ def main(args) -> int:
                        console=Console(stderr=True, force_terminal=True), transient=True)
         task = bar.add_task("replay", total=None)
 
-        def progress(done, total):
+        def _advance(done, total):
             bar.update(task, completed=done, total=total)
 
+        progress = _advance
         bar.start()
     try:
         report = replay(args.tlog, args.out, origin, progress=progress)

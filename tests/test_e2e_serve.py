@@ -140,7 +140,7 @@ def test_serve_against_sitl_cut_kill_restart(tmp_path):
             return seen
 
         # 1. an obstacle closed and fenced: the second endpoint shows mission and fence
-        st = _wait(lambda: (s := _state(state)) and s["counts"].get("fence_polygons", 0) >= 1 and s,
+        _wait(lambda: (s := _state(state)) and s["counts"].get("fence_polygons", 0) >= 1 and s,
                    FLIGHT_WALL_S, "a closed obstacle with its fence")
         items, fence = asyncio.run(_mavsdk_view(p2))
         assert len(items) >= 2 and items[0].seq == 0

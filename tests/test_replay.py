@@ -21,7 +21,7 @@ import shapely
 from shapely.geometry import LinearRing
 
 from loggen import cached, mapping_flight, three_shapes, turns_flight
-from mapping import Splinegon, read_map_json
+from mapping import read_map_json
 from service.cli import main as cli_main
 
 #: the mapping issue's figures, here with EKF poses

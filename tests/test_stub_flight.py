@@ -126,7 +126,7 @@ def test_auto_flies_items_in_order_on_track_within_turn_limits():
         assert np.abs(xt[settled]).max() <= XTRACK_TOL, f"leg {i + 1}->{i + 2}"
     # no wind in this world: the ground track radius is the air radius V^2 / (g tan bank)
     assert np.abs(truth[:, 4]).max() <= v.max_bank + 1e-9
-    xy, t = truth[:, 1:3], truth[:, 0]
+    xy = truth[:, 1:3]
     dpsi = np.diff(np.unwrap(truth[:, 3]))
     ds = np.hypot(*np.diff(xy, axis=0).T)
     turning = np.abs(dpsi) > 1e-4

@@ -11,7 +11,6 @@ from __future__ import annotations
 import socket
 import time
 
-import pytest
 from pymavlink import mavutil
 
 from stub_helpers import mavproxy, mavsdk_gcs, mission_items, running, same_items, world
