@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from sitl_stub import telemetry
 from sitl_stub.mission_protocol import GLOBAL_FRAMES, Item
 from sitl_stub.modes import ORBIT_MODES, PlaneMode, plane_mode
-from sitl_stub.vehicle import l1_line, orbit, wrap_pi
+from sitl_stub.vehicle import l1_line, l1_loiter, wrap_pi
 
 __all__ = ["Navigator", "NavTarget", "LOITER_CAPTURE_M"]
 
@@ -61,6 +61,7 @@ class NavTarget:
         self.swept = 0.0              # rad flown round the circle since capture
         self.last_angle = None
         self.t_captured = None        # sim s
+        self.last_nu = None           # the loiter capture's angle a step before (rad)
 
 
 class Navigator:
@@ -360,7 +361,9 @@ class Navigator:
                     self._reached(seq)
                     self._start_item(seq + 1, from_here=False)
             return self.vehicle.bank_for(a_lat)
-        a_lat, e = orbit(pos, vel, nav.point, nav.radius, nav.clockwise)
+        a_lat, e, nav.last_nu = l1_loiter(pos, vel, s.psi, nav.point, nav.radius, nav.clockwise,
+                                          float(self.params["NAVL1_PERIOD"][0]),
+                                          float(self.params["NAVL1_DAMPING"][0]), nav.last_nu)
         if flying_mission and self._orbit_done(nav, e, pos):
             seq = nav.seq
             self._reached(seq)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from sitl_stub.world import GRAVITY, VehicleParams
 
-__all__ = ["VehicleState", "FixedWing", "l1_line", "orbit", "wrap_pi"]
+__all__ = ["VehicleState", "FixedWing", "l1_line", "l1_loiter", "wrap_pi"]
 
 #: bank response time constant (s) before the roll-rate limit
 BANK_TAU = 0.25
@@ -29,9 +29,9 @@ L1_PERIOD = 15.0
 L1_DAMPING = 0.75
 #: ArduPlane limits the L1 intercept angle to 45 degrees
 L1_MAX_NU1 = math.radians(45.0)
-#: orbit vector field: approach angle gain (per radius) and course gain (1/s)
-ORBIT_K = 2.0
-ORBIT_COURSE_GAIN = 0.6
+#: ArduPlane's loiter keeps turning the way it turned while its capture angle
+#: Nu stays beyond this (AP_L1_Control::_prevent_indecision), rad
+L1_INDECISION_NU = 0.9 * math.pi
 
 
 def wrap_pi(a: float) -> float:
@@ -139,30 +139,48 @@ def l1_line(pos, vel, a, b, period: float = L1_PERIOD, damping: float = L1_DAMPI
     return k * vg * vg / l1 * math.sin(nu), xt
 
 
-def orbit(pos, vel, center, radius: float, clockwise: bool) -> tuple[float, float]:
-    """Lateral acceleration (m/s^2, + right) to fly a circle; returns ``(lat_accel, radial_error)``.
+def l1_loiter(pos, vel, heading: float, center, radius: float, clockwise: bool, period: float = L1_PERIOD,
+              damping: float = L1_DAMPING, last_nu: float | None = None) -> tuple[float, float, float]:
+    """Lateral acceleration (m/s^2, + right) to capture and fly a loiter
+    circle, ArduPlane's AP_L1_Control::update_loiter: outside the circle the
+    L1 capture toward the centre until the circle's own demand (a PD on the
+    radial error plus the centripetal term) turns harder in the loiter's
+    sense, then that demand. Heading away from the centre, the capture turns
+    the shorter way round to it, whichever sense the circle is flown in, and
+    keeps turning that way (``last_nu``, its Nu a step before).
 
-    Vector field (Nelson et al. 2007): desired course
-    ``gamma + lam (pi/2 + atan(K (d - R) / R))``, lam = +1 counter-clockwise,
-    plus the centripetal feed-forward Vg^2/R near the circle.
+    Returns ``(lat_accel, radial_error m, nu)``. ENU m, m/s; ``heading`` rad.
     """
     rx, ry = pos[0] - center[0], pos[1] - center[1]
     d = math.hypot(rx, ry)
     vx, vy = vel
     vg = max(math.hypot(vx, vy), 1.0)
-    lam = -1.0 if clockwise else 1.0
-    gamma = math.atan2(ry, rx)
-    e = d - radius
-    chi_d = gamma + lam * (math.pi / 2 + math.atan(ORBIT_K * e / radius))
-    chi = math.atan2(vy, vx)
-    err = wrap_pi(chi_d - chi)                  # + : must turn left
-    a_right = -ORBIT_COURSE_GAIN * vg * err
-    blend = max(0.0, 1.0 - abs(e) / radius)
-    # tangential ground speed in the orbit direction
-    if d > 1e-6:
-        tx, ty = (-ry / d, rx / d) if lam > 0 else (ry / d, -rx / d)
-        vt = max(vx * tx + vy * ty, 0.0)
+    if d > 0.1:
+        ux, uy = rx / d, ry / d
     else:
-        vt = 0.0
-    a_right += -lam * blend * vt * vt / max(d, radius * 0.5)
-    return a_right, e
+        ux, uy = vx / vg, vy / vg
+    l1 = damping * period * vg / math.pi
+    k_l1 = 4.0 * damping * damping
+    omega = 2.0 * math.pi / period
+    kx, kv = omega * omega, 2.0 * damping * omega
+    # ArduPilot works in north-east: its cross product and its turns (+ right)
+    # are the ENU ones negated; its loiter_direction is +1 clockwise
+    xtrack_cap = -(ux * vy - uy * vx)           # across the radial line
+    ltrack_cap = -(vx * ux + vy * uy)           # + toward the centre
+    nu = math.atan2(xtrack_cap, ltrack_cap)
+    bearing_off = abs(wrap_pi(math.atan2(-ry, -rx) - heading))
+    if (last_nu is not None and abs(nu) > L1_INDECISION_NU and abs(last_nu) > L1_INDECISION_NU
+            and bearing_off > math.radians(120.0) and nu * last_nu < 0.0):
+        nu = last_nu
+    nu_lim = max(-math.pi / 2, min(math.pi / 2, nu))
+    acc_cap = k_l1 * vg * vg / l1 * math.sin(nu_lim)
+    direction = 1.0 if clockwise else -1.0
+    err = d - radius
+    pd = err * kx + (-ltrack_cap) * kv
+    tangent = xtrack_cap * direction
+    if ltrack_cap < 0.0 and tangent < 0.0:
+        pd = max(pd, 0.0)
+    ctr = tangent * tangent / max(0.5 * radius, radius + err)
+    acc_circ = direction * (pd + ctr)
+    acc = acc_cap if (err > 0.0 and direction * acc_cap < direction * acc_circ) else acc_circ
+    return acc, err, nu
