@@ -91,3 +91,23 @@ def test_a_fitted_guess_in_swept_air_is_cut_back_to_the_returns():
     # without the returns the splinegon's hull came back whole
     (old,) = g.view(replace(o, obstacles=(replace(ob, seen=None),), free_version=2)).obstacles
     assert Polygon(old.ring).contains(Point(-20.0, 0.0))
+
+
+def test_a_stand_in_round_the_vehicle_is_cut_back_short_of_the_returns():
+    """The vehicle flies where it is: an open obstacle's stand-in that holds
+    it is wrong there (seen at a first sighting: every escape and the flown
+    path read 137 m inside, and nothing was flown for 2 s). A disc about the
+    vehicle, reaching to FREE_ERODE_M short of the nearest return, is cut."""
+    from service.guidance.unseen import FREE_ERODE_M, off_the_vehicle
+
+    face = np.column_stack([np.linspace(-30.0, 30.0, 13), np.full(13, 100.0)])   # returns 100 m north
+    huge = np.asarray(Point(0.0, 150.0).buffer(200.0).exterior.coords)[:-1]    # a stand-in round (0, 0)
+    ring = off_the_vehicle(huge, face, (0.0, 0.0))
+    region = Polygon(ring)
+    assert not region.contains(Point(0.0, 0.0))
+    assert not region.contains(Point(0.0, 100.0 - FREE_ERODE_M - 2.0))
+    assert region.buffer(0.6).contains(Point(0.0, 100.0))                      # the returns stay
+    assert region.contains(Point(0.0, 250.0))                                  # the far side stays
+    # a stand-in that leaves the vehicle out is not touched
+    small = np.asarray(Point(0.0, 150.0).buffer(60.0).exterior.coords)[:-1]
+    assert np.array_equal(off_the_vehicle(small, face, (0.0, 0.0)), small)

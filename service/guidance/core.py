@@ -37,10 +37,11 @@ from service.planning.avoid import NoSafePath
 from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
 from .solve import escape_loiters, plan_hold
 from .track import TrackModel, flown_path
-from .types import (JOINT_MAX, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MissionPlan,
-                    Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
+from .types import (JOINT_MAX, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MapObstacle,
+                    MissionPlan, Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
                     RouteMode, UploadAction, replace)
-from .unseen import FREE_ERODE_M, clip_to_unswept, extrapolated_ring, glimpsed_ring, grown_fitted_ring
+from .unseen import (FREE_ERODE_M, clip_to_unswept, extrapolated_ring, glimpsed_ring, grown_fitted_ring,
+                     off_the_vehicle)
 
 __all__ = ["Guidance", "AUTO_MODES"]
 
@@ -233,7 +234,8 @@ class Guidance:
             if len(o.ring) < 3:
                 # a glimpse (one or two rays on a narrow end): where it lies
                 # beyond them is told only by where the vehicle looks from
-                out.append(replace(o, ring=clip_to_unswept(glimpsed_ring(o.ring, obs.pose[:2], cap), o.ring, free)))
+                ring = clip_to_unswept(glimpsed_ring(o.ring, obs.pose[:2], cap), o.ring, free)
+                out.append(replace(o, ring=off_the_vehicle(ring, o.ring, obs.pose[:2])))
                 glimpses.add(o.id)
                 continue
             key = (o.id, o.fitted, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1),
@@ -248,12 +250,17 @@ class Guidance:
                 # swept air towards the vehicle, and clipped against its own
                 # hull it stayed (seed 14: the route beside it read as 9 m
                 # inside, and no escape was flown)
-                seen = o.ring if o.seen is None or len(o.seen) < 1 else o.seen
-                ring = clip_to_unswept(ring, seen, free)
+                ring = clip_to_unswept(ring, self._seen(o), free)
             cache[key] = ring
-            out.append(replace(o, ring=ring))
+            out.append(replace(o, ring=off_the_vehicle(ring, self._seen(o), obs.pose[:2])))
         self._unseen = cache
         return replace(obs, obstacles=tuple(out))
+
+    @staticmethod
+    def _seen(o: MapObstacle) -> np.ndarray:
+        """What the laser touched of an open obstacle: its returns when the map
+        gives them, else its ring."""
+        return o.ring if o.seen is None or len(o.seen) < 1 else o.seen
 
     def tick(self, obs: Observation, ready: bool = True) -> list:
         """One step at sim time ``obs.t``. ``ready``: the shell lets guidance

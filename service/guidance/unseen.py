@@ -15,7 +15,8 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPoint, Point
 
-__all__ = ["extrapolated_ring", "glimpsed_ring", "grown_fitted_ring", "clip_to_unswept", "FREE_ERODE_M"]
+__all__ = ["extrapolated_ring", "glimpsed_ring", "grown_fitted_ring", "clip_to_unswept", "off_the_vehicle",
+           "FREE_ERODE_M"]
 
 #: trust a circle fitted to the seen arc (it underestimates long shapes seen
 #: end-on: an 80 x 40 m ellipse's tip fits a 25 m circle)
@@ -148,6 +149,35 @@ def clip_to_unswept(ring, seen, free) -> np.ndarray:
     if not parts:
         return pts
     seen_mp = MultiPoint(np.asarray(seen, float).reshape(-1, 2))
+    keep = [g for g in parts if g.distance(seen_mp) <= TOUCH_M] or parts
+    geom = shapely.unary_union(keep + [seen_mp.convex_hull.buffer(0.5)])
+    if geom.geom_type != "Polygon":
+        geom = geom.convex_hull
+    return np.asarray(geom.exterior.coords)[:-1]
+
+
+def off_the_vehicle(ring, seen, vehicle_xy) -> np.ndarray:
+    """(K, 2) ``ring`` (a stand-in for an open boundary, ENU m) less a disc
+    about ``vehicle_xy`` reaching to FREE_ERODE_M short of the nearest return
+    in ``seen`` (N, 2), when the stand-in holds the vehicle: the vehicle flies
+    where it is, so a stand-in round it is wrong there (seen at a first
+    sighting: every escape and the flown path read 137 m inside, and nothing
+    was flown for 2 s). Only what stays joined to the returns is kept, as in
+    :func:`clip_to_unswept`. ``ring`` unchanged when it does not hold the vehicle."""
+    pts = np.asarray(ring, float).reshape(-1, 2)
+    if len(pts) < 3:
+        return pts
+    p = Point(float(vehicle_xy[0]), float(vehicle_xy[1]))
+    poly = shapely.make_valid(shapely.polygons(pts))
+    if not poly.contains(p):
+        return pts
+    seen_pts = np.asarray(seen, float).reshape(-1, 2)
+    near = float(np.min(np.hypot(*(seen_pts - np.asarray(vehicle_xy, float)[:2]).T))) if len(seen_pts) else 0.0
+    rest = poly.difference(p.buffer(max(1.0, near - FREE_ERODE_M), quad_segs=16))
+    parts = [g for g in getattr(rest, "geoms", [rest]) if g.geom_type == "Polygon" and not g.is_empty]
+    if not parts:
+        return pts
+    seen_mp = MultiPoint(seen_pts)
     keep = [g for g in parts if g.distance(seen_mp) <= TOUCH_M] or parts
     geom = shapely.unary_union(keep + [seen_mp.convex_hull.buffer(0.5)])
     if geom.geom_type != "Polygon":
