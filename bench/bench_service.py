@@ -102,7 +102,7 @@ def run(quick: bool = False) -> list[dict]:
 
     world = SMALL if quick else None
     wname = SMALL.stem if quick else "default"
-    for speedup, label in ((None, f"default speedup {DEFAULT_SPEEDUP:g}x (e2e tests)"), (20.0, "20x"),
+    for speedup, label in ((None, f"default speedup {DEFAULT_SPEEDUP:g}x"), (20.0, "20x"),
                            (25.0, "25x")):
         with tempfile.TemporaryDirectory() as out:
             s, wall = _demo(world, speedup, out)

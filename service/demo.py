@@ -42,9 +42,13 @@ log = logging.getLogger(__name__)
 #: that), 60-170 m flown before a new obstacle's evasion landed, about what
 #: the laser's reach leaves. Measured on seeds 0-11 of the world suite
 #: (tests/worldgen.py, the same code): the true track kept the margin on
-#: 5/12 worlds at 20x (three runs: 5, 5, 5) and 8-9/12 at 10x (two runs), so
-#: the demo runs at 10x; ``--speedup 20`` still works.
-DEFAULT_SPEEDUP = 10.0
+#: 5/12 worlds at 20x (three runs: 5, 5, 5) and 8-9/12 at 10x (two runs).
+#: On a slower day of the same machine (24 Dec 2026: mission transfers 0.35-0.5
+#: sim s p50 at 10x, up to 4.9 s) the suite kept the margin on 37/40 and
+#: 34/40 worlds at 10x; the eight worlds that had failed at 10x kept it on
+#: 7/8 at 5x (the eighth, a single obstacle outgrowing its unseen-side guess,
+#: failed at both). So the demo runs at 5x; ``--speedup 10`` still works.
+DEFAULT_SPEEDUP = 5.0
 #: a route waypoint counts as reached when the true track passes this close, m
 #: (the stub's default WP_RADIUS is 30 m; the service's reach radius is 40 m)
 WAYPOINT_REACHED_M = 40.0

@@ -54,6 +54,9 @@ SUMMARY_EXIT_S = 15.0
 #: obstacle left open), its plans up to 66 sim s late; at 4x (this share)
 #: beside two busy processes 6 of 6 passed
 FLEET_SPEED_SHARE = 1.2
+#: ... of this speedup (the one-vehicle demo's before it went down to 5x),
+#: and never above the one-vehicle demo's
+FLEET_BASE_SPEEDUP = 10.0
 #: the flags a vehicle's process takes from the parent's
 CHILD_FLAGS = ("world", "speedup", "margin", "standoff", "max_sim_time", "no_live", "tlog", "signing_key",
                "stub_thread", "link_cut", "vehicle")
@@ -142,10 +145,11 @@ def _child_args(args) -> dict:
 
 
 def fleet_speedup(speedup: float, n: int) -> float:
-    """The default speedup (sim s per wall s) of a fleet of ``n``: ``speedup``
-    times min(1, FLEET_SPEED_SHARE / n) (the service's reaction in sim s
+    """The default speedup (sim s per wall s) of a fleet of ``n``:
+    FLEET_BASE_SPEEDUP times min(1, FLEET_SPEED_SHARE / n), at most
+    ``speedup`` (the one-vehicle demo's; the service's reaction in sim s
     grows with the speedup and with the load, and the load with ``n``)."""
-    return float(speedup) * min(1.0, FLEET_SPEED_SHARE / max(int(n), 1))
+    return min(float(speedup), FLEET_BASE_SPEEDUP * min(1.0, FLEET_SPEED_SHARE / max(int(n), 1)))
 
 
 async def run_fleet(args, world) -> dict:

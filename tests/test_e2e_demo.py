@@ -25,8 +25,9 @@ pytestmark = pytest.mark.e2e
 
 HERE = Path(__file__).parent
 SMALL_WORLDS = [HERE / "e2e_worlds" / "small_circle_bean.toml", HERE / "e2e_worlds" / "small_ellipse_square.toml"]
-#: the speedup the e2e checks are run at: the demo's default (10x), so that a
-#: CI machine busy with other work still keeps the service's sim-time latency low
+#: the speedup the e2e checks are run at: twice the demo's default (5x), its
+#: default until 24 Dec 2026, where these small worlds have kept the margin;
+#: the world suite (tests/test_world_suite.py) flies at the default
 E2E_SPEEDUP = 10.0
 #: wall s for one demo run
 DEMO_WALL_S = 240.0

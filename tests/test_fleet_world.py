@@ -302,6 +302,8 @@ def test_a_fleet_shares_the_default_speedup():
 
     assert fleet_speedup(10.0, 1) == 10.0 and fleet_speedup(10.0, 2) == pytest.approx(6.0)
     assert fleet_speedup(10.0, 3) == pytest.approx(4.0) and fleet_speedup(10.0, 5) == pytest.approx(2.4)
+    # never faster than one vehicle alone: the demo's 5x
+    assert fleet_speedup(5.0, 1) == 5.0 and fleet_speedup(5.0, 2) == 5.0 and fleet_speedup(5.0, 3) == pytest.approx(4.0)
 
 
 class _Sample:
