@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from service.errors import CliError
+from service.guidance.types import PLANNING_TURN_FACTOR
 from service.planner_worker import env_nice
 
 __all__ = ["main", "extend_parser", "run_demo", "score", "fly", "write_outputs", "connect_endpoint", "load_demo_world",
@@ -61,7 +62,7 @@ VERTEX_RANGE = (16, 20)
 ERROR_SAMPLE_M = 0.5
 #: turn radius the service plans with, as a multiple of the vehicle's minimum
 #: (wind makes the ground-track radius larger than the air-relative one)
-TURN_RADIUS_FACTOR = 1.3
+TURN_RADIUS_FACTOR = PLANNING_TURN_FACTOR
 
 
 def extend_parser(p) -> None:

@@ -594,11 +594,11 @@ def test_an_evasion_that_keeps_the_margin_is_not_evaded_again():
     new one that only just keeps it is replaced as soon as it lands."""
     g = Guidance(CFG, ROUTE)
     fly(g, obs(0.0), g.tick(obs(0.0)))
-    # an obstacle 25 m beside a loiter circle (the predicted track swings out a few m
-    # on entering it): inside margin + pad, outside the margin
+    # an obstacle 18 m beside a loiter circle (the predicted track, a little
+    # inside the circle, passes 21 m from it): inside margin + pad, outside the margin
     lo = Loiter((34.0, 220.0), 34.0, True)          # tangent to the heading at (0, 220), turning right
     g.flown = MissionPlan(points=np.array([[0.0, 220.0]]), loiter=lo, kind="hold", reason="evade")
-    ob = obst(1, circle(34.0 + 34.0 + 25.0 + 30.0, 220.0, 30.0), closed=True, bound=0.0)
+    ob = obst(1, circle(34.0 + 34.0 + 18.0 + 30.0, 220.0, 30.0), closed=True, bound=0.0)
     o = obs(10.0, pose=(0.0, 200.0, math.pi / 2), obstacles=[ob])
     assert "evade" not in kinds(g.tick(o))
     # the same circle flown as a route would be evaded

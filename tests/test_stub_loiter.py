@@ -60,18 +60,43 @@ def test_the_circle_is_captured_in_its_sense_and_held(start, heading, clockwise)
 
 def test_the_track_model_predicts_the_stubs_loiter_entry():
     """The service's prediction (service.guidance.track, as guidance builds
-    it: a turn radius 1.3x the vehicle's least, an evasion circle 0.85x that)
-    of the same entry from the far side stays within 20 m of what the stub
-    flies over 25 s (the stub's old vector field: 80.7 m counter-clockwise,
-    12.3 m clockwise; this law 16.3 and 9.0 m: the rest is the roll-in the
-    model leaves out)."""
+    it: banked to the vehicle's tightest turn, its roll lagging) of an entry
+    from the far side onto an evasion circle (0.85x the 1.3x planning
+    radius) stays within a few metres of what the stub flies over 25 s. The
+    stub's old vector field: 80.7 m off counter-clockwise; the model banked
+    only to the planning radius, without the roll: 16.3 m."""
     p = VehicleParams(start=(2.7, 57.4), heading=1.21, airspeed=21.5, max_bank=math.radians(50.0))
-    turn = 1.3 * p.min_turn_radius
-    r = 0.85 * turn
+    r = 0.85 * 1.3 * p.min_turn_radius
     for cw in (False, True):
         tr = fly(p, (0.0, 0.0), r, cw, 25.0)
-        pred = predict_loiter((2.7, 57.4, 1.21), 21.5, Loiter((0.0, 0.0), r, cw), TrackModel(turn_radius=turn),
-                              21.5 * 25.0)
+        pred = predict_loiter((2.7, 57.4, 1.21), 21.5, Loiter((0.0, 0.0), r, cw),
+                              TrackModel(turn_radius=p.min_turn_radius), 21.5 * 25.0)
         line = LineString(pred)
         dev = max(line.distance(Point(x, y)) for _t, x, y in tr[::25])
-        assert dev < 20.0, (cw, dev)
+        assert dev < 6.0, (cw, dev)
+
+
+def test_the_track_model_predicts_the_stubs_waypoint_intercepts():
+    """The same for the L1 line law: from 60 random headings and lines, the
+    stub's track over 12 s within 4 m of the prediction on 9 in 10 (banked
+    only to the 1.3x planning radius, without the roll: 35 m)."""
+    from service.guidance.track import predict
+    from sitl_stub.vehicle import l1_line
+
+    rng = np.random.default_rng(2)
+    devs = []
+    for _k in range(60):
+        va, bank, hd = rng.uniform(17, 23), math.radians(rng.uniform(40, 52)), rng.uniform(-math.pi, math.pi)
+        p = VehicleParams(start=(0.0, 0.0), heading=hd, airspeed=va, max_bank=bank)
+        a, b = (0.0, 0.0), (rng.uniform(150, 400), rng.uniform(-200, 200))
+        v = FixedWing(p, (0.0, 0.0))
+        tr = []
+        for _i in range(int(12.0 / DT)):
+            acc, _xt = l1_line((v.s.x, v.s.y), v.velocity, a, b)
+            v.step(DT, v.bank_for(acc))
+            tr.append((v.s.x, v.s.y))
+        model = TrackModel(turn_radius=p.min_turn_radius, horizon_min_m=va * 12.0, horizon_radii=0.1, acceptance=1.0)
+        pred, _j = predict((0.0, 0.0, hd), va, np.array([b]), model, prev=a)
+        line = LineString(pred)
+        devs.append(max(line.distance(Point(x, y)) for x, y in tr[::10]))
+    assert np.percentile(devs, 90) < 4.0, np.percentile(devs, 90)

@@ -37,7 +37,7 @@ from service.planning.avoid import NoSafePath
 from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
 from .solve import escape_loiters, plan_hold
 from .track import TrackModel, flown_path
-from .types import (JOINT_MAX, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MapObstacle,
+from .types import (JOINT_MAX, PLANNING_TURN_FACTOR, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MapObstacle,
                     MissionPlan, Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
                     RouteMode, UploadAction, replace)
 from .unseen import (FREE_ERODE_M, clip_to_unswept, extrapolated_ring, glimpsed_ring, grown_fitted_ring,
@@ -111,7 +111,8 @@ class Guidance:
 
     def __init__(self, cfg: GuidanceConfig, route, home=(0.0, 0.0)):
         self.cfg = cfg
-        self.track_model = TrackModel(turn_radius=cfg.turn_radius, period=cfg.l1_period, damping=cfg.l1_damping,
+        bank_turn = cfg.vehicle_turn_radius or cfg.turn_radius / PLANNING_TURN_FACTOR
+        self.track_model = TrackModel(turn_radius=bank_turn, period=cfg.l1_period, damping=cfg.l1_damping,
                                       acceptance=cfg.acceptance)
         self.route = np.asarray(route, float).reshape(-1, 2)
         self.targets = self.route.copy()

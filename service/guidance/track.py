@@ -31,6 +31,9 @@ import numpy as np
 
 from .types import MissionPlan
 
+#: standard gravity, m/s^2
+GRAVITY_M_S2 = 9.80665
+
 __all__ = ["TrackModel", "predict", "predict_loiter", "flown_path", "air_heading"]
 
 
@@ -55,6 +58,13 @@ class TrackModel:
     #: speed given to :func:`predict` is the airspeed, in still air)
     wind: tuple = (0.0, 0.0)
     airspeed: float = 0.0
+    #: the bank follows its command with this time constant (s) at no more
+    #: than this rate (rad/s), from wings level: a turn begins about a second
+    #: after it is asked for (the stub's roll, like ArduPlane's roll loop;
+    #: instantaneous, a loiter entered from the far side was predicted 20-90 m
+    #: tighter than the stub flew it)
+    roll_tau: float = 0.25
+    roll_rate: float = math.radians(60.0)
 
     def air(self, speed: float) -> tuple[float, float, float]:
         """(airspeed m/s, wind x, wind y) for a vehicle at ground ``speed`` m/s."""
@@ -62,6 +72,27 @@ class TrackModel:
         if self.airspeed > 0.0:
             return max(float(self.airspeed), 5.0), wx, wy
         return max(float(speed), 8.0), 0.0, 0.0
+
+
+class _Roll:
+    """The bank (+ left, rad) lagging its command: a first-order lag of
+    ``tau`` s, rate-limited to ``rate`` rad/s, within the bank limit."""
+
+    __slots__ = ("phi", "tau", "rate", "limit")
+
+    def __init__(self, model: TrackModel, amax: float):
+        self.phi = 0.0
+        self.tau = max(float(model.roll_tau), 1e-3)
+        self.rate = float(model.roll_rate)
+        self.limit = math.atan2(amax, GRAVITY_M_S2)
+
+    def accel(self, acc_cmd: float, dt: float) -> float:
+        """The lateral acceleration (m/s^2, + left) flown over the next ``dt`` s."""
+        cmd = max(-self.limit, min(self.limit, math.atan2(acc_cmd, GRAVITY_M_S2)))
+        want = (cmd - self.phi) * (1.0 - math.exp(-dt / self.tau))
+        step = self.rate * dt
+        self.phi += max(-step, min(step, want))
+        return GRAVITY_M_S2 * math.tan(self.phi)
 
 
 def _ground(psi: float, va: float, wx: float, wy: float) -> tuple[float, float, float]:
@@ -96,6 +127,7 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
     flown = 0.0
     n = len(tg)
     accept = model.acceptance
+    roll = _Roll(model, amax)
     while j < n and flown < horizon:
         bx, by = tg[j]
         ux, uy = bx - ax, by - ay
@@ -119,8 +151,8 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
         nu = max(-math.pi / 2, min(math.pi / 2, nu1 + nu2))
         # lateral acceleration (+ left), bank-limited; it turns the heading
         # through the air, the ground velocity follows with the wind
-        acc = max(-amax, min(amax, -k_gain * vg * vg * math.sin(nu) / l1))
         dt = ds / vg
+        acc = roll.accel(max(-amax, min(amax, -k_gain * vg * vg * math.sin(nu) / l1)), dt)
         psi += acc / va * dt
         gx, gy, vg = _ground(psi, va, wx, wy)
         x += gx * dt
@@ -150,6 +182,7 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float)
     ds = model.step
     out = [(x, y)]
     flown = 0.0
+    roll = _Roll(model, amax)
     while flown < length:
         rx, ry = x - cx, y - cy
         dist = max(math.hypot(rx, ry), 1e-6)
@@ -167,8 +200,8 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float)
             pd = max(pd, 0.0)
         acc_circ = ccw * (pd + tangent * tangent / max(0.5 * R, R + err))
         acc = acc_cap if (err > 0.0 and ccw * acc_cap < ccw * acc_circ) else acc_circ
-        acc = max(-amax, min(amax, acc))
         dt = ds / v
+        acc = roll.accel(max(-amax, min(amax, acc)), dt)
         psi += acc / va * dt
         vx, vy, v = _ground(psi, va, wx, wy)
         x += vx * dt

@@ -97,6 +97,8 @@ class Observation:
 class GuidanceConfig:
     """Distances m, times sim s."""
 
+    #: the planning turn radius: the vehicle's tightest turn times
+    #: PLANNING_TURN_FACTOR (wind makes the ground track wider than the air's)
     turn_radius: float = 60.0
     margin: float = 20.0
     standoff: float = 50.0
@@ -106,6 +108,13 @@ class GuidanceConfig:
     #: what the autopilot's tracking of the sampled chords cuts off (m): planned
     #: paths keep margin + this + the bound; the gate checks margin + the bound
     tracking_allowance: float = 15.0
+    #: the vehicle's tightest air-relative turn (m), the bank limit the
+    #: track model flies to (it adds the wind itself); None: turn_radius /
+    #: PLANNING_TURN_FACTOR. At the planning radius the model turned wider
+    #: than the autopilot does (with the roll lag: 13 m p50 off the stub's
+    #: track over 12 s of a waypoint intercept, 5 m round a loiter; at this,
+    #: 2.7 m both: tests/test_stub_loiter.py)
+    vehicle_turn_radius: float | None = None
     #: the autopilot's waypoint tracking (ArduPlane NAVL1_PERIOD s,
     #: NAVL1_DAMPING; the waypoints' acceptance radius m), which the gate
     #: predicts (guidance.track)
@@ -148,6 +157,11 @@ class GuidanceConfig:
         laser range (the laser's error across the boundary grows with range)."""
         lo = self.margin + self.tracking_allowance
         return lo, max(lo, min(self.standoff, self.laser_fraction * self.laser_range))
+
+
+#: the planning turn radius over the vehicle's tightest turn (the demo's, and
+#: the track model's default back from a given planning radius)
+PLANNING_TURN_FACTOR = 1.3
 
 
 @dataclass(frozen=True)
