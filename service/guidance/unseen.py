@@ -144,7 +144,13 @@ def clip_to_unswept(ring, seen, free) -> np.ndarray:
     poly = shapely.make_valid(shapely.polygons(pts))
     if not poly.intersects(free):
         return pts
-    rest = poly.difference(free)
+    return _joined_to_returns(poly.difference(free), pts, seen)
+
+
+def _joined_to_returns(rest, pts: np.ndarray, seen) -> np.ndarray:
+    """(K, 2) ring of what of ``rest`` (a stand-in with a part cut away) stays
+    joined to ``seen`` (N, 2), the returns, with their hull: an obstacle is
+    one piece. ``pts`` (the uncut ring) when nothing is left."""
     parts = [g for g in getattr(rest, "geoms", [rest]) if g.geom_type == "Polygon" and not g.is_empty]
     if not parts:
         return pts
@@ -173,13 +179,4 @@ def off_the_vehicle(ring, seen, vehicle_xy) -> np.ndarray:
         return pts
     seen_pts = np.asarray(seen, float).reshape(-1, 2)
     near = float(np.min(np.hypot(*(seen_pts - np.asarray(vehicle_xy, float)[:2]).T))) if len(seen_pts) else 0.0
-    rest = poly.difference(p.buffer(max(1.0, near - FREE_ERODE_M), quad_segs=16))
-    parts = [g for g in getattr(rest, "geoms", [rest]) if g.geom_type == "Polygon" and not g.is_empty]
-    if not parts:
-        return pts
-    seen_mp = MultiPoint(seen_pts)
-    keep = [g for g in parts if g.distance(seen_mp) <= TOUCH_M] or parts
-    geom = shapely.unary_union(keep + [seen_mp.convex_hull.buffer(0.5)])
-    if geom.geom_type != "Polygon":
-        geom = geom.convex_hull
-    return np.asarray(geom.exterior.coords)[:-1]
+    return _joined_to_returns(poly.difference(p.buffer(max(1.0, near - FREE_ERODE_M), quad_segs=16)), pts, seen_pts)
