@@ -167,6 +167,7 @@ class ServiceConfig:
     link_timeout: float = 3.0          # wall s without HEARTBEAT -> link lost
     connect_timeout: float = 15.0      # wall s to find the autopilot at start
     turn_radius: float = 60.0          # m, planning radius (>= the vehicle's minimum)
+    vehicle_turn_radius: float | None = None   # m, the vehicle's tightest turn; None: turn_radius / 1.3
     margin: float = 20.0               # m, safety margin around every mapped obstacle
     standoff: float = 50.0             # m, orbit distance from the boundary
     laser_range: float = 120.0         # m
@@ -194,6 +195,9 @@ class ServiceConfig:
 SERVE_FLAGS = (
     ("--link-timeout", "link_timeout", "wall seconds without an autopilot HEARTBEAT before the link counts as lost"),
     ("--turn-radius", "turn_radius", "planning turn radius, m"),
+    ("--vehicle-turn-radius", "vehicle_turn_radius",
+     "the vehicle's tightest turn at its bank limit, m, which guidance predicts it flies "
+     "(default: the planning radius / 1.3)"),
     ("--margin", "margin", "safety margin around obstacles, m"),
     ("--standoff", "standoff", "orbit distance from a boundary, m"),
     ("--laser-range", "laser_range", "laser maximum range, m"),
@@ -433,7 +437,7 @@ class Service:
         c = self.cfg
         gcfg = GuidanceConfig(turn_radius=c.turn_radius, margin=c.margin, standoff=c.standoff,
                               laser_range=c.laser_range, reach_radius=c.reach_radius, sagitta=c.sagitta,
-                              acceptance=c.acceptance)
+                              acceptance=c.acceptance, vehicle_turn_radius=c.vehicle_turn_radius)
         self.guidance = Guidance(gcfg, self.route, home=(0.0, 0.0))
         s = self._saved
         if s:

@@ -251,6 +251,7 @@ def _service_config(world, args, port, router_ep, state_dir, speedup, vehicle=No
     return ServiceConfig(
         mavlink=f"tcp:127.0.0.1:{port}", zenoh_connect=[router_ep], vehicle=vehicle or args.vehicle,
         state_dir=str(state_dir), turn_radius=TURN_RADIUS_FACTOR * v.min_turn_radius,
+        vehicle_turn_radius=v.min_turn_radius,
         margin=args.margin, standoff=args.standoff, laser_range=world.sensors.laser.max_range,
         altitude=v.altitude, start=True, exit_when_done=True, max_sim_time=args.max_sim_time,
         # heartbeats come at 1 Hz sim: 3 sim seconds of silence, but never under

@@ -78,3 +78,22 @@ def test_fence_polygon_contains_the_inflated_obstacle(margin):
         # every point within the margin of the obstacle is inside the fence
         assert Polygon(fence).buffer(1e-6).contains(inflated)
         assert not Polygon(fence).contains(Point(0, 0).buffer(1000))
+
+
+def test_serve_flies_the_track_model_at_the_vehicles_own_turn_radius():
+    """``serve --vehicle-turn-radius``: the tightest turn guidance predicts the
+    autopilot flies (the bank limit), apart from the planning radius; by
+    default the planning radius over PLANNING_TURN_FACTOR."""
+    from service.app import Service, config_from_args
+    from service.cli import build_parser
+    from service.guidance.types import PLANNING_TURN_FACTOR
+
+    p = build_parser()
+    for extra, want in ((["--vehicle-turn-radius", "38"], 38.0), ([], 65.0 / PLANNING_TURN_FACTOR)):
+        cfg = config_from_args(p.parse_args(["serve", "--mavlink", "tcp:127.0.0.1:5760", "--turn-radius", "65",
+                                             *extra]))
+        svc = Service(cfg)
+        svc.route = np.array([[0.0, 500.0]])
+        svc._make_guidance()
+        assert svc.guidance.cfg.turn_radius == 65.0
+        assert svc.guidance.track_model.turn_radius == pytest.approx(want)
