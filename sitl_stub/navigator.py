@@ -34,6 +34,11 @@ M = mavlink
 
 #: an orbit counts as captured (turns and time start) within this of its circle (m)
 LOITER_CAPTURE_M = 10.0
+#: a mission loiter not yet captured is flown to as a waypoint (the line from
+#: the previous one to its centre) while more than this many radii from its
+#: centre: ArduPlane's Plane::update_loiter with crosstrack on (in AUTO; it
+#: does so in GUIDED too, where the stub's orbit has no previous waypoint)
+LOITER_LINE_RADII = 3.0
 #: the mission items the executor flies; any other is passed over
 NAV_COMMANDS = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_LOITER_TURNS,
                 M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LAND,
@@ -283,13 +288,13 @@ class Navigator:
             acc = it.param2 if it.param2 > 0 else float(self.params["WP_RADIUS"][0])
             self.nav = NavTarget("line", self.item_xy(it), a=prev, accept=acc, seq=seq)
         elif c == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            self.nav = NavTarget("orbit", self.home, radius=self._rtl_radius(), seq=seq, turns=-1)
+            self.nav = NavTarget("orbit", self.home, a=prev, radius=self._rtl_radius(), seq=seq, turns=-1)
         else:
             r = it.param3 if c != M.MAV_CMD_NAV_LOITER_TO_ALT else it.param2
             rad = max(abs(r) if r else self.loiter_radius(), self.vp.min_turn_radius)
             turns = it.param1 if c == M.MAV_CMD_NAV_LOITER_TURNS else 0.0
             tsec = it.param1 if c == M.MAV_CMD_NAV_LOITER_TIME else 0.0
-            self.nav = NavTarget("orbit", self.item_xy(it), radius=rad, clockwise=(r >= 0),
+            self.nav = NavTarget("orbit", self.item_xy(it), a=prev, radius=rad, clockwise=(r >= 0),
                                  turns=turns, time_s=tsec, seq=seq)
             if c in (M.MAV_CMD_NAV_LOITER_TURNS, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_TO_ALT):
                 self.nav.accept = -1.0   # finishes by turns/time/capture, see _orbit_done
@@ -360,6 +365,11 @@ class Navigator:
                     seq = nav.seq
                     self._reached(seq)
                     self._start_item(seq + 1, from_here=False)
+            return self.vehicle.bank_for(a_lat)
+        if (flying_mission and not nav.captured and nav.a is not None
+                and math.hypot(pos[0] - nav.point[0], pos[1] - nav.point[1]) > LOITER_LINE_RADII * nav.radius):
+            a_lat, _ = l1_line(pos, vel, nav.a, nav.point, float(self.params["NAVL1_PERIOD"][0]),
+                               float(self.params["NAVL1_DAMPING"][0]))
             return self.vehicle.bank_for(a_lat)
         a_lat, e, nav.last_nu = l1_loiter(pos, vel, s.psi, nav.point, nav.radius, nav.clockwise,
                                           float(self.params["NAVL1_PERIOD"][0]),

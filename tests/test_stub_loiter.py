@@ -100,3 +100,74 @@ def test_the_track_model_predicts_the_stubs_waypoint_intercepts():
         line = LineString(pred)
         devs.append(max(line.distance(Point(x, y)) for x, y in tr[::10]))
     assert np.percentile(devs, 90) < 4.0, np.percentile(devs, 90)
+
+
+
+def _far_loiter_flight(line_radii: float, seconds: float = 60.0):
+    """The stub's autopilot in AUTO, heading north-ish, sent to a loiter
+    1500 m off to its right: (N, 2) its track from the start (x, y, heading),
+    the loiter's centre and radius (ENU m)."""
+    import sitl_stub.navigator as nav_mod
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    from sitl_stub.autopilot import Autopilot
+    from sitl_stub.mission_protocol import Item
+    from sitl_stub.modes import PlaneMode
+    from stub_helpers import world
+
+    ap = Autopilot(world(), np.random.default_rng(0), lambda _m: None)
+    s = ap.vehicle.s
+    start = (s.x, s.y, s.psi)
+    centre = (s.x + 1500.0 * math.sin(s.psi), s.y - 1500.0 * math.cos(s.psi))
+    r = 1.2 * ap.w.vehicle.min_turn_radius
+
+    def item(seq, cmd, xy, p3=0.0):
+        lat, lon, _ = ap.to_geo(*xy)
+        return Item(seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd, 0, 1, 0.0, 0.0, p3, 0.0,
+                    int(round(lat * 1e7)), int(round(lon * 1e7)), 100.0)
+
+    ap.missions.mission.items = [item(0, M.MAV_CMD_NAV_WAYPOINT, (s.x, s.y)),
+                                 item(1, M.MAV_CMD_NAV_LOITER_UNLIM, centre, r)]
+    old, nav_mod.LOITER_LINE_RADII = nav_mod.LOITER_LINE_RADII, line_radii
+    try:
+        ap.navigator.set_mode(int(PlaneMode.AUTO))
+        ap.navigator.set_current(1)
+        out, t = [], 0.0
+        for _k in range(int(seconds / DT)):
+            t += DT
+            ap.step(t, DT)
+            out.append((ap.vehicle.s.x, ap.vehicle.s.y))
+    finally:
+        nav_mod.LOITER_LINE_RADII = old
+    return np.asarray(out), start, centre, r
+
+
+def test_a_far_loiter_is_flown_to_as_a_waypoint_until_three_radii_off_and_the_model_says_so():
+    """ArduPlane's Plane::update_loiter: a mission loiter never yet reached,
+    more than three radii from its centre, is flown to along the line from the
+    previous waypoint (here: where it was made current) to the centre, not by
+    the circle's capture, which heads for the centre from wherever the turn
+    ends. The stub does so, and the service's track model predicts it."""
+    from service.guidance.track import flown_path
+    from service.guidance.types import MissionPlan
+    from stub_helpers import world
+
+    def off_line(tr, start, centre, r):
+        line = LineString([start[:2], centre])
+        d = np.hypot(tr[:, 0] - centre[0], tr[:, 1] - centre[1])
+        leg = (np.arange(len(tr)) > int(30.0 / DT)) & (d > 3.5 * r)
+        assert leg.sum() > 100
+        return max(line.distance(Point(*p)) for p in tr[leg][::10])
+
+    tr, start, centre, r = _far_loiter_flight(3.0)
+    assert off_line(tr, start, centre, r) < 3.0
+    tr0, *_ = _far_loiter_flight(1e9)                     # the capture alone: off the line
+    assert off_line(tr0, start, centre, r) > 10.0
+    w = world()
+    vp = w.vehicle
+    mission = MissionPlan(kind="hold", points=np.zeros((0, 2)), loiter=Loiter(centre, r, True))
+    model = TrackModel(turn_radius=vp.min_turn_radius, wind=tuple(w.wind), airspeed=vp.airspeed)
+    pred = flown_path(start, vp.airspeed, mission, 0, model, length=(vp.airspeed + 3.0) * 60.0)
+    pl = LineString(pred)
+    dev = max(pl.distance(Point(*p)) for p in tr[::25])
+    assert dev < 6.0, dev

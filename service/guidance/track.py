@@ -33,6 +33,9 @@ from .types import MissionPlan
 
 #: standard gravity, m/s^2
 GRAVITY_M_S2 = 9.80665
+#: a loiter not yet circled is flown to as a waypoint while more than this
+#: many radii from its centre (ArduPlane's Plane::update_loiter)
+LOITER_LINE_RADII = 3.0
 
 __all__ = ["TrackModel", "predict", "predict_loiter", "flown_path", "air_heading"]
 
@@ -108,6 +111,29 @@ def air_heading(course: float, va: float, wx: float, wy: float) -> float:
     return course - math.asin(max(-1.0, min(1.0, cross / max(va, 1e-6))))
 
 
+def _line_accel(x: float, y: float, psi: float, a, b, va: float, wx: float, wy: float, lk: float,
+                k_gain: float) -> tuple[float, float]:
+    """The L1 law's lateral acceleration (m/s^2, + left, not yet bank-limited)
+    onto the line ``a`` -> ``b`` (ENU m) at (``x``, ``y``), air heading
+    ``psi``, and the ground speed (m/s); ``lk`` s the L1 distance per m/s of
+    ground speed, ``k_gain`` its gain."""
+    ux, uy = b[0] - a[0], b[1] - a[1]
+    ln = math.hypot(ux, uy)
+    if ln < 1e-6:
+        ux, uy = math.cos(psi), math.sin(psi)
+    else:
+        ux, uy = ux / ln, uy / ln
+    rx, ry = x - a[0], y - a[1]
+    xt = ux * ry - uy * rx                          # + left of the line
+    gx, gy, vg = _ground(psi, va, wx, wy)
+    hx, hy = gx / vg, gy / vg
+    l1 = max(lk * vg, 1.0)
+    nu2 = math.atan2(ux * hy - uy * hx, ux * hx + uy * hy)   # + course left of the line
+    nu1 = max(-math.pi / 4, min(math.pi / 4, math.asin(max(-1.0, min(1.0, xt / l1)))))
+    nu = max(-math.pi / 2, min(math.pi / 2, nu1 + nu2))
+    return -k_gain * vg * vg * math.sin(nu) / l1, vg
+
+
 def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[np.ndarray, int]:
     """The track (K, 2) from ``pose`` (x, y, heading) along ``targets`` (M, 2)
     at ``speed`` m/s, for the model's horizon; and how many targets it has
@@ -137,22 +163,11 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
             ax, ay = bx, by
             j += 1
             continue
-        if ln < 1e-6:
-            ux, uy = math.cos(psi), math.sin(psi)
-        else:
-            ux, uy = ux / ln, uy / ln
-        rx, ry = x - ax, y - ay
-        xt = ux * ry - uy * rx                          # + left of the line
-        gx, gy, vg = _ground(psi, va, wx, wy)
-        hx, hy = gx / vg, gy / vg
-        l1 = max(lk * vg, 1.0)
-        nu2 = math.atan2(ux * hy - uy * hx, ux * hx + uy * hy)   # + course left of the line
-        nu1 = max(-math.pi / 4, min(math.pi / 4, math.asin(max(-1.0, min(1.0, xt / l1)))))
-        nu = max(-math.pi / 2, min(math.pi / 2, nu1 + nu2))
+        acc_cmd, vg = _line_accel(x, y, psi, (ax, ay), (bx, by), va, wx, wy, lk, k_gain)
         # lateral acceleration (+ left), bank-limited; it turns the heading
         # through the air, the ground velocity follows with the wind
         dt = ds / vg
-        acc = roll.accel(max(-amax, min(amax, -k_gain * vg * vg * math.sin(nu) / l1)), dt)
+        acc = roll.accel(max(-amax, min(amax, acc_cmd)), dt)
         psi += acc / va * dt
         gx, gy, vg = _ground(psi, va, wx, wy)
         x += gx * dt
@@ -162,11 +177,14 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
     return np.asarray(out, float), j
 
 
-def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float) -> np.ndarray:
+def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float, prev=None) -> np.ndarray:
     """The track (K, 2) from ``pose`` (x, y, heading) onto and round
     ``loiter`` for ``length`` m: ArduPlane's L1 loiter law (AP_L1_Control
     update_loiter), capture toward the centre until the circle's own
     demand turns harder, then the circle with a PD on the radial error.
+    Until that first happens, more than LOITER_LINE_RADII radii from the
+    centre it is flown to as a waypoint, on the line from ``prev`` (ENU m;
+    the vehicle's position when None) to the centre (Plane::update_loiter).
     Bank-limited at the tighter of the model's turn and the loiter's radius:
     the service commands loiters the vehicle can fly."""
     cx, cy = float(loiter.center[0]), float(loiter.center[1])
@@ -183,9 +201,22 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float)
     out = [(x, y)]
     flown = 0.0
     roll = _Roll(model, amax)
+    line_from = (x, y) if prev is None else (float(prev[0]), float(prev[1]))
+    circling = False
     while flown < length:
         rx, ry = x - cx, y - cy
         dist = max(math.hypot(rx, ry), 1e-6)
+        if not circling and dist > LOITER_LINE_RADII * R:
+            acc_cmd, v = _line_accel(x, y, psi, line_from, (cx, cy), va, wx, wy, lk, k_gain)
+            dt = ds / v
+            acc = roll.accel(max(-amax, min(amax, acc_cmd)), dt)
+            psi += acc / va * dt
+            vx, vy, v = _ground(psi, va, wx, wy)
+            x += vx * dt
+            y += vy * dt
+            flown += ds
+            out.append((x, y))
+            continue
         ux, uy = rx / dist, ry / dist
         vx, vy, v = _ground(psi, va, wx, wy)
         l1 = max(lk * v, 1.0)
@@ -199,7 +230,9 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float)
         if ltrack_vel < 0.0 and tangent < 0.0:
             pd = max(pd, 0.0)
         acc_circ = ccw * (pd + tangent * tangent / max(0.5 * R, R + err))
-        acc = acc_cap if (err > 0.0 and ccw * acc_cap < ccw * acc_circ) else acc_circ
+        capturing = err > 0.0 and ccw * acc_cap < ccw * acc_circ
+        circling = circling or not capturing
+        acc = acc_cap if capturing else acc_circ
         dt = ds / v
         acc = roll.accel(max(-amax, min(amax, acc)), dt)
         psi += acc / va * dt
@@ -239,8 +272,11 @@ def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackM
             va, wx, wy = model.air(speed)
             psi = air_heading(math.atan2(d[1], d[0]), va, wx, wy)
         at = (float(head[-1][0]), float(head[-1][1]), psi)
+        prev = wps[-1]
+    else:
+        prev = None
     if length is None:
         length = max(model.horizon_min_m, model.horizon_radii * model.turn_radius) + 2 * math.pi * mission.loiter.radius
     else:
         length = max(0.0, float(length) - model.step * (len(head) - 1))
-    return np.vstack([head, predict_loiter(at, speed, mission.loiter, model, length)[1:]])
+    return np.vstack([head, predict_loiter(at, speed, mission.loiter, model, length, prev)[1:]])
