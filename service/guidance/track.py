@@ -111,20 +111,14 @@ def air_heading(course: float, va: float, wx: float, wy: float) -> float:
     return course - math.asin(max(-1.0, min(1.0, cross / max(va, 1e-6))))
 
 
-def _line_accel(x: float, y: float, psi: float, a, b, va: float, wx: float, wy: float, lk: float,
-                k_gain: float) -> tuple[float, float]:
+def _line_accel(x: float, y: float, psi: float, ax: float, ay: float, ux: float, uy: float, va: float, wx: float,
+                wy: float, lk: float, k_gain: float) -> tuple[float, float]:
     """The L1 law's lateral acceleration (m/s^2, + left, not yet bank-limited)
-    onto the line ``a`` -> ``b`` (ENU m) at (``x``, ``y``), air heading
-    ``psi``, and the ground speed (m/s); ``lk`` s the L1 distance per m/s of
-    ground speed, ``k_gain`` its gain."""
-    ux, uy = b[0] - a[0], b[1] - a[1]
-    ln = math.hypot(ux, uy)
-    if ln < 1e-6:
-        ux, uy = math.cos(psi), math.sin(psi)
-    else:
-        ux, uy = ux / ln, uy / ln
-    rx, ry = x - a[0], y - a[1]
-    xt = ux * ry - uy * rx                          # + left of the line
+    onto the line from (``ax``, ``ay``) along the unit vector (``ux``, ``uy``)
+    (ENU m) at (``x``, ``y``), air heading ``psi``, and the ground speed
+    (m/s); ``lk`` s the L1 distance per m/s of ground speed, ``k_gain`` its
+    gain."""
+    xt = ux * (y - ay) - uy * (x - ax)              # + left of the line
     gx, gy, vg = _ground(psi, va, wx, wy)
     hx, hy = gx / vg, gy / vg
     l1 = max(lk * vg, 1.0)
@@ -132,6 +126,13 @@ def _line_accel(x: float, y: float, psi: float, a, b, va: float, wx: float, wy: 
     nu1 = max(-math.pi / 4, min(math.pi / 4, math.asin(max(-1.0, min(1.0, xt / l1)))))
     nu = max(-math.pi / 2, min(math.pi / 2, nu1 + nu2))
     return -k_gain * vg * vg * math.sin(nu) / l1, vg
+
+
+def _unit(ax: float, ay: float, bx: float, by: float, psi: float) -> tuple[float, float]:
+    """The unit vector from a to b (the heading ``psi``'s when they coincide)."""
+    ux, uy = bx - ax, by - ay
+    ln = math.hypot(ux, uy)
+    return (math.cos(psi), math.sin(psi)) if ln < 1e-6 else (ux / ln, uy / ln)
 
 
 def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[np.ndarray, int]:
@@ -163,7 +164,8 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
             ax, ay = bx, by
             j += 1
             continue
-        acc_cmd, vg = _line_accel(x, y, psi, (ax, ay), (bx, by), va, wx, wy, lk, k_gain)
+        ux, uy = (math.cos(psi), math.sin(psi)) if ln < 1e-6 else (ux / ln, uy / ln)
+        acc_cmd, vg = _line_accel(x, y, psi, ax, ay, ux, uy, va, wx, wy, lk, k_gain)
         # lateral acceleration (+ left), bank-limited; it turns the heading
         # through the air, the ground velocity follows with the wind
         dt = ds / vg
@@ -201,13 +203,14 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float,
     out = [(x, y)]
     flown = 0.0
     roll = _Roll(model, amax)
-    line_from = (x, y) if prev is None else (float(prev[0]), float(prev[1]))
+    lx, ly = (x, y) if prev is None else (float(prev[0]), float(prev[1]))
+    lux, luy = _unit(lx, ly, cx, cy, psi)
     circling = False
     while flown < length:
         rx, ry = x - cx, y - cy
         dist = max(math.hypot(rx, ry), 1e-6)
         if not circling and dist > LOITER_LINE_RADII * R:
-            acc_cmd, v = _line_accel(x, y, psi, line_from, (cx, cy), va, wx, wy, lk, k_gain)
+            acc_cmd, v = _line_accel(x, y, psi, lx, ly, lux, luy, va, wx, wy, lk, k_gain)
             dt = ds / v
             acc = roll.accel(max(-amax, min(amax, acc_cmd)), dt)
             psi += acc / va * dt
