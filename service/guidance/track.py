@@ -210,32 +210,24 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float,
         rx, ry = x - cx, y - cy
         dist = max(math.hypot(rx, ry), 1e-6)
         if not circling and dist > LOITER_LINE_RADII * R:
-            acc_cmd, v = _line_accel(x, y, psi, lx, ly, lux, luy, va, wx, wy, lk, k_gain)
-            dt = ds / v
-            acc = roll.accel(max(-amax, min(amax, acc_cmd)), dt)
-            psi += acc / va * dt
+            acc, v = _line_accel(x, y, psi, lx, ly, lux, luy, va, wx, wy, lk, k_gain)
+        else:
+            ux, uy = rx / dist, ry / dist
             vx, vy, v = _ground(psi, va, wx, wy)
-            x += vx * dt
-            y += vy * dt
-            flown += ds
-            out.append((x, y))
-            continue
-        ux, uy = rx / dist, ry / dist
-        vx, vy, v = _ground(psi, va, wx, wy)
-        l1 = max(lk * v, 1.0)
-        xtrack_vel = ux * vy - uy * vx              # + moving CCW round the centre
-        ltrack_vel = -(vx * ux + vy * uy)           # + moving toward the centre
-        nu = max(-math.pi / 2, min(math.pi / 2, math.atan2(xtrack_vel, ltrack_vel)))
-        acc_cap = k_gain * v * v / l1 * math.sin(nu)     # + left
-        err = dist - R
-        pd = err * kx + (-ltrack_vel) * kv
-        tangent = xtrack_vel * ccw
-        if ltrack_vel < 0.0 and tangent < 0.0:
-            pd = max(pd, 0.0)
-        acc_circ = ccw * (pd + tangent * tangent / max(0.5 * R, R + err))
-        capturing = err > 0.0 and ccw * acc_cap < ccw * acc_circ
-        circling = circling or not capturing
-        acc = acc_cap if capturing else acc_circ
+            l1 = max(lk * v, 1.0)
+            xtrack_vel = ux * vy - uy * vx              # + moving CCW round the centre
+            ltrack_vel = -(vx * ux + vy * uy)           # + moving toward the centre
+            nu = max(-math.pi / 2, min(math.pi / 2, math.atan2(xtrack_vel, ltrack_vel)))
+            acc_cap = k_gain * v * v / l1 * math.sin(nu)     # + left
+            err = dist - R
+            pd = err * kx + (-ltrack_vel) * kv
+            tangent = xtrack_vel * ccw
+            if ltrack_vel < 0.0 and tangent < 0.0:
+                pd = max(pd, 0.0)
+            acc_circ = ccw * (pd + tangent * tangent / max(0.5 * R, R + err))
+            capturing = err > 0.0 and ccw * acc_cap < ccw * acc_circ
+            circling = circling or not capturing
+            acc = acc_cap if capturing else acc_circ
         dt = ds / v
         acc = roll.accel(max(-amax, min(amax, acc)), dt)
         psi += acc / va * dt
