@@ -248,6 +248,30 @@ def test_a_waypoint_inside_an_obstacle_is_moved_clear_or_dropped():
     assert "waypoint_dropped" in kinds(acts) and g2.wp_state[0] == "dropped"
 
 
+def test_a_waypoint_moved_off_what_an_open_boundary_might_hide_is_flown_as_given_once_clear():
+    """A waypoint moved off an open obstacle's stand-in (what its unseen side
+    might hide) is restored, and the route re-planned to it, once the laser
+    has seen that air: moved for good, it was passed 54 m off (seed 7 of the
+    suite, under a trial stand-in) though it stood clear of the true obstacle."""
+    route = np.array([[0.0, 400.0], [600.0, 800.0]])
+    g = Guidance(CFG, route)
+    g.orbit_done.add(1)                                 # not orbited: the route stays flown
+    big = obst(1, circle(60.0, 400.0, 50.0))            # the stand-in: 10 m from the waypoint
+    start = obs(0.0, pose=(0.0, -300.0, math.pi / 2), obstacles=[big])
+    seen = fly(g, start, g.tick(start))
+    assert "waypoint_moved" in kinds(seen) and g.wp_moved[0] is not None
+    # seen since: the obstacle is a 20 m disc 70 m off, clear of the margin
+    small = obst(1, circle(70.0, 400.0, 20.0))
+    later = obs(10.0, pose=(0.0, -120.0, math.pi / 2), obstacles=[small])
+    acts = g.tick(later)
+    (req,) = plans(acts)
+    assert req.kind == "route" and req.reason == "waypoint_clear"
+    seen = fly(g, later, acts)
+    assert "waypoint_restored" in kinds(seen)
+    assert g.wp_moved[0] is None and np.allclose(g.targets[0], route[0])
+    assert not g.waypoint_report()[0]["moved"]
+
+
 def _headings(g, at, centre):
     """(toward, aside): a heading at ``at`` for the next waypoint, and one square to it
     that points away from ``centre`` (rad ENU)."""

@@ -37,9 +37,9 @@ from service.planning.avoid import NoSafePath
 from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
 from .solve import escape_loiters, plan_hold
 from .track import TrackModel, flown_path
-from .types import (JOINT_MAX, PLANNING_TURN_FACTOR, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode, HomeMode, MapObstacle,
-                    MissionPlan, Observation, OrbitMode, PausedMode, PlanAction, PlanRequest, PlanResult, RejoinMode,
-                    RouteMode, UploadAction, replace)
+from .types import (JOINT_MAX, PLANNING_TURN_FACTOR, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode,
+                    HomeMode, MapObstacle, MissionPlan, Observation, OrbitMode, PausedMode, PlanAction, PlanRequest,
+                    PlanResult, RejoinMode, RouteMode, UploadAction, replace)
 from .unseen import (FREE_ERODE_M, clip_to_unswept, extrapolated_ring, glimpsed_ring, grown_fitted_ring,
                      off_the_vehicle)
 
@@ -239,6 +239,7 @@ class Guidance:
                 out.append(replace(o, ring=off_the_vehicle(ring, o.ring, obs.pose[:2])))
                 glimpses.add(o.id)
                 continue
+            seen = self._seen(o)
             key = (o.id, o.fitted, len(o.ring), round(float(o.ring[0, 0]), 1), round(float(o.ring[-1, 1]), 1),
                    self._free_version)
             ring = self._unseen.get(key)
@@ -251,9 +252,9 @@ class Guidance:
                 # swept air towards the vehicle, and clipped against its own
                 # hull it stayed (seed 14: the route beside it read as 9 m
                 # inside, and no escape was flown)
-                ring = clip_to_unswept(ring, self._seen(o), free)
+                ring = clip_to_unswept(ring, seen, free)
             cache[key] = ring
-            out.append(replace(o, ring=off_the_vehicle(ring, self._seen(o), obs.pose[:2])))
+            out.append(replace(o, ring=off_the_vehicle(ring, seen, obs.pose[:2])))
         self._unseen = cache
         return replace(obs, obstacles=tuple(out))
 
@@ -325,8 +326,11 @@ class Guidance:
             reason = self._invalid_reason or ("start" if self.flown is None else "retry")
             self._invalid_reason = None
             return acts + self._request(obs, "route", reason)
-        if self._path_check_due(obs) and not self._path_clear(obs):
-            acts += self._request(obs, "route", "map_changed")
+        if self._path_check_due(obs):
+            if not self._path_clear(obs):
+                acts += self._request(obs, "route", "map_changed")
+            elif self._moved_waypoint_clear(obs):
+                acts += self._request(obs, "route", "waypoint_clear")
         return acts
 
     def _autopilot(self, obs: Observation, acts: list) -> bool:
@@ -1026,9 +1030,7 @@ class Guidance:
         if mission.loop_from is None or not 1 <= mission.loop_from < len(pts) - 1:
             return
         have = {o.id: o for o in obs.obstacles if len(o.ring) >= 3}
-        need = self.cfg.margin + self.cfg.tracking_allowance
-        zones = [ring_polygon(have[i].ring).buffer(need + have[i].bound(), quad_segs=8)
-                 for i in mission.targets if i in have]
+        zones = [g for _o, g in self._margin_zones([have[i] for i in mission.targets if i in have])]
         if not zones:
             return
         lap = LinearRing(pts[mission.loop_from:])
@@ -1045,7 +1047,7 @@ class Guidance:
         """Move each pending waypoint that lies within the planning margin of an
         obstacle to the nearest point clear of all of them, or drop it."""
         need = self.cfg.margin + self.cfg.tracking_allowance
-        polys = [(o, ring_polygon(o.ring).buffer(need + o.bound(), quad_segs=8)) for o in obstacles]
+        polys = self._margin_zones(obstacles)
         self._on_lap = set()
 
         for i, s in enumerate(self.wp_state):
@@ -1057,6 +1059,9 @@ class Guidance:
                 if self.wp_moved[i] is not None:
                     self.targets[i] = self.route[i]
                     self.wp_moved[i] = None
+                    acts.append(EventAction({"kind": "waypoint_restored", "index": i},
+                                            f"splinegon: waypoint {i} clear again, flown as given",
+                                            MAV_SEVERITY_NOTICE))
                 continue
 
             blocked = unary_union([g for _o, g in polys])
@@ -1075,6 +1080,24 @@ class Guidance:
                                         f"splinegon: waypoint {i} dropped", MAV_SEVERITY_WARNING))
                 continue
             self._move_waypoint(i, np.array([best[1].x, best[1].y]), best[0], acts)
+
+    def _moved_waypoint_clear(self, obs: Observation) -> bool:
+        """Whether a pending waypoint moved off an obstacle (not onto a lap) now
+        stands clear of every obstacle's planning margin where it was given:
+        it was moved off what an open boundary might hide, and the laser has
+        since seen that air (the route is then planned to it as given)."""
+        moved = [i for i, s in enumerate(self.wp_state)
+                 if s == "pending" and self.wp_moved[i] is not None and i not in self._on_lap]
+        if not moved:
+            return False
+        zones = [g for _o, g in self._margin_zones([o for o in obs.obstacles if len(o.ring) >= 3])]
+        return any(not any(g.contains(Point(*self.route[i])) for g in zones) for i in moved)
+
+    def _margin_zones(self, obstacles) -> list:
+        """[(obstacle, its planning margin zone)]: the ring grown by the margin,
+        the tracking allowance and its bound (ENU m), which waypoints keep out of."""
+        need = self.cfg.margin + self.cfg.tracking_allowance
+        return [(o, ring_polygon(o.ring).buffer(need + o.bound(), quad_segs=8)) for o in obstacles]
 
     def _move_waypoint(self, i: int, q: np.ndarray, by_m: float, acts: list, onto: str | None = None) -> None:
         """Fly to ``q`` (ENU m) for waypoint ``i``; reported when it moved more than MOVE_REPORT_M."""
