@@ -230,6 +230,23 @@ def extend_parser(p) -> None:
                         "(ArduPilot stores it and then refuses unsigned writes)")
 
 
+#: serve's numeric flags that may be 0 (the rest must be > 0)
+NONNEGATIVE_FIELDS = ("margin",)
+
+
+def check_numbers(cfg: ServiceConfig) -> None:
+    """CliError naming the flag when a number of SERVE_FLAGS is not finite or
+    not > 0 (>= 0 for NONNEGATIVE_FIELDS); None leaves the default rule."""
+    for flag, name, _h in SERVE_FLAGS:
+        v = getattr(cfg, name)
+        if v is None or isinstance(v, bool):
+            continue
+        ok = math.isfinite(v) and (v >= 0.0 if name in NONNEGATIVE_FIELDS else v > 0.0)
+        if not ok:
+            rule = ">= 0" if name in NONNEGATIVE_FIELDS else "> 0"
+            raise CliError(f"{flag} must be a finite number {rule}, got {v!r}")
+
+
 def config_from_args(args) -> ServiceConfig:
     """A :class:`ServiceConfig` from parsed ``serve`` arguments (a flag not
     parsed keeps the dataclass's default)."""
@@ -377,8 +394,9 @@ class Service:
     # -- inputs ---------------------------------------------------------------
 
     def prepare(self) -> None:
-        """Check the link URL, the plan, the zenoh config, the state dir; CliError on a bad one."""
+        """Check the link URL, the numbers, the plan, the zenoh config, the state dir; CliError on a bad one."""
         check_url(self.cfg.mavlink)
+        check_numbers(self.cfg)
         self._signing_key = None
         if self.cfg.signing_key:
             try:

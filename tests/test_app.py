@@ -59,6 +59,13 @@ def test_bad_url_and_bad_zenoh_config(tmp_path):
     _one_line_error(serve("--mavlink", f"tcp:127.0.0.1:{free_port()}", "--zenoh-config", str(cfg)), "z.json5")
 
 
+def test_bad_numbers():
+    """A length, time or factor that is not a finite positive number is refused by name."""
+    for flag, value in (("--vehicle-turn-radius", "-5"), ("--turn-radius", "0"), ("--margin", "nan"),
+                        ("--laser-range", "inf")):
+        _one_line_error(serve("--mavlink", f"tcp:127.0.0.1:{free_port()}", flag, value), flag, "finite number")
+
+
 def test_bad_state_file(tmp_path):
     (tmp_path / "state.json").write_text(json.dumps({"schema": "something/else"}))
     r = serve("--mavlink", f"tcp:127.0.0.1:{free_port()}", "--state-dir", str(tmp_path))
