@@ -98,6 +98,8 @@ SET_CURRENT_CHECK_S = 1.5
 SET_CURRENT_POLL_S = 0.05
 #: uploads whose phases the summary lists
 UPLOAD_LOG_MAX = 200
+#: recent uploads whose (items, sim s) guidance estimates the next one's time from
+UPLOAD_TIMES_KEPT = 12
 #: scan ages kept for the timing summary (the newest)
 SCAN_AGE_KEEP = 20000
 #: environment variable naming a file for one JSON line per uploaded mission
@@ -312,6 +314,8 @@ class Service:
         self._state_path: Path | None = None
         self._plan_time = 0.0        # sim s, plan issued -> upload landed (EMA)
         self._evade_upload_time = None  # sim s, an evasion's upload sent -> landed (EMA)
+        #: (items, sim s sent -> landed) of the recent uploads (Observation.uploads)
+        self._upload_times: collections.deque = collections.deque(maxlen=UPLOAD_TIMES_KEPT)
         self._plans: asyncio.Queue | None = None
         self._plan_issued_t = 0.0
         self._guide_t = -math.inf    # sim s of the last guidance tick
@@ -692,7 +696,8 @@ class Service:
             armed=bool(hb.armed) if hb is not None else False,
             mission_current=None if cur is None else int(cur) - self.mission_first,
             latency_s=self._plan_time, link_ok=bool(self.link is not None and self.link.connected),
-            upload_latency_s=self._evade_upload_time, wind=self.est.wind.wind, airspeed=self.est.wind.airspeed,
+            upload_latency_s=self._evade_upload_time, uploads=tuple(self._upload_times),
+            wind=self.est.wind.wind, airspeed=self.est.wind.airspeed,
             free=self.est.free.region, free_version=self.est.free.version)
 
     def _guide(self) -> None:
@@ -829,6 +834,7 @@ class Service:
         obs = self.observation()
         if ok:
             self.timings["upload"].append((time.monotonic() - wall0, obs.t - obs0.t))
+            self._upload_times.append((len(items), max(0.0, obs.t - obs0.t)))
             # where an upload's sim seconds went: the lock, the settle, the
             # transfer, the set-current command
             phases = {"lock_s": round(sim_lock - obs0.t, 2), "settle_s": round(sim1 - sim_lock, 2),

@@ -728,3 +728,45 @@ def test_no_evasion_says_what_was_weighed():
     assert uploads(acts) == []
     assert ev["conflict_in_m"] == 0.0 and ev["escape_m"] < 0.0 and ev["flown_m"] < 0.0
     assert ev["escape_m"] <= ev["flown_m"] + 1.0           # no better than flying on by the gain: not flown
+
+
+def _dense(points, step=20.0):
+    """The polyline through ``points`` sampled every ``step`` m (a Dubins-sampled mission's many items)."""
+    out = [np.asarray(points[0], float)]
+    for a, b in zip(points[:-1], points[1:]):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        n = max(1, int(np.hypot(*(b - a)) // step))
+        out += [a + (b - a) * k / n for k in range(1, n + 1)]
+    return np.array(out)
+
+
+@pytest.mark.parametrize("slow", [False, True])
+def test_a_plan_whose_slow_upload_would_land_past_its_turn_is_planned_again_from_farther_ahead(slow):
+    # PX4 SIH at factor 5 took 5.8 sim s to take a 28-item route: the vehicle
+    # flew on past the route's turn, and turning back to it crossed the bean.
+    # Here a route turns east 40 m ahead, beside a closed obstacle that the
+    # turn back from 110 m on would cross; recent uploads say how long this one takes
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    ob = obst(1, circle(100.0, 190.0, 30.0), closed=True, bound=0.0)
+    times = ((9, 2.0), (28, 5.8), (12, 2.6)) if slow else ((9, 0.2), (28, 0.5), (12, 0.3))
+    o = replace(obs(5.0, pose=(0.0, 60.0, math.pi / 2), obstacles=[ob]), uploads=times)
+    mission = MissionPlan(points=_dense([[0.0, 100.0], [300.0, 100.0], [600.0, 800.0]], step=40.0), kind="route",
+                          reason="start")
+    assert g.check(mission, o, viewed=False).ok                   # on time it keeps the margin
+    (req,) = plans(g._request(o, "route", "map_changed"))
+    acts = g.planned(PlanResult(req.id, "route", mission), o)
+    if not slow:
+        assert len(uploads(acts)) == 1 and "upload_refused" not in kinds(acts)
+        return
+    assert uploads(acts) == []
+    (ev,) = [a.event for a in acts if isinstance(a, EventAction) and a.event["kind"] == "upload_refused"]
+    assert ev["late"] is True and ev["upload_s"] > 4.0
+    (again,) = plans(acts)
+    assert again.reason == "refused"
+    # the re-plan starts where the vehicle will be when a plan that slow lands
+    ahead = float(np.hypot(*(np.asarray(again.start[:2]) - (0.0, 60.0))))
+    assert ahead >= 18.0 * ev["upload_s"]
+    # and a plan after it starts at the usual lead again
+    (later,) = plans(g._request(o, "route", "map_changed"))
+    assert float(np.hypot(*(np.asarray(later.start[:2]) - (0.0, 60.0)))) < ahead / 2

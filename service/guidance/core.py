@@ -39,7 +39,7 @@ from .solve import escape_loiters, plan_hold
 from .track import TrackModel, flown_path
 from .types import (JOINT_MAX, PLANNING_TURN_FACTOR, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode,
                     HomeMode, MapObstacle, MissionPlan, Observation, OrbitMode, PausedMode, PlanAction, PlanRequest,
-                    PlanResult, RejoinMode, RouteMode, UploadAction, replace)
+                    PlanResult, RejoinMode, RouteMode, UploadAction, replace, upload_estimate)
 from .unseen import (FREE_ERODE_M, clip_to_unswept, extrapolated_ring, glimpsed_ring, grown_fitted_ring,
                      off_the_vehicle)
 
@@ -95,6 +95,14 @@ ESCAPE_GATED = 3
 #: at points this far apart (m): the gate checks the chosen one exactly
 ESCAPE_SIMPLIFY_M = 0.5
 ESCAPE_STEP_M = 5.0
+#: a plan whose upload is estimated to take at least this (sim s) is gated
+#: from where the vehicle will be when it lands, too
+LATE_CHECK_S = 1.0
+#: its re-plan starts this much farther ahead than the estimate says
+LATE_LEAD_FACTOR = 1.2
+#: items an uploaded mission has besides its waypoints (home, the loop's
+#: DO_JUMP or the end loiter)
+MISSION_EXTRA_ITEMS = 2
 
 
 class Guidance:
@@ -139,6 +147,8 @@ class Guidance:
         self._last_orbit_check = -math.inf
         self._retry_at: float | None = None
         self._refusals = 0
+        self._pending_t = 0.0          # sim s the pending plan was asked for
+        self._late_lead: float | None = None   # the next plan's lead after a late one
         self._invalid_reason: str | None = None
         self._known_ids: frozenset = frozenset()
         self._last_guard = -math.inf
@@ -724,14 +734,16 @@ class Guidance:
         self._seq += 1
         self.counts["plans"] += 1
         lo, hi = self.cfg.orbit_standoffs()
+        lead, self._late_lead = self._late_lead, None
         req = PlanRequest(
-            id=self._seq, kind=kind, start=self._projected_start(obs), waypoints=np.asarray(wps, float),
+            id=self._seq, kind=kind, start=self._projected_start(obs, lead=lead), waypoints=np.asarray(wps, float),
             rings=tuple(np.asarray(o.ring, float) for o in obstacles), ids=tuple(o.id for o in obstacles),
             extra=tuple(o.bound() for o in obstacles), radius=self.cfg.turn_radius,
             margin=self.cfg.margin + self.cfg.tracking_allowance, sagitta=self.cfg.sagitta,
             gate_margin=self.cfg.margin, targets=tuple(targets), standoffs=(lo, hi),
             laser_range=self.cfg.laser_range, wide=wide, reason=reason)
         self.pending = req
+        self._pending_t = obs.t
         return acts + [PlanAction(req)]
 
     def planned(self, result: PlanResult, obs: Observation) -> list:
@@ -775,12 +787,19 @@ class Guidance:
             # margin, not the guard's pad): keep flying what is flown and plan
             # again, rather than an orbit entry, an evasion, an orbit entry...
             verdict = replace(verdict, ok=False)
+        late = self._late(mission, obs) if verdict.ok else None
+        if late is not None:
+            verdict, up = late
+            # planned from where the vehicle would be had the upload been as
+            # quick as the recent ones: again, from where it will be
+            self._late_lead = min(self.cfg.plan_lead_max_s, LATE_LEAD_FACTOR * (obs.t - self._pending_t + up))
         if not verdict.ok:
             self.counts["refused"] += 1
             self._refusals += 1
             self.last_refusal = (mission, obs)
+            extra = {} if late is None else {"late": True, "upload_s": round(late[1], 2)}
             acts.append(EventAction({"kind": "upload_refused", "plan": req.kind, "reason": req.reason,
-                                     **verdict.as_event()},
+                                     **verdict.as_event(), **extra},
                                     "splinegon: unsafe plan refused", MAV_SEVERITY_WARNING))
             if self._refusals <= self.cfg.max_refusals:
                 return acts + self._request(obs, req.kind, "refused", targets=req.targets, wide=req.wide)
@@ -849,6 +868,21 @@ class Guidance:
             j += 1
         return j
 
+    def _late(self, mission: MissionPlan, obs: Observation):
+        """(the gate's verdict, the upload's estimated sim s) for ``mission``
+        as flown from where the vehicle will be when its upload lands, when
+        that fails; None when it passes or the upload is quick. PX4 SIH took
+        5.8 sim s at factor 5 for a 28-item route after a closure: the vehicle
+        flew on round the lap past the route's start, and the turn to the
+        route's next waypoint crossed the obstacle (-6.6 m)."""
+        up = upload_estimate(obs.uploads, len(mission.points) + MISSION_EXTRA_ITEMS)
+        if up is None or up < LATE_CHECK_S:
+            return None
+        land = self._projected_start(obs, lead=up)
+        path = flown_path(land, obs.speed, mission, self.entry_row(mission, land), self.track_model)
+        verdict = gate(path, obs.obstacles, self.cfg.margin)
+        return None if verdict.ok else (verdict, up)
+
     def check(self, mission: MissionPlan, obs: Observation, viewed: bool = True):
         """The gate for ``mission`` as flown from where the vehicle is now: its
         position, then the waypoints from :meth:`entry_row` on."""
@@ -913,6 +947,8 @@ class Guidance:
             self._last_path_check = -math.inf
             return acts
         self.flown = mission
+        # the vehicle flew on while the transfer ran: the guard looks at once
+        self._last_guard = -math.inf
         if evading:
             # the mode stands; its own plan starts from the evasion loiter
             self._retry_at = obs.t

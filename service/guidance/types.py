@@ -68,7 +68,9 @@ class Observation:
     recently taken (sent to landed), or None before one has been timed;
     ``wind`` (wx, wy) m/s ENU (where the air moves to) and ``airspeed`` m/s as
     estimated (service.navigation.wind), or None while unknown; ``free``
-    the swept free region the unseen sides are clipped by.
+    the swept free region the unseen sides are clipped by; ``uploads`` the
+    recent mission uploads as (items, sim s from sent to landed) pairs, the
+    newest last (:func:`upload_estimate` reads them).
     """
 
     t: float
@@ -87,10 +89,30 @@ class Observation:
     #: mapping.freespace) and its version, or None
     free: object = None
     free_version: int = 0
+    uploads: tuple = ()
 
     @property
     def speed(self) -> float:
         return float(math.hypot(*self.velocity))
+
+
+def upload_estimate(uploads, items: int) -> float | None:
+    """sim s an upload of ``items`` mission items will take from sent to
+    landed, from recent (items, sim s) pairs: a least-squares line
+    a + b * items where the pairs span several sizes (a transfer's cost grows
+    with its items: PX4 SIH at factor 5 took 2 sim s for 9 and 5.8 for 28),
+    else the slowest per-item rate seen times ``items`` (its fixed cost then
+    makes it an over-estimate). None before any upload is timed."""
+    a = np.asarray(uploads, float).reshape(-1, 2)
+    a = a[(a[:, 0] > 0) & np.isfinite(a[:, 1])]
+    if not len(a):
+        return None
+    n, s = a[:, 0], a[:, 1]
+    if len(a) >= 3 and np.ptp(n) >= 4:
+        b, c = np.polyfit(n, s, 1)
+        if b >= 0.0:
+            return float(max(0.0, c + b * items, s.min()))
+    return float((s / n).max() * items)
 
 
 @dataclass(frozen=True)
