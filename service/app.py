@@ -122,8 +122,13 @@ LOOP_WAIT_S = 0.05
 PEER_REFRESH_S = 0.25
 
 
-#: how long the service waits at exit for a plan already running in the worker
-POOL_CLOSE_S = 20.0
+#: how long the service waits at exit for a plan already running in the
+#: worker before it stops the worker: the unit's TimeoutStopSec is 10 s, and
+#: a niced orbit plan on a busy 2-core machine outlasted it (20 s allowed
+#: before, and test_deploy's stop timed out)
+POOL_GRACE_S = 2.0
+#: ... and for the stopped worker's manager thread after that
+POOL_CLOSE_S = 5.0
 
 
 async def _cancel_all(tasks, timeout_s: float = TASK_CLOSE_S) -> None:
@@ -148,11 +153,22 @@ async def _close_pool(pool) -> None:
     while the interpreter's exit hook writes to it (CPython 3.11: "Exception
     ignored in: <module 'threading'> ... OSError: [Errno 9] Bad file
     descriptor" at exit, seen in a PX4 run); waiting for it closes that race.
-    A plan already running is let finish, up to POOL_CLOSE_S."""
+    A plan already running is let finish for POOL_GRACE_S, then its worker
+    is terminated (what it would return is for a flight that is over)."""
+    closing = asyncio.ensure_future(asyncio.to_thread(pool.shutdown, True, cancel_futures=True))
     try:
-        await asyncio.wait_for(asyncio.to_thread(pool.shutdown, True, cancel_futures=True), POOL_CLOSE_S)
+        await asyncio.wait_for(asyncio.shield(closing), POOL_GRACE_S)
+        return
     except TimeoutError:
-        log.warning("the planner worker did not stop within %.0f s", POOL_CLOSE_S)
+        pass
+    # the executor has no public way to stop a running job before 3.14
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        if proc.is_alive():
+            proc.terminate()
+    try:
+        await asyncio.wait_for(closing, POOL_CLOSE_S)
+    except TimeoutError:
+        log.warning("the planner worker did not stop within %.0f s", POOL_GRACE_S + POOL_CLOSE_S)
 
 
 @dataclasses.dataclass
@@ -329,6 +345,7 @@ class Service:
         self._last_transfer_end = -math.inf
         self._fence_busy_s = 2.0 * FENCE_BUSY_MIN_S
         self._pool = None
+        self._closing = False
         self._ring_cache: dict = {}
         self._fences_wanted = None
         self._map_dirty = False
@@ -546,6 +563,7 @@ class Service:
                 self.bus.close()
             if not warm.done():
                 warm.cancel()
+            self._closing = True      # a plan cut short at exit is no failure
             await _close_pool(self._pool)
         return 0
 
@@ -761,7 +779,7 @@ class Service:
         fut = asyncio.get_running_loop().run_in_executor(self._pool, planner_worker.solve_job, request)
 
         def done(f):
-            if f.cancelled():
+            if f.cancelled() or self._closing:
                 return
             self.timings["plan"].append((time.monotonic() - wall0, self.t - sim0))
             exc = f.exception()

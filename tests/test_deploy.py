@@ -236,27 +236,29 @@ def test_serve_from_shipped_unit_and_env(tmp_path):
     serve_cmd = [sys.executable, "-m", "service", *words[1:]]
     penv = dict(os.environ, PYTHONPATH=str(REPO))
     procs = {}
+
+    def spawn(name, cmd, stdout=subprocess.DEVNULL):
+        # stderr to a file: a pipe nobody reads fills at 64 KiB of log, and
+        # the process then blocks in a write and cannot stop on its signal
+        with open(tmp_path / f"{name}.err", "w") as err:
+            procs[name] = subprocess.Popen(cmd, stdout=stdout, stderr=err, text=True, env=penv)
+            procs[name].err_path = tmp_path / f"{name}.err"
+
     try:
-        procs["router"] = subprocess.Popen(
-            [sys.executable, "-m", "service", "router", "--zenoh-config", str(router_cfg)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=penv)
-        procs["sitl"] = subprocess.Popen(
-            [sys.executable, "-m", "service", "sitl", "--world", str(WORLD), "--mavlink", f"tcpin:127.0.0.1:{mav}"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=penv)
+        spawn("router", [sys.executable, "-m", "service", "router", "--zenoh-config", str(router_cfg)])
+        spawn("sitl", [sys.executable, "-m", "service", "sitl", "--world", str(WORLD),
+                       "--mavlink", f"tcpin:127.0.0.1:{mav}"])
         wait_listening(zport, proc=procs["router"])
         wait_listening(mav, proc=procs["sitl"])
-        procs["watch"] = subprocess.Popen(
-            [sys.executable, "-m", "service", "watch", "--zenoh-config", str(ground_cfg), "--vehicle", vehicle,
-             "--duration", str(SERVE_WAIT_S)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=penv)
+        spawn("watch", [sys.executable, "-m", "service", "watch", "--zenoh-config", str(ground_cfg),
+                        "--vehicle", vehicle, "--duration", str(SERVE_WAIT_S)], stdout=subprocess.PIPE)
         watched: list = []
         _lines(procs["watch"], watched)
         ground = zenoh.open(load(ground_cfg))
         try:
             state = ground.declare_subscriber(f"splinegon/{vehicle}/state", zenoh.handlers.RingChannel(8))
             time.sleep(0.5)  # the watcher subscribes before the service's first event
-            procs["serve"] = subprocess.Popen(serve_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                              text=True, env=penv)
+            spawn("serve", serve_cmd)
             end = time.monotonic() + SERVE_WAIT_S
             got = None
             while got is None and time.monotonic() < end and procs["serve"].poll() is None:
@@ -287,6 +289,6 @@ def test_serve_from_shipped_unit_and_env(tmp_path):
 
 
 def _stderr(proc) -> str:
-    if proc.poll() is None:
-        return "(running)"
-    return proc.stderr.read()[-2000:]
+    tail = proc.err_path.read_text()[-2000:]
+    return tail if proc.poll() is not None else f"(running) {tail}"
+

@@ -9,9 +9,11 @@ test's 180 s.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures as cf
 import multiprocessing as mp
 import time
 
+from service import app
 from service.app import _cancel_all
 from service import demo_fleet
 
@@ -41,6 +43,27 @@ def test_a_task_that_ignores_its_cancellation_does_not_hold_the_service():
 
     took = asyncio.run(main())
     assert took < 5.0
+
+
+def test_a_plan_still_running_at_exit_is_cut_short_within_the_units_stop_timeout():
+    """A niced orbit plan on a busy machine outlasted systemd's TimeoutStopSec
+    (10 s) while the service waited for it at exit; now it gets POOL_GRACE_S,
+    then its worker is terminated."""
+
+    async def close(job_s):
+        pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        pool.submit(time.sleep, 0.0).result(timeout=60)      # the worker is up
+        running = pool.submit(time.sleep, job_s)
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        await app._close_pool(pool)
+        took = time.monotonic() - t0
+        return took, running.done(), [p.is_alive() for p in (pool._processes or {}).values()]
+
+    assert app.POOL_GRACE_S + app.POOL_CLOSE_S < 10.0          # within TimeoutStopSec
+    took, done, alive = asyncio.run(close(120.0))
+    assert done and not any(alive)                           # the worker is gone, its job cut short
+    assert took < 60.0                                       # not waited for (120 s)
 
 
 def _sleeper():  # pragma: no cover - child
