@@ -330,7 +330,8 @@ class Service:
         self._state_path: Path | None = None
         self._plan_time = 0.0        # sim s, plan issued -> upload landed (EMA)
         self._evade_upload_time = None  # sim s, an evasion's upload sent -> landed (EMA)
-        #: (items, sim s sent -> landed) of the recent uploads (Observation.uploads)
+        #: (items, sim s sent -> landed) of the recent planned (not evasion)
+        #: uploads (Observation.uploads)
         self._upload_times: collections.deque = collections.deque(maxlen=UPLOAD_TIMES_KEPT)
         self._plans: asyncio.Queue | None = None
         self._plan_issued_t = 0.0
@@ -852,7 +853,6 @@ class Service:
         obs = self.observation()
         if ok:
             self.timings["upload"].append((time.monotonic() - wall0, obs.t - obs0.t))
-            self._upload_times.append((len(items), max(0.0, obs.t - obs0.t)))
             # where an upload's sim seconds went: the lock, the settle, the
             # transfer, the set-current command
             phases = {"lock_s": round(sim_lock - obs0.t, 2), "settle_s": round(sim1 - sim_lock, 2),
@@ -866,6 +866,10 @@ class Service:
             # guard then evaded conflicts 800 m ahead)
             if mission.reason != "evade":
                 self._plan_time = 0.5 * self._plan_time + 0.5 * max(0.0, obs.t - self._plan_issued_t)
+                # what a planned mission's upload takes (an evasion's, timed
+                # below, lands while the vehicle is busiest: 4 sim s for 12
+                # items in the suite, while routes of 20-30 took 0.1-0.4)
+                self._upload_times.append((len(items), max(0.0, obs.t - obs0.t)))
             else:
                 # an evasion starts this far ahead of the vehicle: its own
                 # upload's time, which PX4 makes 2-4 sim s at 5x

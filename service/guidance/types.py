@@ -69,7 +69,7 @@ class Observation:
     ``wind`` (wx, wy) m/s ENU (where the air moves to) and ``airspeed`` m/s as
     estimated (service.navigation.wind), or None while unknown; ``free``
     the swept free region the unseen sides are clipped by; ``uploads`` the
-    recent mission uploads as (items, sim s from sent to landed) pairs, the
+    recent planned (not evasion) uploads as (items, sim s from sent to landed) pairs, the
     newest last (:func:`upload_estimate` reads them).
     """
 
