@@ -27,13 +27,16 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures as cf
+import contextlib
 import copy
 import dataclasses
+import faulthandler
 import json
 import logging
 import math
 import multiprocessing as mp
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -122,6 +125,8 @@ LOOP_WAIT_S = 0.05
 PEER_REFRESH_S = 0.25
 
 
+#: a shutdown step slower than this (wall s) is logged
+SLOW_STEP_S = 1.0
 #: how long the service waits at exit for a plan already running in the
 #: worker before it stops the worker: the unit's TimeoutStopSec is 10 s, and
 #: a niced orbit plan on a busy 2-core machine outlasted it (20 s allowed
@@ -144,6 +149,19 @@ async def _cancel_all(tasks, timeout_s: float = TASK_CLOSE_S) -> None:
     _done, stuck = await asyncio.wait(tasks, timeout=timeout_s)
     for task in stuck:
         log.warning("task %s did not stop within %.0f s of its cancellation", task.get_coro(), timeout_s)
+
+
+@contextlib.contextmanager
+def _slow_step(what: str):
+    """Log a warning when a shutdown step takes over SLOW_STEP_S wall s: the
+    unit gives the whole stop TimeoutStopSec (10 s)."""
+    t0 = time.monotonic()
+    try:
+        yield
+    finally:
+        took = time.monotonic() - t0
+        if took > SLOW_STEP_S:
+            log.warning("shutdown: %s took %.1f s", what, took)
 
 
 async def _close_pool(pool) -> None:
@@ -281,7 +299,41 @@ def main(args) -> int:
     cfg = config_from_args(args)
     svc = Service(cfg)
     svc.prepare()
-    return asyncio.run(svc.run())
+    # `kill -USR1 <pid>` writes every thread's stack to stderr: what a
+    # service that does not stop is doing
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+    return asyncio.run(_serve(svc))
+
+
+async def _serve(svc: "Service") -> int:
+    """``svc.run()``, stopped cleanly by SIGINT (the unit's KillSignal) or
+    SIGTERM: the loop ends at its next turn and the service saves its state,
+    closes its link, session and worker, and exits 0. Installed whatever the
+    process inherited: a shell's background job starts with SIGINT ignored,
+    and the service then ignored the unit's stop until systemd killed it
+    (test_deploy, run so, timed out). Before the loop runs (connecting,
+    taking off) the stop cancels what is awaited."""
+    task = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+
+    def stop(sig):
+        log.info("%s: stopping", signal.Signals(sig).name)
+        svc.stop_requested = True
+        if not svc.looping:
+            task.cancel()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop, sig)
+        except (NotImplementedError, RuntimeError, ValueError):   # not the main thread, or no such signal here
+            pass
+    try:
+        return await svc.run()
+    except asyncio.CancelledError:
+        if svc.stop_requested:
+            return 0
+        raise
 
 
 # ----------------------------------------------------------------------------
@@ -301,6 +353,8 @@ class Service:
         self.cfg = cfg
         self.t = 0.0
         self.stop_requested = False
+        #: the main loop runs (a stop request then ends it at its next turn)
+        self.looping = False
         self.counts = {"obstacles_found": 0, "boundaries_closed": 0, "replans": 0, "uploads": 0,
                        "upload_errors": 0, "no_safe_path": 0, "link_lost": 0, "link_back": 0,
                        "mission_reuploads": 0, "telemetry_errors": 0, "maps_published": 0,
@@ -553,19 +607,26 @@ class Service:
             try:
                 await self._loop()
             finally:
-                await _cancel_all([fencer, *self._tasks])
-            self._persist(force=True)
+                with _slow_step("stopping the tasks"):
+                    await _cancel_all([fencer, *self._tasks])
+                # also when the loop's task was cancelled
+                with _slow_step("saving the state"):
+                    self._persist(force=True)
         finally:
             if self.link is not None:
-                await self.link.close()
+                with _slow_step("closing the link"):
+                    await self.link.close()
             if self.peers is not None:
-                self.peers.close()
+                with _slow_step("closing the peer maps"):
+                    self.peers.close()
             if self.bus is not None:
-                self.bus.close()
+                with _slow_step("closing the zenoh session"):
+                    self.bus.close()
             if not warm.done():
                 warm.cancel()
             self._closing = True      # a plan cut short at exit is no failure
-            await _close_pool(self._pool)
+            with _slow_step("stopping the planner worker"):
+                await _close_pool(self._pool)
         return 0
 
     async def _initial_route(self) -> None:
@@ -589,6 +650,7 @@ class Service:
     async def _loop(self) -> None:
         link = self.link
         started = False
+        self.looping = True
         while not self.stop_requested:
             wait = LOOP_WAIT_S
             if self._map_dirty:

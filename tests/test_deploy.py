@@ -277,7 +277,12 @@ def test_serve_from_shipped_unit_and_env(tmp_path):
         u = unit_settings(UNIT)
         assert u["Service.KillSignal"] == ["SIGINT"]
         procs["serve"].send_signal(signal.SIGINT)
-        rc = procs["serve"].wait(timeout=float(u["Service.TimeoutStopSec"][0]))
+        try:
+            rc = procs["serve"].wait(timeout=float(u["Service.TimeoutStopSec"][0]))
+        except subprocess.TimeoutExpired:
+            procs["serve"].send_signal(signal.SIGUSR1)     # its stacks, to its stderr
+            time.sleep(1.0)
+            pytest.fail(f"serve did not stop within TimeoutStopSec: {procs['serve'].err_path.read_text()[-6000:]}")
         assert rc == 0 or str(rc) in u["Service.SuccessExitStatus"][0].split(), _stderr(procs["serve"])
         procs["router"].send_signal(signal.SIGTERM)
         assert procs["router"].wait(timeout=WAIT_S) == 0

@@ -96,3 +96,59 @@ def test_a_vehicle_that_wrote_its_summary_and_stays_is_ended(tmp_path, monkeypat
             if p.is_alive():
                 p.terminate()
             p.join(5)
+
+
+def _ignore_sigint():  # pragma: no cover - child, before exec
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def test_serve_stops_cleanly_on_sigint_or_sigterm_even_when_started_with_sigint_ignored(tmp_path):
+    """The unit stops the service with SIGINT. Started as a shell's background
+    job, a process inherits SIGINT ignored, and the service then ran on until
+    killed (test_deploy, run so, timed out): now SIGINT and SIGTERM both end
+    its loop, it saves its state and exits 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from conftest import free_port, wait_listening
+
+    repo = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(repo))
+    world = repo / "tests" / "e2e_worlds" / "small_circle_bean.toml"
+    port = free_port()
+    sitl = subprocess.Popen([sys.executable, "-m", "service", "sitl", "--world", str(world),
+                             "--mavlink", f"tcpin:127.0.0.1:{port}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        wait_listening(port, proc=sitl)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            state = tmp_path / sig.name
+            with open(tmp_path / f"{sig.name}.err", "w") as err:
+                serve = subprocess.Popen(
+                    [sys.executable, "-m", "service", "-v", "serve", "--mavlink", f"tcp:127.0.0.1:{port}",
+                     "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}", "--state-dir", str(state)],
+                    stdout=subprocess.DEVNULL, stderr=err, env=env, preexec_fn=_ignore_sigint)
+            try:
+                deadline = time.monotonic() + 60.0
+                while not (state / "state.json").is_file() and time.monotonic() < deadline:
+                    assert serve.poll() is None, (tmp_path / f"{sig.name}.err").read_text()[-2000:]
+                    time.sleep(0.1)
+                assert (state / "state.json").is_file()
+                saved = (state / "state.json").stat().st_mtime_ns
+                time.sleep(0.3)
+                serve.send_signal(sig)
+                assert serve.wait(timeout=30) == 0
+                log = (tmp_path / f"{sig.name}.err").read_text()
+                assert f"{sig.name}: stopping" in log and "Traceback" not in log
+                assert (state / "state.json").stat().st_mtime_ns > saved     # saved again at the stop
+            finally:
+                if serve.poll() is None:
+                    serve.kill()
+                    serve.wait(5)
+    finally:
+        sitl.kill()
+        sitl.wait(5)
