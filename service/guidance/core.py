@@ -878,9 +878,7 @@ class Guidance:
         up = upload_estimate(obs.uploads, len(mission.points) + MISSION_EXTRA_ITEMS)
         if up is None or up < LATE_CHECK_S:
             return None
-        land = self._projected_start(obs, lead=up)
-        path = flown_path(land, obs.speed, mission, self.entry_row(mission, land), self.track_model)
-        verdict = gate(path, obs.obstacles, self.cfg.margin)
+        verdict = self.check(mission, replace(obs, pose=self._projected_start(obs, lead=up)))
         return None if verdict.ok else (verdict, up)
 
     def check(self, mission: MissionPlan, obs: Observation, viewed: bool = True):
