@@ -14,7 +14,7 @@ import pytest
 from service.guidance import (CommandAction, DoneMode, EventAction, Guidance, GuidanceConfig, HoldMode, HomeMode,
                               MapObstacle, MissionPlan, Observation, OrbitMode, PausedMode, PlanAction,
                               PlanResult, RejoinMode, RouteMode, UploadAction, gate, solve)
-from service.guidance.core import _nearest_on, _walk
+from service.guidance.core import _nearest_on, _polyline_to, _walk
 from service.guidance.track import flown_path
 from service.guidance.types import Loiter
 
@@ -469,6 +469,31 @@ def _into_the_wall():
     obstacles = [obst(1, wall, closed=True, bound=0.0), obst(2, side_l, closed=True, bound=0.0),
                  obst(3, side_r, closed=True, bound=0.0)]
     return g, obstacles
+
+
+def test_an_evasion_is_judged_as_flown_from_where_its_upload_lands():
+    """The old mission is flown until the evasion's upload lands, 3.6 sim s
+    (65 m) on here. Judged as if the vehicle turned onto it at once, a hold
+    circle beside the vehicle now looked clear; flown from the landing it
+    meant a turn back past the obstacle ahead (seed 18 of the suite: gated
+    31 m from a neighbour's ring, flown 9 m from it). Whatever is uploaded
+    keeps the margin as flown from there, or says it does not."""
+    g = Guidance(CFG, ROUTE)
+    fly(g, obs(0.0), g.tick(obs(0.0)))
+    obstacles = [obst(1, circle(-3.6, 188.9, 31.0), closed=True, bound=0.0),
+                 obst(2, circle(-100.6, 159.7, 25.4), closed=True, bound=0.0)]
+    o = replace(obs(10.0, pose=(0.0, 60.0, math.pi / 2), obstacles=obstacles), upload_latency_s=3.0)
+    acts = g.tick(o)
+    assert "evade" in kinds(acts), kinds(acts)
+    (m,) = uploads(acts)
+    lead = g._evade_lead(o)
+    assert lead * o.speed > 60.0
+    before = g._remaining(g.view(o))          # what is flown until the upload lands
+    land = g._projected_start(o, lead=lead, remaining=before)
+    flown = np.vstack([_polyline_to(before, o.speed * lead),
+                       flown_path(land, o.speed, m, g.entry_row(m, land), g.track_model)[1:]])
+    verdict = gate(flown, obstacles, CFG.margin)
+    assert verdict.ok or m.meta.get("best_effort"), verdict
 
 
 def test_with_no_safe_loiter_the_least_deep_escape_is_flown_not_the_wall():

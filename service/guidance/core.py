@@ -508,6 +508,20 @@ class Guidance:
         judged = speed * lead + 2 * math.pi * EVADE_RADIUS_FACTOR * self.cfg.turn_radius
         polys = clearance_polygons(obs.obstacles, ESCAPE_SIMPLIFY_M)
         now = signed_clearance(remaining, obs.obstacles, judged, polygons=polys)
+        # the old mission is flown until the upload lands at ``start``: each
+        # escape is predicted from there, after that stretch (predicted from
+        # the pose now, a hold entered at its circle turned at once in the
+        # prediction and 0.5 sim s later in flight: seed 18 of the suite was
+        # gated 31 m from a neighbour's ring and flew 9 m from it)
+        head = (_polyline_to(remaining, max(obs.speed, 1.0) * lead) if len(remaining) >= 2
+                else np.asarray([obs.pose[:2], start[:2]], float))
+        head_m = float(np.sum(np.hypot(*np.diff(head, axis=0).T))) if len(head) >= 2 else 0.0
+
+        def escape_path(c, length=None):
+            tail = flown_path(start, obs.speed, c, self.entry_row(c, start), self.track_model,
+                              length=None if length is None else max(0.0, length - head_m))
+            return np.vstack([head, tail[1:]])
+
         scored = []
         for i, c in enumerate(cands):
             # each on the autopilot's predicted track, as the flown path is,
@@ -520,14 +534,12 @@ class Guidance:
             # circle it kept into the sliver it had turned from
             lap = (speed * lead + float(c.meta.get("straight_m", 0.0))
                    + 2 * math.pi * (c.loiter.radius if c.loiter is not None else self.cfg.turn_radius))
-            path = flown_path(obs.pose, obs.speed, c, self.entry_row(c, obs.pose), self.track_model,
-                              length=max(judged, lap))
+            path = escape_path(c, max(judged, lap))
             scored.append((signed_clearance(path, obs.obstacles, max(judged, lap), step=ESCAPE_STEP_M,
                                             polygons=polys), -i, c))
         scored.sort(key=lambda t: t[:2], reverse=True)
         for sc, _i, c in scored[:ESCAPE_GATED]:
-            path = flown_path(obs.pose, obs.speed, c, self.entry_row(c, obs.pose), self.track_model)
-            if gate(path, obs.obstacles, self.cfg.margin).ok:
+            if gate(escape_path(c), obs.obstacles, self.cfg.margin).ok:
                 return c, sc, now, True
         sc, _i, c = scored[0]
         return c, sc, now, False
@@ -1158,6 +1170,18 @@ def _nearest_on(path: np.ndarray, p) -> tuple[int, float, float]:
     d = np.hypot(q[:, 0] - p[0], q[:, 1] - p[1])
     k = int(np.argmin(d))
     return k, float(s[k]), float(d[k])
+
+
+def _polyline_to(path: np.ndarray, dist: float) -> np.ndarray:
+    """The first ``dist`` m of the polyline ``path`` (M, 2), ENU m: its
+    points up to there and the point at ``dist`` (all of it when shorter)."""
+    pts = np.asarray(path, float).reshape(-1, 2)
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    k = int(np.searchsorted(cum, dist, side="right"))
+    if k >= len(pts):
+        return pts
+    end = np.array([np.interp(dist, cum, pts[:, 0]), np.interp(dist, cum, pts[:, 1])])
+    return np.vstack([pts[:k], end[None, :]])
 
 
 def _walk(path: np.ndarray, k: int, s: float, dist: float) -> tuple:
