@@ -523,6 +523,9 @@ def test_a_best_effort_escape_is_not_swapped_for_a_marginally_better_one():
     g.flown = MissionPlan(points=np.zeros((1, 2)), kind="hold", reason="evade",
                           meta={"best_effort": True, "score": score})
     assert g._escape_gain(score - 5.0) == ESCAPE_SWITCH_GAIN_M > 5.0
+    # ... unless the new one keeps the margin over its first lap and the flown one does not
+    assert g._escape_gain(score - 5.0, score=CFG.margin + 0.5) == ESCAPE_GAIN_M
+    assert g._escape_gain(CFG.margin + 1.0, score=CFG.margin + 5.0) == ESCAPE_SWITCH_GAIN_M
     # ... but it is once that escape has turned out much worse than it scored
     g.flown = MissionPlan(points=np.zeros((1, 2)), kind="hold", reason="evade",
                           meta={"best_effort": True, "score": score + 20.0})
@@ -542,6 +545,7 @@ def test_an_escape_is_not_swapped_for_one_turning_the_same_way_unless_much_bette
     like = MissionPlan(points=np.ones((1, 2)), loiter=left, kind="hold", reason="evade")
     other = MissionPlan(points=np.ones((1, 2)), loiter=right, kind="hold", reason="evade")
     assert g._escape_gain(5.0, like) == ESCAPE_SWITCH_GAIN_M      # another left turn, from further on
+    assert g._escape_gain(5.0, like, CFG.margin) == ESCAPE_GAIN_M  # ... that keeps the margin
     assert g._escape_gain(5.0, other) == ESCAPE_GAIN_M            # a turn the other way
     # flying a route: any escape that gains a little is worth it
     g.flown = MissionPlan(points=np.zeros((2, 2)), kind="route", reason="start")

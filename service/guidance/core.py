@@ -433,8 +433,8 @@ class Guidance:
             return [ev, UploadAction(best[0])]
         # nothing keeps the margin: the escape whose first lap stays farthest
         # out (or goes least deep), if that beats flying on
-        if best is not None and best[1] > best[2] + self._escape_gain(best[2], best[0]):
-            cand, score, now, _ok = best
+        if best is not None and best[1] > best[2] + self._escape_gain(best[2], best[0], best[1]):
+            cand, score, now, _ok, _verdict = best
             cand = replace(cand, meta={**cand.meta, "best_effort": True, "score": score})
             self.pending = None
             self.uploading = cand
@@ -448,9 +448,10 @@ class Guidance:
         if held is None:
             return [EventAction({"kind": "evade_failed", "conflict_in_m": round(ahead, 1), **weighed},
                                 "splinegon: no evasion loiter", MAV_SEVERITY_WARNING)]
-        verdict = self.check(held, obs)
+        # the gate's verdict on the best escape as flown from the landing
+        verdict = best[4]
         self.counts["refused"] += 1
-        self.last_refusal = (held, obs)
+        self.last_refusal = (best[0], obs)
         return [ev, EventAction({"kind": "upload_refused", "plan": "evade", "reason": "evade",
                                  **verdict.as_event(), **weighed}, "splinegon: unsafe plan refused",
                                 MAV_SEVERITY_WARNING)]
@@ -485,8 +486,9 @@ class Guidance:
         circles tangent to the heading at ``start`` (and further straight on),
         scored by :func:`signed_clearance` over their first lap, the best of
         the ESCAPE_GATED best whose predicted track the gate passes, else the
-        best of all. (mission, its score, the flown path's
-        score, whether the gate passes it); None without candidates.
+        best of all. (mission, its score, the flown path's score, whether the
+        gate passes it, the gate's verdict on it as flown from ``start``);
+        None without candidates.
 
         Scored rather than first-found: a circle that only just keeps the
         margin from an obstacle seen a second ago is inside it a second later
@@ -538,17 +540,21 @@ class Guidance:
             scored.append((signed_clearance(path, obs.obstacles, max(judged, lap), step=ESCAPE_STEP_M,
                                             polygons=polys), -i, c))
         scored.sort(key=lambda t: t[:2], reverse=True)
+        first = None
         for sc, _i, c in scored[:ESCAPE_GATED]:
-            if gate(escape_path(c), obs.obstacles, self.cfg.margin).ok:
-                return c, sc, now, True
+            verdict = gate(escape_path(c), obs.obstacles, self.cfg.margin)
+            if verdict.ok:
+                return c, sc, now, True, verdict
+            first = verdict if first is None else first
         sc, _i, c = scored[0]
-        return c, sc, now, False
+        return c, sc, now, False, first if first is not None else gate(escape_path(c), obs.obstacles, self.cfg.margin)
 
-    def _escape_gain(self, now: float, cand: MissionPlan | None = None) -> float:
+    def _escape_gain(self, now: float, cand: MissionPlan | None = None, score: float | None = None) -> float:
         """m a best-effort escape ``cand`` must beat the flown path by:
         ESCAPE_GAIN_M, or ESCAPE_SWITCH_GAIN_M while an evasion is flown that
         holds about the score it was chosen with, or that turns the same way
-        as ``cand``. Each upload costs seconds of flying on, and the new circle
+        as ``cand``; ESCAPE_GAIN_M again for one whose ``score`` keeps the
+        margin while the flown path does not. Each upload costs seconds of flying on, and the new circle
         starts from further ahead: churn between near-equal escapes flew seed
         11 of the suite straight into an obstacle, and seed 14 swapped its
         left turn every second for a like one a few m better, each drawn from
@@ -556,6 +562,11 @@ class Guidance:
         first would have cleared."""
         flown = self.flown
         if flown is None or flown.reason != "evade":
+            return ESCAPE_GAIN_M
+        if score is not None and score >= self.cfg.margin > now:
+            # one that keeps the margin over its first lap, against a flown one
+            # that does not: no churn between like escapes (seed 14 kept an
+            # escape at 12.1 m for one scoring 20.7 m, then flew 15.0 m off)
             return ESCAPE_GAIN_M
         settled = (flown.meta.get("best_effort")
                    and now >= float(flown.meta.get("score", -math.inf)) - ESCAPE_SWITCH_GAIN_M)
