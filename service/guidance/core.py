@@ -540,26 +540,26 @@ class Guidance:
             scored.append((signed_clearance(path, obs.obstacles, max(judged, lap), step=ESCAPE_STEP_M,
                                             polygons=polys), -i, c))
         scored.sort(key=lambda t: t[:2], reverse=True)
-        first = None
+        refused = []
         for sc, _i, c in scored[:ESCAPE_GATED]:
             verdict = gate(escape_path(c), obs.obstacles, self.cfg.margin)
             if verdict.ok:
                 return c, sc, now, True, verdict
-            first = verdict if first is None else first
+            refused.append(verdict)
         sc, _i, c = scored[0]
-        return c, sc, now, False, first if first is not None else gate(escape_path(c), obs.obstacles, self.cfg.margin)
+        return c, sc, now, False, refused[0]
 
     def _escape_gain(self, now: float, cand: MissionPlan | None = None, score: float | None = None) -> float:
         """m a best-effort escape ``cand`` must beat the flown path by:
         ESCAPE_GAIN_M, or ESCAPE_SWITCH_GAIN_M while an evasion is flown that
         holds about the score it was chosen with, or that turns the same way
         as ``cand``; ESCAPE_GAIN_M again for one whose ``score`` keeps the
-        margin while the flown path does not. Each upload costs seconds of flying on, and the new circle
-        starts from further ahead: churn between near-equal escapes flew seed
-        11 of the suite straight into an obstacle, and seed 14 swapped its
-        left turn every second for a like one a few m better, each drawn from
-        further on, for 8 s, until it flew straight into a sliver that the
-        first would have cleared."""
+        margin while the flown path does not. Each upload costs seconds of
+        flying on, and the new circle starts from further ahead: churn
+        between near-equal escapes flew seed 11 of the suite straight into an
+        obstacle, and seed 14 swapped its left turn every second for a like
+        one a few m better, each drawn from further on, for 8 s, until it
+        flew straight into a sliver that the first would have cleared."""
         flown = self.flown
         if flown is None or flown.reason != "evade":
             return ESCAPE_GAIN_M
