@@ -1191,8 +1191,7 @@ def _polyline_to(path: np.ndarray, dist: float) -> np.ndarray:
     k = int(np.searchsorted(cum, dist, side="right"))
     if k >= len(pts):
         return pts
-    end = np.array([np.interp(dist, cum, pts[:, 0]), np.interp(dist, cum, pts[:, 1])])
-    return np.vstack([pts[:k], end[None, :]])
+    return np.vstack([pts[:k], [_walk(pts, 0, 0.0, dist)[:2]]])
 
 
 def _walk(path: np.ndarray, k: int, s: float, dist: float) -> tuple:
