@@ -799,3 +799,36 @@ def test_a_plan_whose_slow_upload_would_land_past_its_turn_is_planned_again_from
     # and a plan after it starts at the usual lead again
     (later,) = plans(g._request(o, "route", "map_changed"))
     assert float(np.hypot(*(np.asarray(later.start[:2]) - (0.0, 60.0)))) < ahead / 2
+
+
+def test_a_joint_lap_is_not_replanned_for_the_sides_its_targets_face_each_other_with():
+    # two wide obstacles side by side: the joint lap goes round both, and the
+    # sides they turn to each other lie beyond the laser from it. Re-planning
+    # cannot change that (the suite re-planned such laps every check, 479 of
+    # its 882 uploads, the same lap each time); a target that grows beyond
+    # the laser from the lap it went round is
+    a, b = obst(1, circle(-250.0, 400.0, 100.0)), obst(2, circle(250.0, 400.0, 100.0))
+    g = Guidance(CFG, ROUTE)
+    o = obs(0.0, pose=(0.0, 150.0, 0.0), obstacles=(a, b))
+    fly(g, o, g._request(o, "orbit", "joint", targets=(1, 2)))
+    lap = g.flown
+    assert lap is not None and lap.kind == "orbit" and set(lap.targets) == {1, 2}
+    ring = np.asarray(lap.points[lap.loop_from:], float)
+    inner = np.array([-150.0, 400.0])
+    assert np.min(np.hypot(*(ring - inner).T)) > CFG.laser_range + 10.0   # the case
+    g.mode = OrbitMode(targets=(1, 2), since=0.0)
+    # as the orbit step sees them: each with its unseen side (Guidance.view)
+    assert g._orbit_stale(o, list(g.view(o).obstacles)) is None
+    # a lap round one obstacle is, once its boundary is seen to run deeper
+    # into it than the laser reaches from the lap (a slot to its middle)
+    g = Guidance(CFG, ROUTE)
+    o = obs(0.0, pose=(0.0, 150.0, 0.0), obstacles=(obst(1, circle(0.0, 400.0, 100.0)),))
+    fly(g, o, g._request(o, "orbit", "found", targets=(1,)))
+    assert g.flown is not None and g.flown.kind == "orbit"
+    g.mode = OrbitMode(targets=(1,), since=0.0)
+    assert g._orbit_stale(o, list(g.view(o).obstacles)) is None
+    th = np.linspace(0.0, 2 * math.pi, 180, endpoint=False)
+    rad = np.where(np.abs(th - math.pi / 2) < math.radians(6.0), 5.0, 100.0)
+    slot = np.column_stack([rad * np.cos(th), 400.0 + rad * np.sin(th)])
+    o = obs(0.0, pose=(0.0, 150.0, 0.0), obstacles=(obst(1, slot, closed=True),))
+    assert g._orbit_stale(o, list(g.view(o).obstacles)) == "orbit_reach"

@@ -28,14 +28,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from shapely.geometry import LinearRing, MultiPoint, Point
+import shapely
+from shapely.geometry import LinearRing, Point
 from shapely.ops import unary_union
 
 from service.conventions import MAV_SEVERITY_INFO, MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING
 from service.planning.avoid import NoSafePath
 
 from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
-from .solve import escape_loiters, plan_hold
+from .solve import escape_loiters, lap_ring, plan_hold
 from .track import TrackModel, flown_path, path_bank
 from .types import (JOINT_MAX, PLANNING_TURN_FACTOR, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode,
                     HomeMode, MapObstacle, MissionPlan, Observation, OrbitMode, PausedMode, PlanAction, PlanRequest,
@@ -55,6 +56,10 @@ MOVE_REPORT_M = 5.0
 #: (at least 1 m): 1 m clear, the route to it and on had to hug the margin
 #: on both sides (world seed 0: 50 s of no safe path, then skipped)
 MOVE_SLACK_RADII = 0.25
+#: m past the laser range the lap's farthest boundary point may lie before the
+#: lap is re-planned ("orbit_reach"): the planner's curve and the sampled lap
+#: differ by a few metres
+ORBIT_REACH_SLACK_M = 5.0
 #: the vehicle counts as on its flown path within this many turn radii of it
 ON_PATH_RADII = 2.0
 #: a conflict on the flown path closer than this many sim s of flight (or 2x the
@@ -669,8 +674,14 @@ class Guidance:
             d = float(lap_line.distance(ring_polygon(o.ring)))
             if d < lo - 0.5 * self.cfg.tracking_allowance:
                 return "orbit_grew"        # the boundary reaches towards the lap
-            far = float(lap_line.hausdorff_distance(MultiPoint(o.ring))) if len(o.ring) else 0.0
-            if not self.flown.meta.get("unseen") and far > self.cfg.laser_range:
+        # the planner's measure of the lap (circumnav: the farthest point of
+        # the ring it went round, from the lap): each target's far side
+        # measured instead, every joint lap was re-planned every check, the
+        # same lap each time (479 of the suite's 882 uploads)
+        ring = lap_ring([o.ring for o in targets])
+        if lap_line is not None and len(ring) and not self.flown.meta.get("unseen"):
+            far = float(np.max(shapely.distance(lap_line, shapely.points(ring))))
+            if far > self.cfg.laser_range + ORBIT_REACH_SLACK_M:
                 return "orbit_reach"       # part of it is now beyond the laser from the lap
         return None
 

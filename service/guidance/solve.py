@@ -132,6 +132,18 @@ def _sampled(paths, start, sagitta) -> np.ndarray:
     return np.asarray(sample_route(r, sagitta_tol=sagitta).points, float)
 
 
+def lap_ring(rings) -> np.ndarray:
+    """The ring (N, 2, ENU m) a lap round the obstacles ``rings`` is planned
+    round: the one ring, or the convex hull of their union (a joint lap)."""
+    rings = [np.asarray(r, float) for r in rings if len(r) >= 3]
+    if not rings:
+        return np.zeros((0, 2))
+    if len(rings) == 1:
+        return rings[0]
+    hull = shapely.unary_union([ring_polygon(r) for r in rings]).convex_hull
+    return np.asarray(hull.exterior.coords)[:-1]
+
+
 def _orbit(req: PlanRequest) -> PlanResult:
     """A lap round the targets (one ring: their union's hull when several), at
     the largest standoff in ``req.standoffs`` that keeps the whole boundary in
@@ -144,11 +156,7 @@ def _orbit(req: PlanRequest) -> PlanResult:
                          [e for e, i in zip(req.extra, req.ids) if i not in tset])
     if not tr:
         raise NoSafePath("no ring for the orbit's targets", targets=str(req.targets))
-    if len(tr) == 1:
-        ring = tr[0]
-    else:
-        hull = shapely.unary_union([ring_polygon(r) for r in tr]).convex_hull
-        ring = np.asarray(hull.exterior.coords)[:-1]
+    ring = lap_ring(tr)
     lo, hi = req.standoffs
     # the sense the vehicle already turns in about the obstacle: one chain to
     # plan instead of two (half the time), and no reversal at the entry
