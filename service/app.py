@@ -771,8 +771,7 @@ class Service:
         hb = self.link.heartbeat if self.link is not None else None
         cur = self.link.mission_current if self.link is not None else None
         return Observation(
-            t=self.t, pose=None if pose is None else (float(pose[0]), float(pose[1]), float(pose[2]),
-                                                      self.est.ekf.bank()),
+            t=self.t, pose=None if pose is None else (float(pose[0]), float(pose[1]), float(pose[2])),
             velocity=vel, obstacles=tuple(self._map_obstacles()),
             autopilot_mode=mode_name(hb) if hb is not None else None,
             armed=bool(hb.armed) if hb is not None else False,

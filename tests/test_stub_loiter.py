@@ -102,51 +102,6 @@ def test_the_track_model_predicts_the_stubs_waypoint_intercepts():
     assert np.percentile(devs, 90) < 4.0, np.percentile(devs, 90)
 
 
-def test_a_turn_out_of_a_banked_loiter_is_predicted_from_its_bank():
-    """A vehicle on a tight loiter, sent to a waypoint on the loiter's
-    outside: it rolls through level first and keeps turning the old way for
-    a second. Predicted from the stub's bank (the pose's fourth element, +
-    left), the prediction stays within a few metres of the track; from wings
-    level the turn is drawn tighter than flown (suite seed 26: a joint lap
-    entered from a clockwise hold, flown 10-15 m wider than drawn, 13 m from
-    the obstacle it turned back past)."""
-    from service.guidance.track import predict
-    from sitl_stub.vehicle import l1_line
-
-    rng = np.random.default_rng(5)
-    dev_bank, dev_level = [], []
-    for _k in range(20):
-        va, bank = rng.uniform(17, 23), math.radians(rng.uniform(40, 50))
-        p = VehicleParams(start=(0.0, 30.0), heading=0.0, airspeed=va, max_bank=bank)
-        cw = bool(rng.integers(2))
-        r = 1.1 * p.min_turn_radius
-        v = FixedWing(p, (0.0, 0.0))
-        last = None
-        for _i in range(int(30.0 / DT)):      # settled on the circle, banked into it
-            acc, _e, last = l1_loiter((v.s.x, v.s.y), v.velocity, v.s.psi, (0.0, 0.0), r, cw, last_nu=last)
-            v.step(DT, v.bank_for(acc))
-        x0, y0, h0, roll = v.s.x, v.s.y, v.s.psi, v.s.phi
-        # the waypoint: 300 m off to the side away from the centre, a little behind
-        out = np.array([x0, y0]) / math.hypot(x0, y0)
-        b = np.array([x0, y0]) + 300.0 * out - 60.0 * np.array([math.cos(h0), math.sin(h0)])
-        a = (x0, y0)
-        tr = []
-        for _i in range(int(10.0 / DT)):
-            acc, _xt = l1_line((v.s.x, v.s.y), v.velocity, a, b)
-            v.step(DT, v.bank_for(acc))
-            tr.append((v.s.x, v.s.y))
-        model = TrackModel(turn_radius=p.min_turn_radius, horizon_min_m=va * 10.0, horizon_radii=0.1, acceptance=1.0)
-        # ATTITUDE's roll is + right wing down; the pose's bank + left
-        for start, into in (((x0, y0, h0, -roll), dev_bank), ((x0, y0, h0), dev_level)):
-            pred, _j = predict(start, va, np.array([b]), model, prev=a)
-            line = LineString(pred)
-            into.append(max(line.distance(Point(x, y)) for x, y in tr[::10]))
-    # measured: 3.6-4.0 m from the bank, 18-27 m from wings level
-    assert np.max(dev_bank) < 6.0, np.max(dev_bank)
-    assert np.median(dev_level) > 3.0 * np.median(dev_bank), (np.median(dev_level), np.median(dev_bank))
-
-
-
 
 def _far_loiter_flight(line_radii: float, seconds: float = 60.0):
     """The stub's autopilot in AUTO, heading north-ish, sent to a loiter

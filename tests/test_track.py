@@ -111,26 +111,3 @@ def test_a_prediction_cut_to_a_length_is_the_start_of_the_whole_one():
     seg = np.hypot(*np.diff(cut, axis=0).T).sum()
     assert 290.0 <= seg <= 310.0 and len(cut) < len(whole)
     assert np.allclose(cut, whole[:len(cut)])
-
-
-def test_the_gate_judges_a_turn_from_the_bank_the_vehicle_is_in():
-    # heading north, the next waypoint behind and a little to the left: from
-    # wings level the autopilot turns left, but banked hard right (on a
-    # clockwise loiter) it keeps turning right while the wings roll through
-    # level, and then the waypoint lies to its right: it turns right, round
-    # an obstacle ahead to the right that the left turn keeps well clear of
-    r = 40.0
-    ob = MapObstacle(id=1, ring=circle(30.0, 65.0, 25.0), closed=True, bound_m=0.5)
-    mission = MissionPlan(points=np.array([[0.0, 0.0], [-20.0, -200.0], [-20.0, -500.0]]))
-    g = Guidance(GuidanceConfig(turn_radius=r, margin=20.0), route=[[0.0, 1000.0]])
-    level = Observation(t=0.0, pose=(0.0, 0.0, math.pi / 2), velocity=(0.0, 20.0), obstacles=(ob,))
-    banked = Observation(t=0.0, pose=(0.0, 0.0, math.pi / 2, -math.radians(45.0)), velocity=(0.0, 20.0),
-                         obstacles=(ob,))
-    assert g.check(mission, level).ok
-    verdict = g.check(mission, banked)
-    assert not verdict.ok
-    assert verdict.clearance_m < 5.0
-    # the turn itself: left from level, right when banked right
-    tl = flown_path(level.pose, 20.0, mission, 1, TrackModel(turn_radius=r))
-    tb = flown_path(banked.pose, 20.0, mission, 1, TrackModel(turn_radius=r))
-    assert tl[:40, 0].max() < 1.0 and tb[:40, 0].min() > -1.0

@@ -37,7 +37,7 @@ from service.planning.avoid import NoSafePath
 
 from .gate import clearance_polygons, first_conflict, gate, ring_polygon, signed_clearance
 from .solve import escape_loiters, lap_ring, plan_hold
-from .track import TrackModel, flown_path, path_bank
+from .track import TrackModel, flown_path
 from .types import (JOINT_MAX, PLANNING_TURN_FACTOR, CommandAction, DoneMode, EventAction, GuidanceConfig, HoldMode,
                     HomeMode, MapObstacle, MissionPlan, Observation, OrbitMode, PausedMode, PlanAction, PlanRequest,
                     PlanResult, RejoinMode, RouteMode, UploadAction, replace, upload_estimate)
@@ -419,7 +419,7 @@ class Guidance:
         obstacles = [o for o in obs.obstacles if len(o.ring) >= 3]
         lead = self._evade_lead(obs)
         start = self._projected_start(obs, lead=lead, remaining=remaining)
-        req = PlanRequest(id=self._seq, kind="hold", start=start[:3], waypoints=np.zeros((0, 2)),
+        req = PlanRequest(id=self._seq, kind="hold", start=start, waypoints=np.zeros((0, 2)),
                           rings=tuple(o.ring for o in obstacles), ids=tuple(o.id for o in obstacles),
                           extra=tuple(o.bound() for o in obstacles), radius=self.cfg.turn_radius,
                           margin=self.cfg.margin + self.cfg.tracking_allowance, sagitta=self.cfg.sagitta,
@@ -770,7 +770,7 @@ class Guidance:
         lo, hi = self.cfg.orbit_standoffs()
         lead, self._late_lead = self._late_lead, None
         req = PlanRequest(
-            id=self._seq, kind=kind, start=self._projected_start(obs, lead=lead)[:3], waypoints=np.asarray(wps, float),
+            id=self._seq, kind=kind, start=self._projected_start(obs, lead=lead), waypoints=np.asarray(wps, float),
             rings=tuple(np.asarray(o.ring, float) for o in obstacles), ids=tuple(o.id for o in obstacles),
             extra=tuple(o.bound() for o in obstacles), radius=self.cfg.turn_radius,
             margin=self.cfg.margin + self.cfg.tracking_allowance, sagitta=self.cfg.sagitta,
@@ -1075,9 +1075,8 @@ class Guidance:
         return first_conflict(self._remaining(obs), obs.obstacles, self.cfg.margin + GUARD_PAD_M) == math.inf
 
     def _projected_start(self, obs: Observation, lead: float | None = None, remaining=None) -> tuple:
-        """Where the vehicle will be when a plan made now lands (x, y, heading,
-        bank): along the flown mission when it follows one, banked as its turn
-        there takes; else along its velocity, banked as now."""
+        """Where the vehicle will be when a plan made now lands (x, y, heading):
+        along the flown mission when it follows one, else along its velocity."""
         if lead is None:
             lead = min(self.cfg.plan_lead_max_s, max(self.cfg.plan_lead_s, 1.2 * obs.latency_s))
         x, y, h = float(obs.pose[0]), float(obs.pose[1]), float(obs.pose[2])
@@ -1085,9 +1084,9 @@ class Guidance:
         if self.flown is not None and len(self.flown.points):
             path = self._remaining(obs) if remaining is None else remaining
             if len(path) >= 2:
-                return _walk(path, 0, 0.0, dist) + (path_bank(path, dist, obs.speed, self.track_model),)
+                return _walk(path, 0, 0.0, dist)
         vx, vy = obs.velocity
-        return (x + vx * lead, y + vy * lead, h, float(obs.pose[3]) if len(obs.pose) > 3 else 0.0)
+        return (x + vx * lead, y + vy * lead, h)
 
     def _onto_lap(self, mission: MissionPlan, obs: Observation, acts: list) -> None:
         """Move each pending waypoint that lies within the planning margin of a

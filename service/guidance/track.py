@@ -37,7 +37,7 @@ GRAVITY_M_S2 = 9.80665
 #: many radii from its centre (ArduPlane's Plane::update_loiter)
 LOITER_LINE_RADII = 3.0
 
-__all__ = ["TrackModel", "predict", "predict_loiter", "flown_path", "air_heading", "path_bank"]
+__all__ = ["TrackModel", "predict", "predict_loiter", "flown_path", "air_heading"]
 
 
 @dataclass(frozen=True)
@@ -83,11 +83,11 @@ class _Roll:
 
     __slots__ = ("phi", "tau", "rate", "limit")
 
-    def __init__(self, model: TrackModel, amax: float, phi: float = 0.0):
+    def __init__(self, model: TrackModel, amax: float):
+        self.phi = 0.0
         self.tau = max(float(model.roll_tau), 1e-3)
         self.rate = float(model.roll_rate)
         self.limit = math.atan2(amax, GRAVITY_M_S2)
-        self.phi = max(-self.limit, min(self.limit, float(phi)))
 
     def accel(self, acc_cmd: float, dt: float) -> float:
         """The lateral acceleration (m/s^2, + left) flown over the next ``dt`` s."""
@@ -135,46 +135,11 @@ def _unit(ax: float, ay: float, bx: float, by: float, psi: float) -> tuple[float
     return (math.cos(psi), math.sin(psi)) if ln < 1e-6 else (ux / ln, uy / ln)
 
 
-def _bank(pose) -> float:
-    """The bank a pose starts in (rad, + left: a turn CCW): its fourth element,
-    wings level without one."""
-    return float(pose[3]) if len(pose) > 3 and math.isfinite(float(pose[3])) else 0.0
-
-
-def path_bank(path, at_m: float, speed: float, model: TrackModel) -> float:
-    """The bank (rad, + left) that flying ``path`` (K, 2, ENU m) takes ``at_m``
-    m along it at ``speed`` m/s: its curvature over one step either side,
-    within the model's bank limit. A projected pose carries it, so that a
-    prediction from there starts in the turn the vehicle is in."""
-    pts = np.asarray(path, float).reshape(-1, 2)
-    if len(pts) < 3:
-        return 0.0
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
-    w = max(model.step, 1.0)
-    a, b, c = (np.array([np.interp(v, s, pts[:, 0]), np.interp(v, s, pts[:, 1])])
-               for v in (at_m - w, at_m, at_m + w))
-    u, v = b - a, c - b
-    lu, lv = float(np.hypot(*u)), float(np.hypot(*v))
-    if lu < 1e-6 or lv < 1e-6:
-        return 0.0
-    turn = math.atan2(u[0] * v[1] - u[1] * v[0], float(u @ v))
-    va, _wx, _wy = model.air(speed)
-    limit = math.atan2(va * va / max(model.turn_radius, 1.0), GRAVITY_M_S2)
-    # a coordinated turn's rate is g tan(bank) / airspeed; along the ground
-    # track it is the ground speed times the curvature
-    bank = math.atan2(va * max(float(speed), 1.0) * turn / (0.5 * (lu + lv)), GRAVITY_M_S2)
-    return max(-limit, min(limit, bank))
-
-
 def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[np.ndarray, int]:
-    """The track (K, 2) from ``pose`` (x, y, heading[, bank]) along ``targets``
-    (M, 2) at ``speed`` m/s, for the model's horizon; and how many targets it
-    has passed by then. ``prev`` is the line's start for the first target (the
-    vehicle's position when None). The roll starts at the pose's bank (rad,
-    + left): from a tight right loiter, a left turn waits some 1.5 s for the
-    wings to roll through level, and predicted from wings level, a turn back
-    past an obstacle was drawn 10-15 m tighter than flown (suite seed 26:
-    gated 20 m off, flown 13 m off)."""
+    """The track (K, 2) from ``pose`` (x, y, heading) along ``targets`` (M, 2)
+    at ``speed`` m/s, for the model's horizon; and how many targets it has
+    passed by then. ``prev`` is the line's start for the first target (the
+    vehicle's position when None)."""
     tg = np.asarray(targets, float).reshape(-1, 2)
     x, y, psi = float(pose[0]), float(pose[1]), float(pose[2])
     va, wx, wy = model.air(speed)
@@ -189,7 +154,7 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
     flown = 0.0
     n = len(tg)
     accept = model.acceptance
-    roll = _Roll(model, amax, _bank(pose))
+    roll = _Roll(model, amax)
     while j < n and flown < horizon:
         bx, by = tg[j]
         ux, uy = bx - ax, by - ay
@@ -215,7 +180,7 @@ def predict(pose, speed: float, targets, model: TrackModel, prev=None) -> tuple[
 
 
 def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float, prev=None) -> np.ndarray:
-    """The track (K, 2) from ``pose`` (x, y, heading[, bank]) onto and round
+    """The track (K, 2) from ``pose`` (x, y, heading) onto and round
     ``loiter`` for ``length`` m: ArduPlane's L1 loiter law (AP_L1_Control
     update_loiter), capture toward the centre until the circle's own
     demand turns harder, then the circle with a PD on the radial error.
@@ -237,7 +202,7 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float,
     ds = model.step
     out = [(x, y)]
     flown = 0.0
-    roll = _Roll(model, amax, _bank(pose))
+    roll = _Roll(model, amax)
     lx, ly = (x, y) if prev is None else (float(prev[0]), float(prev[1]))
     lux, luy = _unit(lx, ly, cx, cy, psi)
     circling = False
@@ -276,8 +241,7 @@ def predict_loiter(pose, speed: float, loiter, model: TrackModel, length: float,
 
 def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackModel,
                length: float | None = None) -> np.ndarray:
-    """What the autopilot flies of ``mission`` from ``pose`` (x, y, heading[,
-    bank], as :func:`predict` takes it) with waypoint row
+    """What the autopilot flies of ``mission`` from ``pose`` with waypoint row
     ``row`` current (K, 2; ``row`` = the number of waypoints: on the end
     loiter): the predicted track, then the chords from the first target it
     has not passed; an end loiter by :func:`predict_loiter` for one lap past
@@ -292,7 +256,7 @@ def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackM
         return np.vstack([head, tg[passed:]]) if passed < len(tg) else head
     wps = np.asarray(mission.points, float)[min(row, n):]
     head = np.asarray([pose[:2]], float)
-    at = tuple(float(c) for c in pose[:3]) + (_bank(pose),)
+    at = tuple(float(c) for c in pose[:3])
     if len(wps):
         head, passed = predict(pose, speed, wps, model)
         if passed < len(wps):
@@ -302,11 +266,7 @@ def flown_path(pose, speed: float, mission: MissionPlan, row: int, model: TrackM
         if float(np.hypot(*d)) > 1e-9:
             va, wx, wy = model.air(speed)
             psi = air_heading(math.atan2(d[1], d[0]), va, wx, wy)
-        bank = 0.0
-        if len(head) >= 3:
-            ends = float(np.sum(np.hypot(*np.diff(head[-3:], axis=0).T)))
-            bank = path_bank(head[-3:], ends - model.step, speed, model)
-        at = (float(head[-1][0]), float(head[-1][1]), psi, bank)
+        at = (float(head[-1][0]), float(head[-1][1]), psi)
         prev = wps[-1]
     else:
         prev = None

@@ -59,9 +59,7 @@ class MapObstacle:
 class Observation:
     """What guidance knows at sim time ``t``.
 
-    ``pose`` (x, y, heading[, bank]) or None before the first fix, ``bank``
-    rad + left (a turn CCW; the autopilot's roll, negated): the track model
-    starts its roll there (service.guidance.track.predict); ``velocity`` (vx, vy)
+    ``pose`` (x, y, heading) or None before the first fix; ``velocity`` (vx, vy)
     m/s; ``autopilot_mode`` a mode name ("AUTO", "RTL", "MANUAL", ...) or None
     when unknown; ``armed``; ``mission_current`` the autopilot's current item
     (our numbering: 0 is the first uploaded waypoint) or None; ``latency_s``

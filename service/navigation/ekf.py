@@ -891,12 +891,6 @@ class GpsEkf:
         """Time (s) of the newest estimate."""
         return self._t
 
-    def bank(self) -> float:
-        """The newest bank (rad, + left: turning CCW in ENU) from the
-        autopilot's attitude, 0 before one came."""
-        a = self._att
-        return 0.0 if a is None else -float(a.roll)
-
     def pose(self) -> Pose | None:
         """The newest pose (covariance propagated to it), or None before initialisation."""
         if not self.initialized:
