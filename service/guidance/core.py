@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 import shapely
-from shapely.geometry import LinearRing, Point
+from shapely.geometry import LinearRing, MultiPoint, Point
 from shapely.ops import unary_union
 
 from service.conventions import MAV_SEVERITY_INFO, MAV_SEVERITY_NOTICE, MAV_SEVERITY_WARNING
@@ -56,10 +56,9 @@ MOVE_REPORT_M = 5.0
 #: (at least 1 m): 1 m clear, the route to it and on had to hug the margin
 #: on both sides (world seed 0: 50 s of no safe path, then skipped)
 MOVE_SLACK_RADII = 0.25
-#: m past the laser range the lap's farthest boundary point may lie before the
-#: lap is re-planned ("orbit_reach"): the planner's curve and the sampled lap
-#: differ by a few metres
-ORBIT_REACH_SLACK_M = 5.0
+#: a joint lap's hull is compared with the lap at this fraction of each edge
+#: (shapely's densify): the hull's long edges have no vertices between targets
+HULL_DENSIFY = 0.05
 #: the vehicle counts as on its flown path within this many turn radii of it
 ON_PATH_RADII = 2.0
 #: a conflict on the flown path closer than this many sim s of flight (or 2x the
@@ -674,15 +673,20 @@ class Guidance:
             d = float(lap_line.distance(ring_polygon(o.ring)))
             if d < lo - 0.5 * self.cfg.tracking_allowance:
                 return "orbit_grew"        # the boundary reaches towards the lap
-        # the planner's measure of the lap (circumnav: the farthest point of
-        # the ring it went round, from the lap): each target's far side
-        # measured instead, every joint lap was re-planned every check, the
+        # part of what the lap goes round is now beyond the laser from it, or
+        # part of the lap beyond the laser from that. A joint lap goes round
+        # its targets' hull (the planner's ring): measured to each target's
+        # own far side, every joint lap was re-planned at every check, the
         # same lap each time (479 of the suite's 882 uploads)
-        ring = lap_ring([o.ring for o in targets])
-        if lap_line is not None and len(ring) and not self.flown.meta.get("unseen"):
-            far = float(np.max(shapely.distance(lap_line, shapely.points(ring))))
-            if far > self.cfg.laser_range + ORBIT_REACH_SLACK_M:
-                return "orbit_reach"       # part of it is now beyond the laser from the lap
+        rings = [o.ring for o in targets if len(o.ring) >= 3]
+        if rings and not self.flown.meta.get("unseen"):
+            if len(rings) == 1:
+                far = float(lap_line.hausdorff_distance(MultiPoint(rings[0])))
+            else:
+                hull = LinearRing(lap_ring(rings))
+                far = float(shapely.hausdorff_distance(lap_line, hull, densify=HULL_DENSIFY))
+            if far > self.cfg.laser_range:
+                return "orbit_reach"
         return None
 
     # -- hold -----------------------------------------------------------------------------
