@@ -11,7 +11,7 @@ gives it up, by default every ``sys.getswitchinterval()`` (5 ms).
 This runs a real ``splinegon sitl`` (its own process, 1x) and the service's
 MavLink + MissionClient against it, and times 10-item uploads (an evasion's
 size) with the main thread idle and with a pure-Python load on another
-thread, for each switch interval given (service.link sets 0.5 ms: GIL_SWITCH_S).
+thread, for each switch interval given.
 
 Run: ``python bench/bench_upload_contention.py [--reps 20] [--switch 0.005 0.0005]``.
 """
@@ -57,7 +57,7 @@ def _hog(stop: threading.Event) -> None:
 async def _uploads(url: str, reps: int, busy: bool, switch: float) -> list[float]:
     link = MavLink(url, heartbeat_timeout=5.0)
     await link.start()
-    sys.setswitchinterval(switch)     # after start(), which lowers it to GIL_SWITCH_S
+    sys.setswitchinterval(switch)
     stop = threading.Event()
     hog = threading.Thread(target=_hog, args=(stop,), daemon=True)
     try:

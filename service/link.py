@@ -35,7 +35,6 @@ import collections
 import dataclasses
 import logging
 import select
-import sys
 import threading
 import time
 from typing import Callable
@@ -78,14 +77,6 @@ DEFAULT_QUEUE = 20000
 #: wall s that setup_signing waits for a frame signed with the key, and between two SETUP_SIGNINGs
 SETUP_SIGNING_TIMEOUT_S = 10.0
 SETUP_SIGNING_RESEND_S = 1.0
-#: the process's GIL switch interval while a link runs, at most (s; Python's
-#: default is 5 ms). Each round trip of the mission protocol takes the GIL
-#: twice (this reader thread, then MAVSDK's send callback), and while the
-#: asyncio thread runs Python a waiting thread gets it only at the switch
-#: interval: 10-item uploads against the stub took 226 ms p50 beside a busy
-#: thread at 5 ms, 28 ms at 0.5 ms, 3-4 ms idle (bench/bench_upload_contention.py).
-#: At 5x an evasion's transfer took 0.3-0.6 sim s against 0.1 for a route's.
-GIL_SWITCH_S = 0.0005
 #: reconnect backoff for stream transports, s wall
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 5.0
@@ -269,15 +260,11 @@ class MavLink:
     # -- life cycle ---------------------------------------------------------
 
     async def start(self) -> None:
-        """Open the transport, start the reader, bring up MAVSDK on ``raw://``;
-        the process's GIL switch interval to at most GIL_SWITCH_S (a
-        process-wide setting, left so: the link's threads answer the
-        autopilot within it while the event loop computes).
+        """Open the transport, start the reader, bring up MAVSDK on ``raw://``.
 
         Raises :class:`CliError` if the transport cannot be opened at all.
         """
         self._loop = asyncio.get_running_loop()
-        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
         if self.tlog_path:
             # before the transport: a log that cannot be written leaves nothing open
             try:

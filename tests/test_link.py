@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import socket
-import sys
 import threading
 import time
 
@@ -19,7 +18,7 @@ import pytest
 from pymavlink import mavutil
 
 from service.errors import CliError
-from service.link import GIL_SWITCH_S, MavLink, check_url
+from service.link import MavLink, check_url
 from service.missions import MissionClient, RawItem, items_equal
 
 from conftest import free_port
@@ -69,10 +68,6 @@ def test_missionraw_upload_download_over_one_pymavlink_link():
             assert [b.seq for b in back] == list(range(50))
             assert received and received[-1] == 50
             await client.set_current(7)
-            # the link's threads get the GIL within GIL_SWITCH_S of asking
-            # (bench/bench_upload_contention.py: 5 ms let a busy thread make
-            # 10-item uploads 60x slower)
-            assert sys.getswitchinterval() <= GIL_SWITCH_S
             # the bytes MAVSDK needed went both ways through pymavlink's socket
             assert link.stats.bytes_in > 0 and link.stats.bytes_out > 0
             assert link.stats.bad_frames == 0
