@@ -805,7 +805,7 @@ def test_a_joint_lap_is_not_replanned_for_the_sides_its_targets_face_each_other_
     # two wide obstacles side by side: the joint lap goes round both, and the
     # sides they turn to each other lie beyond the laser from it. Re-planning
     # cannot change that (the suite re-planned such laps every check, 479 of
-    # its 882 uploads, the same lap each time); a target that grows beyond
+    # its 881 uploads, the same lap each time); a target that grows beyond
     # the laser from the lap it went round is
     a, b = obst(1, circle(-250.0, 400.0, 100.0)), obst(2, circle(250.0, 400.0, 100.0))
     g = Guidance(CFG, ROUTE)

@@ -677,7 +677,7 @@ class Guidance:
         # part of the lap beyond the laser from that. A joint lap goes round
         # its targets' hull (the planner's ring): measured to each target's
         # own far side, every joint lap was re-planned at every check, the
-        # same lap each time (479 of the suite's 882 uploads)
+        # same lap each time (479 of the suite's 881 uploads)
         rings = [o.ring for o in targets if len(o.ring) >= 3]
         if rings and not self.flown.meta.get("unseen"):
             if len(rings) == 1:
