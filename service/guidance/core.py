@@ -544,14 +544,14 @@ class Guidance:
             scored.append((signed_clearance(path, obs.obstacles, max(judged, lap), step=ESCAPE_STEP_M,
                                             polygons=polys), -i, c))
         scored.sort(key=lambda t: t[:2], reverse=True)
-        refused = []
+        first = None       # the gate's verdict on the best-scored escape
         for sc, _i, c in scored[:ESCAPE_GATED]:
             verdict = gate(escape_path(c), obs.obstacles, self.cfg.margin)
             if verdict.ok:
                 return c, sc, now, True, verdict
-            refused.append(verdict)
+            first = verdict if first is None else first
         sc, _i, c = scored[0]
-        return c, sc, now, False, refused[0]
+        return c, sc, now, False, first
 
     def _escape_gain(self, now: float, cand: MissionPlan | None = None, score: float | None = None) -> float:
         """m a best-effort escape ``cand`` must beat the flown path by:
